@@ -1,0 +1,151 @@
+"""LAS/LAZ reading and writing through laspy (+ lazrs for compression).
+
+Label fields are stored as 32-bit extra bytes; the LAS classification is filled from the
+``semantic`` field when present."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from ..cloud import PointCloud
+from ..errors import InputError
+from ..fsutil import atomic_path
+from ..labels import LAS_CLASSIFICATION
+
+_STANDARD = {
+    "X", "Y", "Z", "x", "y", "z", "red", "green", "blue", "intensity", "return_number",
+    "number_of_returns", "scan_direction_flag", "edge_of_flight_line", "synthetic", "key_point",
+    "withheld", "overlap", "scanner_channel", "scan_angle_rank", "scan_angle", "user_data",
+    "point_source_id", "gps_time", "nir", "bit_fields", "classification_flags", "raw_classification",
+    "classification",
+}  # fmt: skip
+
+
+def _laspy():
+    import laspy
+
+    return laspy
+
+
+def _wrap(path: Path, exc: Exception) -> InputError:
+    msg = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
+    return InputError(f"{path} is not a readable LAS/LAZ file ({msg})", "copy the file again or export it anew")
+
+
+def las_point_count(path: str | os.PathLike) -> int:
+    path = Path(path)
+    laspy = _laspy()
+    try:
+        with laspy.open(path) as reader:
+            n = int(reader.header.point_count)
+    except Exception as exc:  # laspy raises many exception types for corrupt files
+        raise _wrap(path, exc) from None
+    if n == 0:
+        raise InputError(f"{path} has zero points", "export the cloud again or pick another file")
+    return n
+
+
+def _points_to_cloud(points, offset: np.ndarray, extra_names: list[str], has_rgb: bool) -> PointCloud:
+    xyz = np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)], axis=1)
+    rgb = None
+    if has_rgb:
+        cols = np.stack([np.asarray(points.red), np.asarray(points.green), np.asarray(points.blue)], axis=1)
+        if cols.size and cols.max() > 255:
+            cols = cols >> 8
+        rgb = cols.astype(np.uint8)
+    fields = {name: np.asarray(points[name]) for name in extra_names}
+    cls = np.asarray(points.classification)
+    if "semantic" not in fields and cls.size and cls.any():
+        fields["classification"] = cls.astype(np.int32)
+    return PointCloud(xyz - offset, offset, rgb, fields)
+
+
+def iter_las(path: str | os.PathLike, chunk_points: int = 2_000_000) -> Iterator[PointCloud]:
+    """Stream a LAS/LAZ file in chunks (laspy's chunk iterator; LAZ decompressed by lazrs)."""
+    path = Path(path)
+    laspy = _laspy()
+    las_point_count(path)
+    try:
+        with laspy.open(path) as reader:
+            hdr = reader.header
+            offset = np.where(np.abs(hdr.mins) > 1000.0, np.floor(hdr.mins), 0.0).astype(np.float64)
+            dims = set(hdr.point_format.dimension_names)
+            has_rgb = {"red", "green", "blue"} <= dims
+            extra = [d for d in hdr.point_format.extra_dimension_names if d not in _STANDARD]
+            seen = 0
+            for points in reader.chunk_iterator(chunk_points):
+                seen += len(points)
+                yield _points_to_cloud(points, offset, extra, has_rgb)
+    except InputError:
+        raise
+    except Exception as exc:
+        raise _wrap(path, exc) from None
+    if seen != hdr.point_count:
+        raise InputError(
+            f"{path} is truncated: its header promises {hdr.point_count} points but the file holds {seen}",
+            "copy the file again",
+        )
+
+
+def read_las(path: str | os.PathLike) -> PointCloud:
+    chunks = list(iter_las(path, chunk_points=50_000_000))
+    return chunks[0] if len(chunks) == 1 else PointCloud.concatenate(chunks)
+
+
+def _make_header(cloud: PointCloud, compress: bool):
+    laspy = _laspy()
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    if len(cloud):
+        lo = cloud.absolute.min(axis=0)
+        header.offsets = np.floor(lo)
+    else:
+        header.offsets = np.floor(cloud.offset)
+    header.scales = np.array([0.0001, 0.0001, 0.0001])  # 0.1 mm
+    extras = []
+    for name, arr in cloud.fields.items():
+        if name == "classification":
+            continue
+        dtype = np.int32 if np.issubdtype(arr.dtype, np.integer) else np.float32
+        extras.append(laspy.ExtraBytesParams(name=name, type=dtype))
+    if extras:
+        header.add_extra_dims(extras)
+    return header
+
+
+def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_000_000) -> None:
+    """Write ``cloud`` atomically as LAS or LAZ (by extension), absolute coordinates at 0.1 mm."""
+    laspy = _laspy()
+    path = Path(path)
+    compress = path.suffix.lower() == ".laz"
+    header = _make_header(cloud, compress)
+    absolute = cloud.absolute
+    span = absolute.max(axis=0) - header.offsets if len(cloud) else np.zeros(3)
+    if np.any(span / header.scales > 2**31 - 1):
+        header.scales = np.array([0.001, 0.001, 0.001])
+    sem = cloud.fields.get("semantic")
+    with atomic_path(path, suffix=path.suffix) as tmp:
+        with laspy.open(tmp, mode="w", header=header, do_compress=compress) as writer:
+            for s in range(0, max(len(cloud), 1), chunk_points):
+                e = min(len(cloud), s + chunk_points)
+                rec = laspy.ScaleAwarePointRecord.zeros(e - s, header=header)
+                rec.x, rec.y, rec.z = absolute[s:e, 0], absolute[s:e, 1], absolute[s:e, 2]
+                if cloud.rgb is not None:
+                    c = cloud.rgb[s:e].astype(np.uint16) * 257
+                    rec.red, rec.green, rec.blue = c[:, 0], c[:, 1], c[:, 2]
+                for name, arr in cloud.fields.items():
+                    if name == "classification":
+                        continue
+                    rec[name] = arr[s:e]
+                if sem is not None:
+                    lut = np.ones(max(int(sem.max(initial=0)) + 1, 6), dtype=np.uint8)
+                    for k, v in LAS_CLASSIFICATION.items():
+                        lut[k] = v
+                    rec.classification = lut[np.clip(sem[s:e], 0, len(lut) - 1)]
+                elif "classification" in cloud.fields:
+                    rec.classification = np.clip(cloud.fields["classification"][s:e], 0, 255).astype(np.uint8)
+                if e > s:
+                    writer.write_points(rec)

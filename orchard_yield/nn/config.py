@@ -1,0 +1,80 @@
+"""Model configuration of the HAPT3D network (pydantic, loadable from configs/model/*.yaml)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from ..errors import InputError
+from ..labels import CLASS_NAMES
+
+SkipScheme = Literal["A", "B", "C", "D"]
+
+
+class PostprocessConfig(BaseModel):
+    """HDBSCAN settings. Min cluster sizes left ``None`` are derived from the tile's voxel density: the
+    median number of same-class voxels within ``*_radius_m`` of a voxel, times ``density_fraction``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_fruit: int | None = Field(None, ge=2)
+    min_trunk: int | None = Field(None, ge=2)
+    min_tree: int | None = Field(None, ge=2)
+    fruit_radius_m: float = Field(0.035, gt=0)  # apple radius
+    trunk_radius_m: float = Field(0.15, gt=0)
+    tree_radius_m: float = Field(0.5, gt=0)
+    density_fraction: float = Field(0.5, gt=0, le=1)
+    min_size_floor: int = Field(5, ge=2)
+    backend: Literal["auto", "hdbscan", "fast_hdbscan"] = "auto"
+
+
+class ModelConfig(BaseModel):
+    """Architecture and input settings of HAPT3D. ``width`` scales every channel count."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = "hapt3d"
+    width: float = Field(1.0, gt=0, le=4)
+    skip_scheme: SkipScheme = "D"
+    stem_kernel: Literal[3, 5] = 5
+    init_dim: int = 32
+    planes: tuple[int, int, int, int, int, int, int, int] = (32, 64, 128, 256, 128, 128, 96, 96)
+    in_channels: int = 3
+    num_classes: int = Field(len(CLASS_NAMES), ge=2)
+    class_names: tuple[str, ...] = CLASS_NAMES
+    bn_momentum: float = 0.1
+    voxel_size: float = Field(0.01, gt=0, description="voxel edge in metres")
+    ground_percentile: float = Field(2.0, ge=0, le=50, description="robust ground z at inference")
+    var_inst: float = Field(0.01, gt=0)
+    var_tree: float = Field(0.5, gt=0)
+    postprocess: PostprocessConfig = PostprocessConfig()
+
+    @field_validator("class_names")
+    @classmethod
+    def _names(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(v)
+
+    def channels(self, c: int) -> int:
+        """Width-scaled channel count (multiple of 4, at least 4; exact at width 1)."""
+        if self.width == 1.0:
+            return c
+        return max(4, int(round(c * self.width / 4)) * 4)
+
+
+def load_model_config(path: str | os.PathLike) -> ModelConfig:
+    """Read a ModelConfig from YAML; one clear InputError on a missing or invalid file."""
+    import yaml
+    from pydantic import ValidationError
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"model config {p} does not exist", "pass a file such as configs/model/hapt3d_cpu.yaml")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+        return ModelConfig.model_validate(data)
+    except (yaml.YAMLError, ValidationError) as e:
+        first = str(e).splitlines()[0:3]
+        raise InputError(f"model config {p} is invalid: {' '.join(first)}") from None

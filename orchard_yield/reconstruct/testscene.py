@@ -1,0 +1,132 @@
+"""A tiny ray-cast textured scene with exact cameras: test and benchmark data for `reconstruct`.
+
+Ground plane, boxes and spheres ("apples") with a blocky multi-scale procedural texture that SIFT
+can match, seen by UAV-like (overhead grid, slightly oblique) or UGV-like (side view along a row)
+pinhole cameras. Rendering is Open3D's CPU ``RaycastingScene``; the truth is written as COLMAP
+text (``truth/cameras.txt``, ``truth/images.txt``) and ``truth/centres.json``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _texture(p: np.ndarray, seed: int) -> np.ndarray:
+    """RGB in 0..1 from hashed 3D cells at three scales (a blocky, corner-rich pattern)."""
+    out = np.zeros((len(p), 3))
+    for k, (scale, w) in enumerate(((0.35, 0.5), (0.12, 0.3), (0.09, 0.2))):
+        c = np.floor(p / scale).astype(np.int64)
+        h = (c[:, 0] * 73856093) ^ (c[:, 1] * 19349663) ^ (c[:, 2] * 83492791) ^ (seed * 2654435761 + k)
+        h = (h ^ (h >> 13)) * 1274126177
+        rgb = np.stack([(h >> s) & 255 for s in (0, 8, 16)], axis=1) / 255.0
+        out += w * rgb
+    return np.clip(out, 0, 1)
+
+
+def _look_at(centre: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """World-to-camera rotation (COLMAP: x right, y down, z forward)."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, float))
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z])
+
+
+def _scene(rng: np.random.Generator):
+    import open3d as o3d
+
+    meshes = [o3d.geometry.TriangleMesh.create_box(16, 16, 0.1).translate((-8, -8, -0.1))]
+    apples = []
+    for _ in range(10):
+        s = rng.uniform(0.4, 1.2, 3)
+        b = o3d.geometry.TriangleMesh.create_box(*s).translate((rng.uniform(-4, 3.5), rng.uniform(-3, 2.5), 0))
+        meshes.append(b)
+    for _ in range(12):
+        c = np.array([rng.uniform(-4, 4), rng.uniform(-3, 3), rng.uniform(0.2, 1.5)])
+        r = rng.uniform(0.15, 0.3)
+        meshes.append(o3d.geometry.TriangleMesh.create_sphere(r, 12).translate(c))
+        apples.append([*c, r])
+    rc = o3d.t.geometry.RaycastingScene(nthreads=1)
+    for m in meshes:
+        rc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    return rc, np.array(apples)
+
+
+def cameras(sensor: str, n: int, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(R world→camera, centre) per view."""
+    out = []
+    if sensor == "uav":
+        cols = int(np.ceil(np.sqrt(n * 4 / 3)))
+        rows = int(np.ceil(n / cols))
+        for k in range(n):
+            i, j = k % cols, k // cols
+            x = -3.0 + 6.0 * i / max(cols - 1, 1)
+            y = -2.2 + 4.4 * j / max(rows - 1, 1)
+            c = np.array([x, y, 7.0]) + rng.normal(0, 0.1, 3)
+            target = np.array([x * 0.6, y * 0.6, 0.0]) + rng.normal(0, 0.2, 3)
+            out.append((_look_at(c, target, up=(0, 1, 0)), c))
+    else:
+        for k in range(n):
+            x = -4.0 + 8.0 * k / max(n - 1, 1)
+            c = np.array([x, -6.0, 1.2]) + rng.normal(0, 0.03, 3)
+            out.append((_look_at(c, np.array([x + 0.5, 0.0, 0.6])), c))
+    return out
+
+
+def render_views(
+    out: str | Path, sensor: str = "uav", n: int = 12, width: int = 480, height: int = 360, seed: int = 0
+) -> dict:
+    """Render ``n`` JPEG views into ``out/images/<sensor>/`` and the truth into ``out/truth/<sensor>/``."""
+    import cv2
+    import open3d as o3d
+
+    rng = np.random.default_rng(seed)
+    rc, apples = _scene(rng)
+    out = Path(out)
+    img_dir = out / "images" / sensor
+    truth = out / "truth" / sensor
+    img_dir.mkdir(parents=True, exist_ok=True)
+    truth.mkdir(parents=True, exist_ok=True)
+    f = 0.9 * width
+    cx, cy = width / 2, height / 2
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    dirs_cam = np.stack([(u - cx) / f, (v - cy) / f, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    lines, centres = [], {}
+    light = np.array([0.3, -0.4, 0.85])
+    light /= np.linalg.norm(light)
+    for k, (R, c) in enumerate(cameras(sensor, n, rng)):
+        d = dirs_cam @ R  # camera → world: R.T @ d
+        rays = np.concatenate([np.broadcast_to(c, d.shape), d], axis=1).astype(np.float32)
+        hit = rc.cast_rays(o3d.core.Tensor(rays))
+        t = hit["t_hit"].numpy()
+        nrm = hit["primitive_normals"].numpy()
+        ok = np.isfinite(t)
+        p = c + d * np.where(ok, t, 0)[:, None]
+        col = _texture(p, seed) * (0.55 + 0.45 * np.abs(nrm @ light))[:, None]
+        col[~ok] = (0.55, 0.7, 0.9)
+        img = (col.reshape(height, width, 3) * 255).astype(np.uint8)
+        name = f"{sensor}_{k:03d}.jpg"
+        cv2.imwrite(str(img_dir / name), img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92])
+        q = _quat(R)
+        tvec = -R @ c
+        lines.append(f"{k + 1} {' '.join(f'{x:.10f}' for x in q)} {' '.join(f'{x:.10f}' for x in tvec)} 1 {name}\n\n")
+        centres[name] = c.tolist()
+    (truth / "cameras.txt").write_text(f"1 PINHOLE {width} {height} {f} {f} {cx} {cy}\n")
+    (truth / "images.txt").write_text("".join(lines))
+    (truth / "points3D.txt").write_text("")
+    info = {"centres": centres, "apples": apples.tolist(), "camera": [f, f, cx, cy], "extent": 16.0}
+    (truth / "centres.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix → (qw, qx, qy, qz)."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return np.array([w, x, y, z])

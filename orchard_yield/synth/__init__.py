@@ -1,0 +1,1 @@
+"""Labeled synthetic orchards (issue 3)."""

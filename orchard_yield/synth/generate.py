@@ -1,0 +1,125 @@
+"""Top level of the simulator: tiles in the HOPS layout with per-tile ground-truth counts."""
+
+from __future__ import annotations
+
+import io
+import os
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..cloud import PointCloud
+from ..errors import InputError
+from ..fsutil import atomic_write_text
+from ..hops import SPLITS, write_tile
+from ..labels import APPLE, TRUNK
+from .scene import Scene, build_scene
+from .sensors import SENSOR_NAMES, simulate
+
+VISIBLE_MIN_POINTS = 5
+TREES_COLUMNS = ["tree_id", "trunk_instance", "trunk_base_x", "trunk_base_y", "trunk_base_z", "apples_total",
+                 "apples_visible", "mean_apple_diameter_m"]  # fmt: skip
+
+
+def _seeds(seed: int, split: str, index: int, sensor: str) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
+    """(scene seed, sensor seed): the scene depends on seed, split and tile index only, so every
+    sensor sees the same orchard for the same tile."""
+    split_code = zlib.crc32(split.encode())
+    scene_ss = np.random.SeedSequence([seed, split_code, index])
+    sensor_ss = np.random.SeedSequence([seed, split_code, index, zlib.crc32(sensor.encode())])
+    return scene_ss, sensor_ss
+
+
+def tile_scene(seed: int, split: str = "train", index: int = 0, sensor: str = "TLS", n_trees: int | None = None,
+               context_rows: int | None = None, ground_margin: float = 1.0) -> Scene:
+    """The scene of one tile (context rows by default for the UAV, whose obliques they occlude)."""
+    scene_ss, _ = _seeds(seed, split, index, sensor)
+    if context_rows is None:
+        context_rows = 1 if sensor.upper() == "UAV" else 0
+    return build_scene(scene_ss, n_trees=n_trees, context_rows=context_rows, ground_margin=ground_margin)
+
+
+def trees_table(scene: Scene, cloud: PointCloud) -> pd.DataFrame:
+    """Per-tree truth: trunk base, apples generated, apples with >= 5 points in the cloud, mean diameter."""
+    sem = cloud.fields["semantic"]
+    inst = cloud.fields["instance"]
+    counts = np.bincount(inst[sem == APPLE], minlength=int(scene.apples[:, 0].max(initial=0)) + 1)
+    rows = []
+    for tr in scene.trees:
+        ap = scene.apples[scene.apples[:, 1] == tr.tree_id]
+        ids = ap[:, 0].astype(int)
+        vis = int(np.sum(counts[ids] >= VISIBLE_MIN_POINTS)) if len(ids) else 0
+        rows.append({
+            "tree_id": tr.tree_id, "trunk_instance": tr.trunk_instance,
+            "trunk_base_x": round(float(tr.base[0]), 4), "trunk_base_y": round(float(tr.base[1]), 4),
+            "trunk_base_z": round(float(tr.base[2]), 4), "apples_total": len(ids), "apples_visible": vis,
+            "mean_apple_diameter_m": round(float(2 * ap[:, 5].mean()), 4) if len(ids) else 0.0,
+        })  # fmt: skip
+    return pd.DataFrame(rows, columns=TREES_COLUMNS)
+
+
+def generate_tile(seed: int, sensor: str = "TLS", n_points: int = 300_000, split: str = "train", index: int = 0,
+                  randomize: bool = False, n_trees: int | None = None) -> tuple[PointCloud, pd.DataFrame]:
+    """One synthetic tile: (cloud with training-id fields semantic/instance/tree, trees table)."""
+    sensor = sensor.upper()
+    if sensor not in SENSOR_NAMES:
+        raise InputError(f"unknown sensor '{sensor}'", f"use one of {', '.join(SENSOR_NAMES)}")
+    scene = tile_scene(seed, split, index, sensor, n_trees=n_trees)
+    _, sensor_ss = _seeds(seed, split, index, sensor)
+    rng = np.random.default_rng(sensor_ss)
+    if randomize:
+        n_points = int(n_points * rng.uniform(0.6, 1.4))
+    cloud = simulate(scene, sensor, n_points, rng, randomize=randomize)
+    return cloud, trees_table(scene, cloud)
+
+
+def tile_name(seed: int, sensor: str, index: int, randomize: bool = False) -> str:
+    return f"synth_{'rand_' if randomize else ''}{sensor.lower()}_s{seed}_{index:04d}"
+
+
+def write_trees_csv(path: str | os.PathLike, df: pd.DataFrame) -> None:
+    buf = io.StringIO()
+    df.to_csv(buf, index=False, lineterminator="\n")
+    atomic_write_text(path, buf.getvalue())
+
+
+def generate(out: str | os.PathLike, sensor: str = "TLS", tiles: int = 1, seed: int = 0, split: str = "train",
+             n_points: int = 300_000, randomize: bool = False, images: bool = False, preview: bool = False,
+             n_images: int = 24, image_size: tuple[int, int] = (1024, 768), progress=None) -> list[Path]:
+    """Write ``tiles`` tiles to ``out/<split>/<SENSOR>/<name>.ply`` (+ ``<name>.trees.csv``, and with
+    ``preview`` ``<name>.preview.png``); with ``images`` also render UAV and UGV images of tile 0's
+    scene to ``out/images/<uav|ugv>/`` with the COLMAP truth model in ``truth/``. Returns the tile paths."""
+    sensor = sensor.upper()
+    if sensor not in SENSOR_NAMES:
+        raise InputError(f"unknown sensor '{sensor}'", f"use one of {', '.join(SENSOR_NAMES)}")
+    if split not in SPLITS:
+        raise InputError(f"unknown split '{split}'", f"use one of {', '.join(SPLITS)}")
+    if tiles < 1:
+        raise InputError("--tiles must be at least 1")
+    out = Path(out)
+    d = out / split / sensor
+    paths = []
+    for i in range(tiles):
+        name = tile_name(seed, sensor, i, randomize)
+        cloud, df = generate_tile(seed, sensor, n_points, split, i, randomize)
+        p = d / f"{name}.ply"
+        write_tile(p, cloud)
+        write_trees_csv(d / f"{name}.trees.csv", df)
+        if preview:
+            from .preview import write_preview
+
+            write_preview(d / f"{name}.preview.png", cloud, title=f"{name} ({len(cloud):,} points)")
+        paths.append(p)
+        if progress is not None:
+            progress(i + 1, tiles)
+    if images:
+        from .images import render_views
+
+        scene = tile_scene(seed, split, 0, "UAV", context_rows=1, ground_margin=10.0)
+        w, h = image_size
+        for kind in ("uav", "ugv"):
+            render_views(scene, kind=kind, n_images=n_images, width=w, height=h, seed=seed,
+                         out=out / "images" / kind)
+    return paths

@@ -1,0 +1,350 @@
+"""Sensor simulation: points come from rays cast from the sensor's positions into the scene mesh
+(Open3D ``RaycastingScene``), so only visible surfaces are sampled, then each sensor's noise.
+
+Profiles (the domain shift of HAPT3D Table I):
+- TLS: several static scan positions along the row, angular grid, millimetre range noise.
+- UAV: photogrammetry from nadir and 45/135 degree oblique views at ~20 m; a point needs a second
+  view that sees it (multi-view), so the lower canopy is sparse; centimetre noise, colour noise.
+- UGV: RealSense-like depth frames from a robot on one side of the row: depth noise growing with
+  range squared, max range, holes, grazing-angle dropouts.
+- SFM: ground-level photogrammetry: clumpy density, floating outliers (labelled void), colour
+  bleeding (neighbour colours mixed in, visible at fruit edges)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..cloud import PointCloud
+from ..errors import InputError
+from ..labels import APPLE, VOID
+from .scene import MATERIALS, Scene
+from .texture import fbm, value_noise
+
+SENSOR_NAMES = ("TLS", "UAV", "UGV", "SFM")
+SUN = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
+
+
+@dataclass
+class Hits:
+    xyz: np.ndarray  # (N, 3) float64
+    normal: np.ndarray  # (N, 3) unit, facing the ray origin
+    tri: np.ndarray  # (N,) triangle index
+    uv: np.ndarray  # (N, 2) barycentric
+    t: np.ndarray  # (N,) range (m)
+    ray: np.ndarray  # (N,) index of the ray that produced the hit
+    dirs: np.ndarray  # (N, 3) unit ray directions
+
+
+def cast(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> Hits:
+    """First hits of rays (origins (N,3) or (3,), directions (N,3), normalised here); misses dropped."""
+    import open3d as o3d
+
+    dirs = np.asarray(dirs, dtype=np.float64)
+    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    origins = np.broadcast_to(np.asarray(origins, dtype=np.float64), dirs.shape)
+    rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
+    ans = scene.raycaster().cast_rays(o3d.core.Tensor(rays), nthreads=1)
+    t = ans["t_hit"].numpy()
+    ok = np.isfinite(t)
+    idx = np.flatnonzero(ok)
+    t = t[ok].astype(np.float64)
+    d = dirs[idx]
+    xyz = origins[idx] + t[:, None] * d
+    n = ans["primitive_normals"].numpy()[ok].astype(np.float64)
+    n *= np.where(np.sum(n * d, axis=1) > 0, -1.0, 1.0)[:, None]
+    tri = ans["primitive_ids"].numpy()[ok].astype(np.int64)
+    uv = ans["primitive_uvs"].numpy()[ok].astype(np.float64)
+    hits = Hits(xyz, n, tri, uv, t, idx, d)
+    _snap_apples(scene, hits)
+    return hits
+
+
+def _snap_apples(scene: Scene, h: Hits) -> None:
+    """Move apple hits onto the true sphere (the mesh is a 12x8 facet approximation)."""
+    is_apple = scene.tri_sem[h.tri] == APPLE
+    if not is_apple.any() or len(scene.apples) == 0:
+        return
+    inst = scene.tri_inst[h.tri[is_apple]]
+    row = np.searchsorted(scene.apples[:, 0], inst)
+    c = scene.apples[row, 2:5]
+    r = scene.apples[row, 5]
+    v = h.xyz[is_apple] - c
+    nv = v / np.linalg.norm(v, axis=1, keepdims=True)
+    h.xyz[is_apple] = c + r[:, None] * nv
+    h.normal[is_apple] = nv
+
+
+def occluded(scene: Scene, points: np.ndarray, normals: np.ndarray, targets: np.ndarray | None = None,
+             direction: np.ndarray | None = None) -> np.ndarray:
+    """True where the segment from each point (lifted 5 mm along its normal) to ``targets`` (or
+    along ``direction``, to infinity) hits the scene."""
+    import open3d as o3d
+
+    start = points + 0.005 * normals
+    if targets is not None:
+        d = targets - start
+        dist = np.linalg.norm(d, axis=1)
+        d = d / dist[:, None]
+    else:
+        d = np.broadcast_to(direction, start.shape)
+        dist = np.full(len(start), np.inf)
+    rays = np.concatenate([start, d], axis=1).astype(np.float32)
+    t = scene.raycaster().cast_rays(o3d.core.Tensor(rays), nthreads=1)["t_hit"].numpy()
+    return t < dist - 0.02
+
+
+def surface_color(scene: Scene, h: Hits, shadows: bool = True) -> np.ndarray:
+    """Colour (0..1) at hits: interpolated vertex colour x procedural texture x sun shading."""
+    tri = scene.triangles[h.tri]
+    u, v = h.uv[:, 0:1], h.uv[:, 1:2]
+    col = (1 - u - v) * scene.vcolor[tri[:, 0]] + u * scene.vcolor[tri[:, 1]] + v * scene.vcolor[tri[:, 2]]
+    mat = scene.tri_material[h.tri]
+    tex = np.ones(len(col))
+    for m, (amp, scale) in MATERIALS.items():
+        sel = mat == m
+        if sel.any():
+            p = h.xyz[sel]
+            tex[sel] = 1 + amp * 2 * (fbm(p, scale, scene.texture_seed + 97 * m, octaves=3) - 0.5)
+    col = col * tex[:, None]
+    lam = np.abs(h.normal @ SUN)
+    light = 0.45 + 0.55 * lam
+    if shadows and len(h.xyz):
+        light = np.where(occluded(scene, h.xyz, h.normal, direction=SUN), 0.45 + 0.1 * lam, light)
+    return np.clip(col * light[:, None], 0, 1)
+
+
+# ----------------------------------------------------------------------------- ray patterns
+def _look_rays(cam: np.ndarray, target: np.ndarray, half_w: float, half_h: float, n: int,
+               rng: np.random.Generator) -> np.ndarray:
+    """Directions from ``cam`` to points spread uniformly over a plane through ``target`` facing the
+    camera (half extents in m): pixel-like sampling of the part of the image that shows the row."""
+    f = target - cam
+    f /= np.linalg.norm(f)
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-6:
+        right = np.array([1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, f)
+    a = rng.uniform(-half_w, half_w, n)
+    b = rng.uniform(-half_h, half_h, n)
+    return target[None] + a[:, None] * right[None] + b[:, None] * up[None] - cam[None]
+
+
+def _in_box(scene: Scene, xyz: np.ndarray) -> np.ndarray:
+    b = scene.box
+    return ((xyz[:, 0] >= b[0]) & (xyz[:, 0] <= b[1]) & (xyz[:, 1] >= b[2]) & (xyz[:, 1] <= b[3])
+            & (xyz[:, 2] >= b[4]) & (xyz[:, 2] <= b[5]))  # fmt: skip
+
+
+def _rand(rng: np.random.Generator, randomize: bool, lo: float, hi: float, default: float) -> float:
+    return float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if randomize else default
+
+
+# ----------------------------------------------------------------------------- profiles
+def _tls(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
+    b = scene.box
+    n_pos = int(rng.integers(2, 7)) if randomize else int(rng.integers(3, 5))
+    xs = np.linspace(b[0] - 0.5, b[1] + 0.5, n_pos) + rng.normal(0, 0.3, n_pos)
+    side = np.where(np.arange(n_pos) % 2 == 0, 1.0, -1.0) * rng.choice([-1.0, 1.0])
+    ys = side * rng.uniform(1.1, 1.6, n_pos)
+    zs = scene.ground_z(xs, ys) + rng.uniform(1.3, 1.8, n_pos)
+    per = n_rays // n_pos
+    # regular angular grid (azimuth x elevation -70..+80 degrees), jittered start per scan
+    el_span = np.radians(150)
+    step = np.sqrt(2 * np.pi * el_span / per)
+    hits, gains = [], []
+    for k in range(n_pos):
+        az = np.arange(rng.uniform(0, step), 2 * np.pi, step)
+        el = np.arange(np.radians(-70), np.radians(80), step)
+        A, E = np.meshgrid(az, el)
+        d = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+        h = cast(scene, np.array([xs[k], ys[k], zs[k]]), d)
+        hits.append(h)
+        gains.append(np.full(len(h.t), rng.uniform(0.9, 1.1)))
+    h = _merge(hits)
+    noise = _rand(rng, randomize, 0.5, 6.0, 1.0)
+    return h, {"range_sigma": 0.002 * noise, "xyz_sigma": 0.001 * noise,
+               "color_sigma": _rand(rng, randomize, 0.005, 0.06, 0.012), "gain": np.concatenate(gains)}  # fmt: skip
+
+
+def _merge(hs: list[Hits]) -> Hits:
+    off = np.cumsum([0] + [int(h.ray.max()) + 1 if len(h.ray) else 0 for h in hs[:-1]])
+    return Hits(
+        np.concatenate([h.xyz for h in hs]), np.concatenate([h.normal for h in hs]),
+        np.concatenate([h.tri for h in hs]), np.concatenate([h.uv for h in hs]),
+        np.concatenate([h.t for h in hs]), np.concatenate([h.ray + o for h, o in zip(hs, off)]),
+        np.concatenate([h.dirs for h in hs]),
+    )  # fmt: skip
+
+
+def _multiview(scene: Scene, rng: np.random.Generator, hits: list[Hits], cams: np.ndarray, need: float) -> Hits:
+    """Keep hits that a second, randomly chosen camera also sees (photogrammetry needs two views);
+    points in shadow (little texture) survive with probability ``need`` only."""
+    h = _merge(hits)
+    own = np.concatenate([np.full(len(x.t), i) for i, x in enumerate(hits)])
+    other = (own + rng.integers(1, len(cams), len(own))) % len(cams)
+    target = cams[other]
+    facing = np.sum((target - h.xyz) * h.normal, axis=1) > 0
+    vis = facing & ~occluded(scene, h.xyz, h.normal, targets=target)
+    dark = occluded(scene, h.xyz, h.normal, direction=SUN)
+    keep = vis & (~dark | (rng.uniform(size=len(vis)) < need))
+    return _subset(h, keep)
+
+
+def _subset(h: Hits, sel: np.ndarray) -> Hits:
+    return Hits(h.xyz[sel], h.normal[sel], h.tri[sel], h.uv[sel], h.t[sel], h.ray[sel], h.dirs[sel])
+
+
+def _uav(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
+    b = scene.box
+    alt = _rand(rng, randomize, 12.0, 35.0, rng.uniform(18.0, 22.0))
+    cx = (b[0] + b[1]) / 2
+    half_len = (b[1] - b[0]) / 2 + 0.3
+    n_along = 4
+    xs = np.linspace(b[0] - 2, b[1] + 2, n_along)
+    cams, targets = [], []
+    for x in xs:
+        cams.append([x, rng.normal(0, 1.0), alt])  # nadir (90 degrees)
+        targets.append([cx, 0.0, 1.2])
+        for sgn in (-1.0, 1.0):  # obliques at 45 and 135 degrees across the row
+            cams.append([x, sgn * alt, alt])
+            targets.append([cx, 0.0, 1.2])
+    cams = np.array(cams) + rng.normal(0, 0.3, (len(cams), 3))
+    targets = np.array(targets)
+    per = n_rays // len(cams)
+    hits = []
+    for c, tg in zip(cams, targets):
+        d = _look_rays(c, tg, half_len, 2.5, per, rng)
+        hits.append(cast(scene, c, d))
+    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.1, 0.7, 0.3))
+    noise = _rand(rng, randomize, 0.4, 3.0, 1.0)
+    return h, {"range_sigma": 0.02 * noise, "xyz_sigma": 0.008 * noise,
+               "color_sigma": _rand(rng, randomize, 0.02, 0.10, 0.05), "gain": rng.uniform(0.85, 1.15, len(h.t))}  # fmt: skip
+
+
+def _ugv(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
+    b = scene.box
+    side = float(rng.choice([-1.0, 1.0]))
+    dist = rng.uniform(0.9, 1.4)
+    height = rng.uniform(0.6, 1.2)
+    pitch = np.radians(rng.uniform(0, 18))
+    step = rng.uniform(0.15, 0.35)
+    fxs = np.arange(b[0] - 0.6, b[1] + 0.6, step)
+    hfov, vfov = np.radians(87) / 2, np.radians(58) / 2
+    per = max(1000, n_rays // len(fxs))
+    w = int(np.sqrt(per * 1.5))
+    hgt = max(2, per // w)
+    max_range = _rand(rng, randomize, 2.5, 6.0, 4.0)
+    hits = []
+    for k, fx in enumerate(fxs):
+        cam = np.array([fx, -side * dist, 0.0])
+        cam[2] = scene.ground_z(cam[0:1], cam[1:2])[0] + height + rng.normal(0, 0.01)
+        fwd = np.array([0.0, side * np.cos(pitch), np.sin(pitch)])
+        right = np.cross(fwd, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, fwd)
+        px = np.tan(hfov) * ((np.arange(w) + 0.5) / w * 2 - 1)
+        py = np.tan(vfov) * ((np.arange(hgt) + 0.5) / hgt * 2 - 1)
+        PX, PY = np.meshgrid(px, py)
+        d = fwd[None] + PX.reshape(-1, 1) * right[None] + PY.reshape(-1, 1) * up[None]
+        h = cast(scene, cam, d)
+        depth = h.t * (h.dirs @ fwd)
+        # holes: blobs in image space (IR speckle failures), grazing-angle and random dropouts
+        pix = np.column_stack([PX.ravel()[h.ray] * 20, PY.ravel()[h.ray] * 20, np.full(len(h.t), k * 7.0)])
+        blob = value_noise(pix, 1.0, scene.texture_seed + 5)
+        graze = np.abs(np.sum(h.normal * h.dirs, axis=1))
+        keep = (depth < max_range) & (blob > 0.22) & (graze > rng.uniform(0, 0.25, len(graze)))
+        keep &= rng.uniform(size=len(keep)) > 0.03
+        h = _subset(h, keep)
+        hits.append(h)
+    h = _merge(hits)
+    noise = _rand(rng, randomize, 0.4, 3.0, 1.0)
+    depth_sigma = (0.002 + 0.006 * h.t**2) * noise
+    return h, {"range_sigma": depth_sigma, "xyz_sigma": 0.001 * noise,
+               "color_sigma": _rand(rng, randomize, 0.01, 0.08, 0.03), "gain": rng.uniform(0.9, 1.1, len(h.t)),
+               "side": side}  # fmt: skip
+
+
+def _sfm(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
+    b = scene.box
+    cx = (b[0] + b[1]) / 2
+    cams, targets = [], []
+    for sgn in (-1.0, 1.0):
+        for x in np.arange(b[0] - 0.5, b[1] + 0.6, 0.5):
+            for z in (0.7, 1.6, 2.5):
+                cams.append([x, sgn * rng.uniform(1.2, 1.6), z])
+                targets.append([x + rng.normal(0, 0.2), 0.0, z * 0.8 + 0.3])
+    cams = np.array(cams)
+    cams[:, 2] += scene.ground_z(cams[:, 0], cams[:, 1])
+    per = n_rays // len(cams)
+    hits = [cast(scene, c, _look_rays(c, np.array(tg), 1.4, 1.2, per, rng)) for c, tg in zip(cams, targets)]
+    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.2, 0.8, 0.5))
+    # clumpy density: keep with a probability from a smooth noise field
+    clump = fbm(h.xyz, _rand(rng, randomize, 0.1, 0.5, 0.25), scene.texture_seed + 71, octaves=2)
+    strength = _rand(rng, randomize, 2.0, 10.0, 5.0)
+    p = np.exp(strength * (clump - clump.max()))
+    h = _subset(h, rng.uniform(size=len(p)) < p / np.quantile(p, 0.9))
+    noise = _rand(rng, randomize, 0.4, 3.0, 1.0)
+    _ = cx
+    return h, {"range_sigma": 0.006 * noise, "xyz_sigma": 0.003 * noise,
+               "color_sigma": _rand(rng, randomize, 0.01, 0.06, 0.025), "gain": rng.uniform(0.9, 1.1, len(h.t)),
+               "outliers": _rand(rng, randomize, 0.003, 0.05, 0.015), "bleed": rng.uniform(0.3, 0.7)}  # fmt: skip
+
+
+_PROFILES = {"TLS": _tls, "UAV": _uav, "UGV": _ugv, "SFM": _sfm}
+_HIT_RATE = {"TLS": 0.35, "UAV": 0.35, "UGV": 0.5, "SFM": 0.2}
+
+
+def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator, randomize: bool = False) -> PointCloud:
+    """Point cloud of ``scene`` as ``sensor`` sees it, about ``n_points`` points (exactly, when the
+    sensor yields enough), with fields semantic/instance/tree (training ids; void for outliers)."""
+    sensor = sensor.upper()
+    if sensor not in _PROFILES:
+        raise InputError(f"unknown sensor '{sensor}'", f"use one of {', '.join(SENSOR_NAMES)}")
+    if n_points < 100:
+        raise InputError(f"--points {n_points} is too small", "use at least 100 points")
+    state = rng.bit_generator.state
+    rate = _HIT_RATE[sensor]
+    for _ in range(3):  # grow the ray budget until enough points land in the tile
+        rng.bit_generator.state = state
+        h, par = _PROFILES[sensor](scene, rng, int(n_points / rate * 1.1), randomize)
+        inside = _in_box(scene, h.xyz)
+        got = int(inside.sum())
+        if got >= n_points:
+            break
+        rate = max(rate * got / (n_points / rate * 1.1) * 0.9, 0.01) if got else rate * 0.3
+    h = _subset(h, inside)
+    for k in ("gain", "range_sigma"):
+        if isinstance(par.get(k), np.ndarray):
+            par[k] = par[k][inside]
+    if len(h.t) > n_points:
+        pick = np.sort(rng.choice(len(h.t), n_points, replace=False))
+        h = _subset(h, pick)
+        for k in ("gain", "range_sigma"):
+            if isinstance(par.get(k), np.ndarray):
+                par[k] = par[k][pick]
+    col = surface_color(scene, h)
+    sem = scene.tri_sem[h.tri].copy()
+    inst = scene.tri_inst[h.tri].copy()
+    tree = scene.tri_tree[h.tri].copy()
+    n = len(h.t)
+    xyz = h.xyz + (rng.normal(0, 1, n) * par["range_sigma"])[:, None] * h.dirs
+    xyz += rng.normal(0, par["xyz_sigma"], (n, 3))
+    col = col * np.asarray(par["gain"]).reshape(-1, 1)
+    if "bleed" in par and n > 10:
+        from scipy.spatial import cKDTree
+
+        _, nb = cKDTree(h.xyz).query(h.xyz, k=10)
+        col = (1 - par["bleed"]) * col + par["bleed"] * col[nb].mean(axis=1)
+    col = col + rng.normal(0, par["color_sigma"], col.shape)
+    if "outliers" in par:
+        n_out = int(par["outliers"] * n)
+        idx = rng.choice(n, n_out, replace=False)
+        xyz[idx] -= h.dirs[idx] * rng.uniform(0.05, 0.6, n_out)[:, None]  # floaters in front of surfaces
+        xyz[idx] += rng.normal(0, 0.03, (n_out, 3))
+        col[idx] = np.clip(col[idx] * 0.6 + rng.uniform(0.3, 0.9, (n_out, 1)) * 0.4, 0, 1)
+        sem[idx], inst[idx], tree[idx] = VOID, 0, 0
+    rgb = np.clip(np.rint(col * 255), 0, 255).astype(np.uint8)
+    return PointCloud(xyz, np.zeros(3), rgb, {"semantic": sem, "instance": inst, "tree": tree})

@@ -1,0 +1,309 @@
+"""The `tile` stage: a big cloud → overlapping XY tiles, each voxelized, with an index.
+
+Streaming: the input is read in chunks twice (bounds, then partition into per-tile spill files),
+so memory stays bounded by one chunk plus one tile (a 50 M-point LAZ tiles on 24 GiB). Each
+tile is one resumable unit."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .cloud import PointCloud
+from .errors import InputError
+from .fsutil import atomic_write_json, load_npz, save_npz
+from .voxel import voxel_coords, voxelize_coords
+from .workspace import StageRun, Workspace, run_stage
+
+STAGE = "tile"
+CODE_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class TileOptions:
+    tile_size: float = 8.0
+    overlap: float = 1.0
+    voxel_size: float = 0.02
+    chunk_points: int = 2_000_000
+
+    @classmethod
+    def checked(cls, **kw) -> TileOptions:
+        o = cls(**kw)
+        for name in ("tile_size", "voxel_size"):
+            v = getattr(o, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise InputError(f"--{name.replace('_', '-')} must be a positive number of metres (got {v})")
+        if not (math.isfinite(o.overlap) and 0 <= o.overlap < o.tile_size):
+            raise InputError(
+                f"--overlap must be ≥ 0 and smaller than --tile-size (got overlap {o.overlap}, tile {o.tile_size})"
+            )
+        if o.voxel_size >= o.tile_size / 4:
+            raise InputError(f"--voxel-size {o.voxel_size} m is too large for {o.tile_size} m tiles")
+        if o.chunk_points < 1000:
+            raise InputError("chunk size must be at least 1000 points")
+        return o
+
+
+@dataclass
+class TileGrid:
+    origin: np.ndarray  # (2,) absolute XY of the grid corner
+    tile_size: float
+    overlap: float
+    nx: int
+    ny: int
+
+    def tile_id(self, i: int, j: int) -> str:
+        return f"t{j:03d}_{i:03d}"
+
+    def core_bounds(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        lo = self.origin + np.array([i, j]) * self.tile_size
+        return lo, lo + self.tile_size
+
+    def assign(self, xy: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
+        """(i, j, mask) for every tile whose extended box (core ± overlap/2) holds points of ``xy``."""
+        rel = (xy - self.origin) / self.tile_size
+        half = self.overlap / 2 / self.tile_size
+        out = []
+        ci = np.clip(np.floor(rel[:, 0]).astype(np.int64), 0, self.nx - 1)
+        cj = np.clip(np.floor(rel[:, 1]).astype(np.int64), 0, self.ny - 1)
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                ti, tj = ci + di, cj + dj
+                ok = (ti >= 0) & (ti < self.nx) & (tj >= 0) & (tj < self.ny)
+                ok &= (rel[:, 0] >= ti - half) & (rel[:, 0] < ti + 1 + half)
+                ok &= (rel[:, 1] >= tj - half) & (rel[:, 1] < tj + 1 + half)
+                if di or dj:
+                    ok &= ~((ti == ci) & (tj == cj))
+                if not ok.any():
+                    continue
+                keys = np.unique(ti[ok] * self.ny + tj[ok])
+                for k in keys:
+                    i, j = int(k // self.ny), int(k % self.ny)
+                    m = ok & (ti == i) & (tj == j)
+                    out.append((i, j, m))
+        return out
+
+
+def _spill_dtype(fields: list[str], has_rgb: bool) -> np.dtype:
+    desc = [("index", "<i8"), ("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    if has_rgb:
+        desc += [("r", "u1"), ("g", "u1"), ("b", "u1")]
+    desc += [(f"f_{k}", "<f8" if k.startswith("~") else "<i4") for k in fields]
+    return np.dtype(desc)
+
+
+def _scan(path: Path, chunk: int) -> dict:
+    from .io import iter_cloud
+
+    n = bad = 0
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    fields: list[str] | None = None
+    has_rgb = True
+    kinds: dict[str, str] = {}
+    for c in iter_cloud(path, chunk):
+        ok = np.all(np.isfinite(c.xyz), axis=1)
+        bad += int((~ok).sum())
+        n += len(c)
+        if ok.any():
+            a = c.absolute[ok]
+            lo = np.minimum(lo, a.min(axis=0))
+            hi = np.maximum(hi, a.max(axis=0))
+        fields = list(c.fields) if fields is None else [f for f in fields if f in c.fields]
+        for k, v in c.fields.items():
+            kinds[k] = "f" if np.issubdtype(v.dtype, np.floating) else kinds.get(k, "i")
+        has_rgb &= c.rgb is not None
+    if n == 0:
+        raise InputError(f"{path} has zero points")
+    if bad == n:
+        raise InputError(f"all {n} points of {path} have NaN/inf coordinates", "check the export of the cloud")
+    span = hi - lo
+    if np.any(span > 1e6):
+        raise InputError(
+            f"{path} spans {span.max():.3g} m — coordinates look wrong (1e12 values or mixed units?)",
+            "check the cloud's coordinates",
+        )
+    return {"points": n, "non_finite": bad, "min": lo.tolist(), "max": hi.tolist(), "fields": fields or [],
+            "float_fields": sorted(k for k in (fields or []) if kinds.get(k) == "f"), "has_rgb": has_rgb}  # fmt: skip
+
+
+def _partition(run: StageRun, path: Path, grid: TileGrid, scan: dict, opts: TileOptions) -> dict[str, int]:
+    """Stream the cloud into per-tile spill files; a completed partition is recorded in done.json."""
+    from .io import iter_cloud
+    from .progress import bar
+
+    done = run.work / "partition.json"
+    if done.exists():
+        return json.loads(done.read_text())["counts"]
+    spill = run.work / "spill"
+    shutil.rmtree(spill, ignore_errors=True)
+    spill.mkdir()
+    fields = [("~" + k if k in scan["float_fields"] else k) for k in scan["fields"]]
+    dt = _spill_dtype(fields, scan["has_rgb"])
+    counts: dict[str, int] = {}
+    start = 0
+    with bar("tile: partition", scan["points"]) as b:
+        for c in iter_cloud(path, opts.chunk_points):
+            a = c.absolute
+            idx = np.arange(start, start + len(c), dtype=np.int64)
+            start += len(c)
+            ok = np.all(np.isfinite(a), axis=1)
+            if not ok.all():
+                c, a, idx = c.subset(ok), a[ok], idx[ok]
+            for i, j, m in grid.assign(a[:, :2]):
+                rec = np.empty(int(m.sum()), dtype=dt)
+                rec["index"] = idx[m]
+                rec["x"], rec["y"], rec["z"] = a[m, 0], a[m, 1], a[m, 2]
+                if scan["has_rgb"]:
+                    rec["r"], rec["g"], rec["b"] = c.rgb[m, 0], c.rgb[m, 1], c.rgb[m, 2]
+                for k in fields:
+                    rec[f"f_{k}"] = c.fields[k.lstrip("~")][m]
+                tid = grid.tile_id(i, j)
+                with open(spill / f"{tid}.bin", "ab") as fh:
+                    rec.tofile(fh)
+                counts[tid] = counts.get(tid, 0) + len(rec)
+            b.advance(len(c))
+    atomic_write_json(done, {"counts": dict(sorted(counts.items())), "dtype": dt.descr})
+    return dict(sorted(counts.items()))
+
+
+def _build_tile(run: StageRun, tid: str, grid: TileGrid, scan: dict, opts: TileOptions, vox_origin: np.ndarray):
+    fields = [("~" + k if k in scan["float_fields"] else k) for k in scan["fields"]]
+    dt = _spill_dtype(fields, scan["has_rgb"])
+    rec = np.fromfile(run.work / "spill" / f"{tid}.bin", dtype=dt)
+    a = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
+    j_str, i_str = tid[1:].split("_")
+    i, j = int(i_str), int(j_str)
+    lo, hi = grid.core_bounds(i, j)
+    xy = a[:, :2]
+    border = np.minimum(np.minimum(xy[:, 0] - lo[0], hi[0] - xy[:, 0]), np.minimum(xy[:, 1] - lo[1], hi[1] - xy[:, 1]))
+    ijk = voxel_coords(a, opts.voxel_size, vox_origin)
+    vox = voxelize_coords(ijk)
+    offset = np.floor(np.concatenate([lo, [np.floor(a[:, 2].min())]]))
+    arrays = {
+        "point_index": rec["index"],
+        "xyz": a - offset,
+        "offset": offset,
+        "border_distance": border.astype(np.float32),
+        "voxel_coords": vox.coords,
+        "voxel_inverse": vox.inverse,
+        "voxel_counts": vox.counts,
+        "core_min": lo,
+        "core_max": hi,
+    }
+    if scan["has_rgb"]:
+        arrays["rgb"] = np.stack([rec["r"], rec["g"], rec["b"]], axis=1)
+    for k in fields:
+        arrays[f"field_{k.lstrip('~')}"] = rec[f"f_{k}"]
+    out = run.unit_path(tid)
+    save_npz(out, **arrays)
+    return {
+        "tile_id": tid, "i": i, "j": j,
+        "xmin": float(lo[0]), "ymin": float(lo[1]), "xmax": float(hi[0]), "ymax": float(hi[1]),
+        "zmin": float(a[:, 2].min()), "zmax": float(a[:, 2].max()),
+        "points": int(len(rec)), "core_points": int((border >= 0).sum()), "voxels": int(len(vox)),
+    }  # fmt: skip
+
+
+def run_tile(
+    cloud: str | Path, workspace: str | Path, opts: TileOptions | None = None, force: bool = False,
+    dry_run: bool = False,
+):  # fmt: skip
+    """Tile ``cloud`` into ``WS/tile/``: ``tiles/<id>.npz``, ``tiles.parquet`` and ``manifest.json``."""
+    import pandas as pd
+
+    from .io import point_count
+    from .progress import bar, info, warn
+
+    opts = opts or TileOptions()
+    cloud = Path(cloud)
+    point_count(cloud)  # validates existence, extension and header before any work
+    ws = Workspace(workspace)
+
+    def body(run: StageRun) -> dict[str, Path]:
+        with run.timed("scan"):
+            scan_file = run.work / "scan.json"
+            if scan_file.exists():
+                scan = json.loads(scan_file.read_text())
+            else:
+                scan = _scan(cloud, opts.chunk_points)
+                atomic_write_json(scan_file, scan)
+        if scan["non_finite"]:
+            warn(f"dropped {scan['non_finite']} of {scan['points']} points with NaN/inf coordinates")
+        lo, hi = np.array(scan["min"]), np.array(scan["max"])
+        origin = np.floor(lo[:2] / opts.tile_size) * opts.tile_size
+        nx = max(1, int(math.ceil((hi[0] - origin[0]) / opts.tile_size + 1e-9)))
+        ny = max(1, int(math.ceil((hi[1] - origin[1]) / opts.tile_size + 1e-9)))
+        if (hi[0] - origin[0]) % opts.tile_size == 0:
+            nx += 1
+        if (hi[1] - origin[1]) % opts.tile_size == 0:
+            ny += 1
+        grid = TileGrid(origin, opts.tile_size, opts.overlap, nx, ny)
+        vox_origin = np.floor(lo / opts.voxel_size) * opts.voxel_size
+        with run.timed("partition"):
+            counts = _partition(run, cloud, grid, scan, opts)
+        rows = []
+        tiles_dir = run.dir / "tiles"
+        tiles_dir.mkdir(exist_ok=True)
+        with run.timed("voxelize"), bar("tile: voxelize", len(counts)) as b:
+            for tid in counts:
+                unit = run.unit_path(tid)
+                row_file = run.unit_path(tid, ".json")
+                if unit.exists() and row_file.exists():
+                    rows.append(json.loads(row_file.read_text()))
+                else:
+                    row = _build_tile(run, tid, grid, scan, opts, vox_origin)
+                    atomic_write_json(row_file, row)
+                    rows.append(row)
+                    run.log("unit", unit=tid, points=row["points"])
+                b.advance()
+        # publish: move finished units into place, then the index
+        for row in rows:
+            src = run.unit_path(row["tile_id"])
+            dst = tiles_dir / f"{row['tile_id']}.npz"
+            if src.exists():
+                src.replace(dst)
+            row["file"] = f"tiles/{row['tile_id']}.npz"
+        keep = {f"{r['tile_id']}.npz" for r in rows}
+        for stale in tiles_dir.glob("*.npz"):
+            if stale.name not in keep:
+                stale.unlink()
+        df = pd.DataFrame(rows)
+        index = run.dir / "tiles.parquet"
+        from .fsutil import atomic_path
+
+        with atomic_path(index) as tmp:
+            df.to_parquet(tmp, index=False)
+        cloud_info = {"source": str(cloud.absolute()), "points": scan["points"], "non_finite": scan["non_finite"],
+                      "min": scan["min"], "max": scan["max"], "fields": scan["fields"], "has_rgb": scan["has_rgb"],
+                      "voxel_origin": vox_origin.tolist(), "grid_origin": origin.tolist(), "nx": nx, "ny": ny,
+                      **asdict(opts)}  # fmt: skip
+        atomic_write_json(run.dir / "cloud.json", cloud_info)
+        run.counts.update(points=scan["points"], dropped_non_finite=scan["non_finite"], tiles=len(rows),
+                          voxels=int(df["voxels"].sum()) if len(df) else 0)  # fmt: skip
+        n = scan["points"]
+        info(f"tile: {len(rows)} tiles, {n:,} points, {run.counts['voxels']:,} voxels")
+        outs = {"index": index, "cloud": run.dir / "cloud.json"}
+        for r in rows:
+            outs[f"tile:{r['tile_id']}"] = tiles_dir / f"{r['tile_id']}.npz"
+        return outs
+
+    options = asdict(opts)
+    options.pop("chunk_points")
+    return run_stage(ws, STAGE, {"cloud": cloud}, options, body, CODE_VERSION, force=force, dry_run=dry_run)
+
+
+def load_tile(path: str | Path) -> dict[str, np.ndarray]:
+    """Arrays of one tile file (see docs/workspace.md)."""
+    return load_npz(path)
+
+
+def tile_cloud(arrays: dict[str, np.ndarray]) -> PointCloud:
+    """The tile's points as a PointCloud (local coordinates against the tile's offset)."""
+    fields = {k[6:]: v for k, v in arrays.items() if k.startswith("field_")}
+    return PointCloud(arrays["xyz"], arrays["offset"], arrays.get("rgb"), fields)

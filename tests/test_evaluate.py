@@ -1,0 +1,131 @@
+"""Split evaluation over HOPS-layout tiles: accumulation per sensor, Table III output, JSON and CSV."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError
+from orchard_yield.evaluate import evaluate_split, report_csv, results_table, write_report
+from orchard_yield.hops import write_tile
+from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE, TRUNK, VOID
+
+
+def _tile(seed: int) -> PointCloud:
+    """A small labelled tile: ground, canopy, pole, void, 2 trees (trunk + 3 apples each)."""
+    rng = np.random.default_rng(seed)
+    sem, inst, tree = [], [], []
+
+    def add(n, s, i=0, t=0):
+        sem.extend([s] * n)
+        inst.extend([i] * n)
+        tree.extend([t] * n)
+
+    add(40, GROUND)
+    add(50, CANOPY)
+    add(10, POLE)
+    add(5, VOID)
+    nid = 300  # ids above 255 stay intact
+    for t in (1, 2):
+        add(12, TRUNK, nid, t)
+        nid += 1
+        for _ in range(3):
+            add(6, APPLE, nid, t)
+            nid += 1
+    n = len(sem)
+    xyz = rng.uniform(0, 3, (n, 3))
+    rgb = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+    return PointCloud(xyz, np.zeros(3), rgb, {"semantic": sem, "instance": inst, "tree": tree})
+
+
+@pytest.fixture()
+def root(tmp_path):
+    tiles = {}
+    for sensor, k in (("TLS", 2), ("UAV", 1)):
+        for j in range(k):
+            c = _tile(len(tiles))
+            p = tmp_path / "test" / sensor / f"tile_{j:02d}.ply"
+            write_tile(p, c)
+            tiles[(sensor, p.name)] = c
+    return tmp_path, tiles
+
+
+def oracle(tiles):
+    """A predictor that looks the tile up by its coordinates and returns its ground truth."""
+    by_key = {c.xyz[:, 0].astype(np.float32).tobytes(): c for c in tiles.values()}
+
+    def predict(cloud):
+        assert not cloud.fields, "labels must be stripped before prediction"
+        gt = by_key[cloud.xyz[:, 0].astype(np.float32).tobytes()]
+        return gt.fields["semantic"], gt.fields["instance"] + 7, gt.fields["tree"] * 3
+
+    return predict
+
+
+def test_oracle_scores_one_everywhere(root, tmp_path):
+    data, tiles = root
+    rep = evaluate_split(data, "test", predictor=oracle(tiles))
+    assert list(rep.per_sensor) == ["TLS", "UAV"]
+    assert rep.per_sensor["TLS"].n_tiles == 2 and rep.per_sensor["UAV"].n_tiles == 1
+    for m in rep.per_sensor.values():
+        assert m.miou == pytest.approx(1.0) and m.pq == pytest.approx(1.0) and m.pq_tree == pytest.approx(1.0)
+    assert rep.average == {"miou": pytest.approx(1.0), "mpq": pytest.approx(1.0)}
+    assert len(rep.tiles) == 3
+
+
+def test_degraded_prediction_and_outputs(root, tmp_path):
+    data, tiles = root
+    base = oracle(tiles)
+
+    def merged_trees(cloud):
+        # Every tree point in one predicted tree: each GT tree (30 pts) has IoU 30/60 = 0.5 -> no match.
+        sem, inst, tree = base(cloud)
+        return sem, inst, np.where(tree > 0, 1, 0)
+
+    rep = evaluate_split(data, "test", sensors=["tls"], predictor=merged_trees, model_name="merged")
+    m = rep.per_sensor["TLS"]
+    assert list(rep.per_sensor) == ["TLS"]
+    assert m.pq_tree == 0.0 and m.pq == pytest.approx(1.0) and m.mpq == pytest.approx(0.5)
+    assert m.counts["tree"] == {"tp": 0, "fp": 2, "fn": 4, "iou_sum": 0.0}
+    # Average of one sensor: mPQ = mean(PQ, PQ_T).
+    assert rep.average["mpq"] == pytest.approx(0.5)
+
+    out = tmp_path / "eval"
+    paths = write_report(rep, out)
+    js = json.loads(paths[0].read_text())
+    assert js["per_sensor"]["TLS"]["pq_tree"] == 0.0 and js["model"] == "merged"
+    rows = list(csv.DictReader(paths[1].open()))
+    assert [r["sensor"] for r in rows] == ["TLS", "Average", "all"]
+    assert float(rows[0]["mpq"]) == pytest.approx(0.5)
+    assert float(rows[1]["mpq"]) == pytest.approx(0.5)
+    assert report_csv(rep) == paths[1].read_text()  # deterministic text
+
+    from rich.console import Console
+
+    con = Console(record=True, width=200)
+    con.print(results_table(rep))
+    text = con.export_text()
+    assert "TLS" in text and "PQ_T" in text and "Average" in text and "50.0" in text
+
+
+def test_bad_roots_are_clear_errors(tmp_path):
+    with pytest.raises(InputError, match="does not exist"):
+        evaluate_split(tmp_path / "nope", "test", predictor=lambda c: None)
+    (tmp_path / "test" / "TLS").mkdir(parents=True)
+    with pytest.raises(InputError, match="no .ply tiles"):
+        evaluate_split(tmp_path, "test", predictor=lambda c: None)
+
+
+def test_missing_model_is_a_clear_cli_error(root, tmp_path):
+    from typer.testing import CliRunner
+
+    from orchard_yield.cli import app
+
+    data, _ = root
+    res = CliRunner().invoke(app, ["evaluate", "--data", str(data), "--model", str(tmp_path / "none.pt")])
+    assert res.exit_code == 2
+    assert "none.pt" in res.output and "Traceback" not in res.output
