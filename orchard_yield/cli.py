@@ -106,9 +106,26 @@ def synth(
 
 # ----------------------------------------------------------------------------- train
 @app.command()
-def train() -> None:
+def train(
+    data: Annotated[Path, typer.Option("--data", help="HOPS-layout root: train split to learn, val to select.")],
+    config: Annotated[Path, typer.Option("--config", help="Training recipe, e.g. configs/train/cpu_short.yaml.")],
+    out: Annotated[Path, typer.Option("--out", help="Run folder (checkpoints, metrics.csv).")],
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from last.pt.")] = False,
+    skip: Annotated[
+        str | None, typer.Option("--skip", help="Skip-connection scheme A, B, C or D (paper Table IV).")
+    ] = None,
+    epochs: Annotated[int | None, typer.Option("--epochs", min=1, help="Override the recipe's epochs.")] = None,
+    max_tiles: Annotated[
+        int | None, typer.Option("--max-tiles", min=1, help="Use at most N train and N val tiles.")
+    ] = None,
+) -> None:
     """Train a HAPT3D model on a HOPS-layout data root."""
-    _fail("train is not built yet", 1)
+    from .train import run_train
+
+    if skip is not None and skip.upper() not in ("A", "B", "C", "D"):
+        _fail(f"--skip must be A, B, C or D (got '{skip}')", 2)
+    run_cli(run_train, data, config, out, resume=resume, skip=skip.upper() if skip else None,
+            epochs=epochs, max_tiles=max_tiles)
 
 
 # ----------------------------------------------------------------------------- evaluate
@@ -126,41 +143,127 @@ def evaluate(
     max_tiles: Annotated[
         int | None, typer.Option("--max-tiles", min=1, help="Score at most N tiles per sensor.")
     ] = None,
+    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
 ) -> None:
     """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split."""
     from .evaluate import run_evaluate
 
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
-    run_cli(run_evaluate, data, split, sensor or None, model_path=model, out_dir=out, max_tiles=max_tiles)
+    if device not in ("auto", "cpu", "cuda"):
+        _fail(f"--device must be auto, cpu or cuda (got '{device}')", 2)
+    run_cli(run_evaluate, data, split, sensor or None, model_path=model, out_dir=out, max_tiles=max_tiles,
+            device=device)
 
 
 # ----------------------------------------------------------------------------- segment
 @app.command()
-def segment() -> None:
+def segment(
+    workspace: Workspace,
+    cloud: Annotated[
+        Path | None, typer.Argument(help="Cloud to tile first (.ply, .las, .laz); default: the workspace's tiles.")
+    ] = None,
+    model: Annotated[Path | None, typer.Option(help="Model file (.pt); default: the shipped model.")] = None,
+    workers: Annotated[int, typer.Option(help="Tiles segmented in parallel processes (same results).")] = 1,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    force: Force = False,
+    dry_run: DryRun = False,
+) -> None:
     """Hierarchical panoptic segmentation of the workspace's tiles, stitched into one cloud."""
-    _fail("segment is not built yet", 1)
+    from pydantic import ValidationError
+
+    from .segment import SegmentOptions, run_segment
+
+    try:
+        opts = SegmentOptions(model=str(model) if model else None, workers=workers, device=device)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        _fail(f"--{err['loc'][0]}: {err['msg']} (got {err.get('input')!r})", 2)
+    run_cli(run_segment, workspace, opts, cloud=cloud, force=force, dry_run=dry_run)
 
 
 # ----------------------------------------------------------------------------- count
 @app.command()
-def count() -> None:
+def count(
+    workspace: Workspace,
+    per_tree: Annotated[bool, typer.Option("--per-tree/--no-per-tree", help="Write per_tree.parquet|csv.")] = True,
+    calibration: Annotated[
+        Path | None, typer.Option(help="Hand counts CSV (tree_id,hand_count or x,y,hand_count) to calibrate.")
+    ] = None,
+    density: Annotated[float, typer.Option(help="Fruit density in g/cm³ (mass = density × sphere volume).")] = 0.808,
+    assign_radius: Annotated[float, typer.Option(help="Fruit without a tree → nearest trunk within this (m).")] = 1.0,
+    min_diameter: Annotated[float, typer.Option(help="Smallest plausible fruit diameter (m).")] = 0.05,
+    max_diameter: Annotated[float, typer.Option(help="Largest plausible fruit diameter (m).")] = 0.10,
+    min_points: Annotated[int, typer.Option(help="Apple instances with fewer points are not counted.")] = 5,
+    min_fruit_points: Annotated[int, typer.Option(help="Fruits with fewer points are flagged low-point.")] = 30,
+    canopy_radius: Annotated[float, typer.Option(help="Canopy within this XY distance of a trunk (m).")] = 1.5,
+    canopy_voxel: Annotated[float, typer.Option(help="Voxel edge for canopy volume (m).")] = 0.05,
+    border_margin: Annotated[float, typer.Option(help="Trunk closer to the scan border is flagged (m).")] = 0.75,
+    row_gap: Annotated[float, typer.Option(help="Minimum gap between rows (m).")] = 1.5,
+    seed: Annotated[int, typer.Option(help="Random seed (sphere fits, bootstrap).")] = 0,
+    force: Force = False,
+    dry_run: DryRun = False,
+) -> None:
     """Fruits per tree, sizes and estimated yield."""
-    _fail("count is not built yet", 1)
+    from .count import CountOptions, run_count
+
+    opts = run_cli(
+        CountOptions.checked, per_tree=per_tree, density=density, assign_radius=assign_radius,
+        min_diameter=min_diameter, max_diameter=max_diameter, min_points=min_points, min_fruit_points=min_fruit_points,
+        canopy_radius=canopy_radius, canopy_voxel=canopy_voxel, border_margin=border_margin, row_gap=row_gap,
+        seed=seed, calibration=str(calibration) if calibration else None,
+    )  # fmt: skip
+    run_cli(run_count, workspace, opts, force=force, dry_run=dry_run)
 
 
 # ----------------------------------------------------------------------------- report
 @app.command()
-def report() -> None:
+def report(
+    workspaces: Annotated[list[Path] | None, typer.Argument(help="Workspaces with a finished count stage.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Output folder (default: WS/report for one WS).")] = None,
+    batch: Annotated[Path | None, typer.Option(help="Batch YAML listing blocks, rows and dates → workspaces.")] = None,
+    title: Annotated[str | None, typer.Option(help="Report title.")] = None,
+    force: Force = False,
+) -> None:
     """Batch reports (Parquet dataset, CSV, HTML) for many blocks, rows and dates."""
-    _fail("report is not built yet", 1)
+    from .report import ReportOptions, run_report
+
+    opts = ReportOptions(title=title, force=force)
+    run_cli(run_report, workspaces or None, out, opts, batch=batch)
 
 
 # ----------------------------------------------------------------------------- reconstruct
 @app.command()
-def reconstruct() -> None:
+def reconstruct(
+    images: Annotated[Path, typer.Argument(help="Folder of overlapping photos (JPG/PNG/TIFF) of one block.")],
+    workspace: Workspace,
+    sensor: Annotated[str | None, typer.Option(help="uav (flight) or ugv (ground robot sequence).")] = None,
+    camera_params: Annotated[
+        str | None, typer.Option(help="Calibrated intrinsics in image pixels, e.g. 'fx,fy,cx,cy' (kept fixed).")
+    ] = None,
+    camera_model: Annotated[str | None, typer.Option(help="COLMAP camera model (default: from the params).")] = None,
+    scale_from: Annotated[
+        str | None, typer.Option(help="Without GPS: 'height:1.5' (camera height, m) or 'distance:A.jpg,B.jpg,2.0'.")
+    ] = None,
+    matcher: Annotated[str | None, typer.Option(help="auto, exhaustive, sequential or spatial.")] = None,
+    mapper: Annotated[str | None, typer.Option(help="incremental or global.")] = None,
+    max_image_size: Annotated[int | None, typer.Option(help="SIFT works on images scaled to this longest side.")] = None,
+    dense: Annotated[bool | None, typer.Option("--dense/--no-dense", help="Compute the dense cloud.")] = None,
+    gps: Annotated[bool | None, typer.Option("--gps/--no-gps", help="Use EXIF GPS to georeference.")] = None,
+    crs: Annotated[str | None, typer.Option(help="enu (local, origin recorded) or utm.")] = None,
+    config: Annotated[Path | None, typer.Option(help="YAML with reconstruct options (default: the shipped one).")] = None,
+    threads: Annotated[int | None, typer.Option(help="CPU threads (default: all cores).")] = None,
+    force: Force = False,
+    dry_run: DryRun = False,
+) -> None:
     """Images to a metric, coloured point cloud with pycolmap Structure-from-Motion."""
-    _fail("reconstruct is not built yet", 1)
+    from .reconstruct.stage import ReconstructOptions, parse_camera_params, run_reconstruct
+
+    params = run_cli(parse_camera_params, camera_params)
+    opts = run_cli(ReconstructOptions.from_config, config, sensor=sensor, camera_params=params,
+                   camera_model=camera_model, scale_from=scale_from, matcher=matcher, mapper=mapper,
+                   max_image_size=max_image_size, dense=dense, use_gps=gps, crs=crs, threads=threads)  # fmt: skip
+    run_cli(run_reconstruct, images, workspace, opts, force=force, dry_run=dry_run)
 
 
 # ----------------------------------------------------------------------------- run

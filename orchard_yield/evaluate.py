@@ -73,19 +73,23 @@ def _as_prediction(out, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return arrs
 
 
-def model_predictor(model_path: str | os.PathLike | None = None) -> tuple[Predictor, str]:
+def model_predictor(model_path: str | os.PathLike | None = None, device: str = "auto") -> tuple[Predictor, str]:
     """A predictor from saved weights (default: the model shipped with the package) and its name."""
     if model_path is not None and not Path(model_path).is_file():
         raise InputError(f"model file {model_path} does not exist", "pass --model PATH to a trained .pt file")
+    import torch
+
     from .nn.inference import default_model_path, load_model, predict_tile
 
     path = Path(model_path) if model_path is not None else Path(default_model_path())
     if not path.is_file():
         raise InputError(f"the shipped model {path} is missing", "pass --model PATH to a trained .pt file")
-    model = load_model(path)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    model, cfg, _ = load_model(path, device=device)
 
     def predict(cloud: PointCloud):
-        return predict_tile(model, cloud)
+        return predict_tile(model, cfg, cloud.xyz, cloud.colors, device=device)
 
     return predict, str(path)
 
@@ -98,6 +102,7 @@ def evaluate_split(
     model_path: str | os.PathLike | None = None,
     model_name: str | None = None,
     max_tiles: int | None = None,
+    device: str = "auto",
 ) -> EvaluationReport:
     """Predict and score every tile of a split; counts accumulate per sensor over all its tiles."""
     from .progress import bar
@@ -112,7 +117,7 @@ def evaluate_split(
                 per[s] = per.get(s, 0) + 1
         tiles = kept
     if predictor is None:
-        predictor, name = model_predictor(model_path)
+        predictor, name = model_predictor(model_path, device)
         model_name = model_name or name
     evaluators: dict[str, PanopticEvaluator] = {}
     records = []
@@ -233,13 +238,14 @@ def run_evaluate(
     model_path: str | os.PathLike | None = None,
     out_dir: str | os.PathLike | None = None,
     max_tiles: int | None = None,
+    device: str = "auto",
 ) -> EvaluationReport:
     """The ``evaluate`` command: score, print the tables (stdout) and write JSON/CSV when asked."""
     from rich.console import Console
 
     from .progress import info
 
-    report = evaluate_split(data_root, split, sensors, model_path=model_path, max_tiles=max_tiles)
+    report = evaluate_split(data_root, split, sensors, model_path=model_path, max_tiles=max_tiles, device=device)
     con = Console()
     con.print(results_table(report))
     con.print(class_table(report))

@@ -65,27 +65,33 @@ class TileGrid:
         return lo, lo + self.tile_size
 
     def assign(self, xy: np.ndarray) -> list[tuple[int, int, np.ndarray]]:
-        """(i, j, mask) for every tile whose extended box (core ± overlap/2) holds points of ``xy``."""
+        """(i, j, point rows) for every tile whose extended box (core ± overlap/2) holds points of ``xy``;
+        rows ascending, tiles in (i, j) order."""
         rel = (xy - self.origin) / self.tile_size
         half = self.overlap / 2 / self.tile_size
-        out = []
         ci = np.clip(np.floor(rel[:, 0]).astype(np.int64), 0, self.nx - 1)
         cj = np.clip(np.floor(rel[:, 1]).astype(np.int64), 0, self.ny - 1)
+        keys, rows = [], []
         for di in (-1, 0, 1):
             for dj in (-1, 0, 1):
                 ti, tj = ci + di, cj + dj
-                ok = (ti >= 0) & (ti < self.nx) & (tj >= 0) & (tj < self.ny)
-                ok &= (rel[:, 0] >= ti - half) & (rel[:, 0] < ti + 1 + half)
-                ok &= (rel[:, 1] >= tj - half) & (rel[:, 1] < tj + 1 + half)
-                if di or dj:
-                    ok &= ~((ti == ci) & (tj == cj))
-                if not ok.any():
-                    continue
-                keys = np.unique(ti[ok] * self.ny + tj[ok])
-                for k in keys:
-                    i, j = int(k // self.ny), int(k % self.ny)
-                    m = ok & (ti == i) & (tj == j)
-                    out.append((i, j, m))
+                if di == 0 and dj == 0:
+                    ok = np.ones(len(xy), bool)
+                else:
+                    ok = (ti >= 0) & (ti < self.nx) & (tj >= 0) & (tj < self.ny)
+                    ok &= (rel[:, 0] >= ti - half) & (rel[:, 0] < ti + 1 + half)
+                    ok &= (rel[:, 1] >= tj - half) & (rel[:, 1] < tj + 1 + half)
+                r = np.flatnonzero(ok)
+                rows.append(r)
+                keys.append(ti[r] * self.ny + tj[r])
+        key = np.concatenate(keys)
+        row = np.concatenate(rows)
+        order = np.lexsort((row, key))  # group by tile, rows ascending inside each tile
+        key, row = key[order], row[order]
+        cuts = np.flatnonzero(np.diff(key)) + 1
+        out = []
+        for k, r in zip(key[np.r_[0, cuts]], np.split(row, cuts)):
+            out.append((int(k // self.ny), int(k % self.ny), r))
         return out
 
 
@@ -97,9 +103,35 @@ def _spill_dtype(fields: list[str], has_rgb: bool) -> np.dtype:
     return np.dtype(desc)
 
 
+def _scan_las_header(path: Path) -> dict | None:
+    """LAS/LAZ headers hold count and bounds, and LAS coordinates cannot be NaN: no decompression pass."""
+    import laspy
+
+    from .io.las import _STANDARD, las_point_count
+
+    n = las_point_count(path)
+    with laspy.open(path) as r:
+        h = r.header
+        lo, hi = np.asarray(h.mins, float), np.asarray(h.maxs, float)
+        dims = set(h.point_format.dimension_names)
+        extra = [d for d in h.point_format.extra_dimension_names if d not in _STANDARD]
+        floats = sorted(d for d in extra if np.issubdtype(h.point_format.dimension_by_name(d).dtype, np.floating))
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi >= lo)):
+        return None
+    if "semantic" not in extra and "classification" in dims:
+        extra = extra + ["classification"]
+    return {"points": n, "non_finite": 0, "min": lo.tolist(), "max": hi.tolist(), "fields": extra,
+            "float_fields": floats, "has_rgb": {"red", "green", "blue"} <= dims, "from_header": True}  # fmt: skip
+
+
 def _scan(path: Path, chunk: int) -> dict:
     from .io import iter_cloud
 
+    if path.suffix.lower() in (".las", ".laz"):
+        hdr = _scan_las_header(path)
+        if hdr is not None:
+            _check_span(path, np.array(hdr["min"]), np.array(hdr["max"]))
+            return hdr
     n = bad = 0
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
@@ -122,14 +154,18 @@ def _scan(path: Path, chunk: int) -> dict:
         raise InputError(f"{path} has zero points")
     if bad == n:
         raise InputError(f"all {n} points of {path} have NaN/inf coordinates", "check the export of the cloud")
+    _check_span(path, lo, hi)
+    return {"points": n, "non_finite": bad, "min": lo.tolist(), "max": hi.tolist(), "fields": fields or [],
+            "float_fields": sorted(k for k in (fields or []) if kinds.get(k) == "f"), "has_rgb": has_rgb}  # fmt: skip
+
+
+def _check_span(path: Path, lo: np.ndarray, hi: np.ndarray) -> None:
     span = hi - lo
     if np.any(span > 1e6):
         raise InputError(
             f"{path} spans {span.max():.3g} m — coordinates look wrong (1e12 values or mixed units?)",
             "check the cloud's coordinates",
         )
-    return {"points": n, "non_finite": bad, "min": lo.tolist(), "max": hi.tolist(), "fields": fields or [],
-            "float_fields": sorted(k for k in (fields or []) if kinds.get(k) == "f"), "has_rgb": has_rgb}  # fmt: skip
 
 
 def _partition(run: StageRun, path: Path, grid: TileGrid, scan: dict, opts: TileOptions) -> dict[str, int]:
@@ -156,7 +192,7 @@ def _partition(run: StageRun, path: Path, grid: TileGrid, scan: dict, opts: Tile
             if not ok.all():
                 c, a, idx = c.subset(ok), a[ok], idx[ok]
             for i, j, m in grid.assign(a[:, :2]):
-                rec = np.empty(int(m.sum()), dtype=dt)
+                rec = np.empty(len(m), dtype=dt)
                 rec["index"] = idx[m]
                 rec["x"], rec["y"], rec["z"] = a[m, 0], a[m, 1], a[m, 2]
                 if scan["has_rgb"]:

@@ -50,11 +50,11 @@ def voxelize_coords(ijk: np.ndarray) -> Voxels:
         return Voxels(np.zeros((0, 3), np.int32), np.zeros(0, np.int32), np.zeros(0, np.int32))
     lo = ijk.min(axis=0)
     rel = ijk - lo
-    if rel.max() > _MASK:
-        raise InputError(
-            f"the cloud spans more than {_MASK} voxels along one axis",
-            "use a larger --voxel-size or tile the cloud (orchard-yield tile)",
-        )
+    if rel.max() > _MASK:  # too wide for a packed key: slower row-wise unique, same ordering (x, y, z)
+        uniq_rows, inverse, counts = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
+        if np.abs(uniq_rows).max() >= 2**31:
+            raise InputError("voxel coordinates overflow int32", "use a larger --voxel-size or tile the cloud")
+        return Voxels(uniq_rows.astype(np.int32), inverse.astype(np.int32).reshape(-1), counts.astype(np.int32))
     keys = (rel[:, 0] << (2 * _BITS)) | (rel[:, 1] << _BITS) | rel[:, 2]
     # np.unique sorts (O(N log N)) but gives a deterministic voxel order, needed for identical bytes.
     uniq, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)

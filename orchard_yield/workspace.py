@@ -318,6 +318,15 @@ def plan_stage(
     return Plan(stage, False, "up to date", key), hashes
 
 
+def _remove_stray_temporaries(d: Path) -> None:
+    """Temporary files of writes cut short by a kill (see fsutil.atomic_path) are never complete."""
+    if d.exists():
+        for p in d.rglob(".*.tmp*"):
+            if p.is_file():
+                with contextlib.suppress(OSError):
+                    p.unlink()
+
+
 def run_stage(
     ws: Workspace,
     stage: str,
@@ -354,6 +363,7 @@ def run_stage(
             for d in wroot.iterdir():
                 if d.name != plan.key[:16]:
                     shutil.rmtree(d, ignore_errors=True)
+        _remove_stray_temporaries(ws.stage_dir(stage))
         old = ws.manifest_path(stage)
         if old.exists():
             old.unlink()  # outputs are about to change: never leave a manifest describing other bytes

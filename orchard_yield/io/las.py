@@ -69,8 +69,11 @@ def iter_las(path: str | os.PathLike, chunk_points: int = 2_000_000) -> Iterator
     path = Path(path)
     laspy = _laspy()
     las_point_count(path)
+    backend = None
+    if path.suffix.lower() == ".laz" and laspy.LazBackend.LazrsParallel.is_available():
+        backend = laspy.LazBackend.LazrsParallel  # decompress chunks on all cores
     try:
-        with laspy.open(path) as reader:
+        with laspy.open(path, laz_backend=backend) as reader:
             hdr = reader.header
             offset = np.where(np.abs(hdr.mins) > 1000.0, np.floor(hdr.mins), 0.0).astype(np.float64)
             dims = set(hdr.point_format.dimension_names)

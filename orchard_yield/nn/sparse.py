@@ -444,6 +444,13 @@ class SparseBatchNorm(nn.BatchNorm1d):
     """BatchNorm over the voxels of a sparse tensor (features ``(N, C)``)."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+        if self.training and x.feats.shape[0] < 2:
+            # One voxel at a coarse level gives no batch statistics: normalise with the running ones.
+            f = x.feats
+            return x.replace(
+                torch.nn.functional.batch_norm(f, self.running_mean, self.running_var, self.weight, self.bias,
+                                               False, 0.0, self.eps)
+            )
         return x.replace(super().forward(x.feats))
 
 

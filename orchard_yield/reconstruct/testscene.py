@@ -130,3 +130,55 @@ def _quat(R: np.ndarray) -> np.ndarray:
 
     x, y, z, w = Rotation.from_matrix(R).as_quat()
     return np.array([w, x, y, z])
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising |s R src + t - dst|² (Umeyama 1991)."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (a**2).sum(axis=1).mean())
+    return s, R, md - s * R @ ms
+
+
+def evaluate(stage_dir: str | Path, truth_dir: str | Path, seed: int = 0, tol: float = 0.02) -> dict:
+    """Registered fraction, camera-centre error / scene extent after a similarity fit to the truth, and
+    for the cloud: median distance to the true surfaces (m) and apples with ≥ 3 points within ``tol``."""
+    import open3d as o3d
+    import pycolmap
+
+    from ..io import read_cloud
+
+    truth = json.loads((Path(truth_dir) / "centres.json").read_text())
+    rec = pycolmap.Reconstruction(str(Path(stage_dir) / "sparse"))
+    est = {rec.images[i].name: np.asarray(rec.images[i].projection_center()) for i in rec.reg_image_ids()}
+    names = [n for n in truth["centres"] if n in est]
+    src = np.array([est[n] for n in names])
+    dst = np.array([truth["centres"][n] for n in names])
+    s, R, t = umeyama(src, dst)
+    err = np.linalg.norm((s * src @ R.T + t) - dst, axis=1)
+    out = {"registered_fraction": len(names) / len(truth["centres"]),
+           "centre_error_max_rel": float(err.max() / truth["extent"]),
+           "centre_error_median_m": float(np.median(err))}  # fmt: skip
+    cloud_path = Path(stage_dir) / "cloud.ply"
+    if cloud_path.exists():
+        rep = json.loads((Path(stage_dir) / "report.json").read_text())
+        xyz = read_cloud(cloud_path).absolute - np.asarray(rep.get("offset", [0, 0, 0]))
+        p = s * xyz @ R.T + t
+        rc, apples = _scene(np.random.default_rng(seed))
+        d = rc.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
+        covered = 0
+        for cx, cy, cz, r in apples:
+            near = np.abs(np.linalg.norm(p - [cx, cy, cz], axis=1) - r) < tol
+            covered += int(near.sum() >= 3)
+        sparse = np.array([q.xyz for q in rec.points3D.values()])
+        sp = s * sparse @ R.T + t
+        sparse_cov = sum(int((np.abs(np.linalg.norm(sp - a[:3], axis=1) - a[3]) < tol).sum() >= 3) for a in apples)
+        out.update(cloud_points=len(p), cloud_median_error_m=float(np.median(d)),
+                   cloud_p90_error_m=float(np.percentile(d, 90)), apples=len(apples), apples_covered=covered,
+                   sparse_points=len(sp), sparse_apples_covered=sparse_cov)  # fmt: skip
+    return out

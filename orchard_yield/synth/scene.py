@@ -223,7 +223,7 @@ def _cultivar(rng: np.random.Generator) -> dict:
         "base": np.clip(base, 0, 1),
         "blush": np.clip(blush, 0, 1),
         "radius": rng.uniform(0.031, 0.040),  # mean radius; per apple +- spread, 6-9 cm diameters
-        "leaf": np.clip(np.array([0.20, 0.42, 0.12]) * rng.uniform(0.8, 1.2) + rng.normal(0, 0.02, 3), 0, 1),
+        "leaf": np.clip(np.array([0.24, 0.50, 0.14]) * rng.uniform(0.8, 1.2) + rng.normal(0, 0.02, 3), 0, 1),
     }
 
 
@@ -281,11 +281,13 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, tree: Tree, cult: dict, in
         v, t = tube(lp, lr, sides=5, cap=False)
         mb.add(v, t, wood, CANOPY, 0, 0, MAT_BARK)
         lateral_samples.append(lp)
-        nc = max(2, int(length[i] / 0.09))
+        nc = max(2, int(length[i] / 0.06))
         leaf_centres.append(lp[np.linspace(1, m - 1, nc).astype(int)] + rng.normal(0, 0.03, (nc, 3)))
     # leaf clusters around the leader top as well
     top = leader_at(np.linspace(0.75, 1.0, 5))
     leaf_centres.append(top + rng.normal(0, 0.05, top.shape))
+    spurs = leader_at(np.linspace(h0 / h, 1.0, int((h - h0) / 0.1)))
+    leaf_centres.append(spurs + rng.normal(0, 0.06, spurs.shape))
     centres = np.concatenate(leaf_centres)
     _leaves(mb, rng, centres, cult, rng.uniform(0.7, 1.4))
 
@@ -333,10 +335,10 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, tree: Tree, cult: dict, in
 
 
 def _leaves(mb: _MeshBuilder, rng: np.random.Generator, centres: np.ndarray, cult: dict, density: float) -> None:
-    per = np.maximum(3, rng.poisson(14 * density, len(centres)))
+    per = np.maximum(3, rng.poisson(30 * density, len(centres)))
     c = np.repeat(centres, per, axis=0)
     n = len(c)
-    pos = c + rng.normal(0, 0.06, (n, 3)) * [1, 1, 0.8]
+    pos = c + rng.normal(0, 0.075, (n, 3)) * [1, 1, 0.8]
     length = rng.uniform(0.05, 0.10, n)
     width = length * rng.uniform(0.35, 0.55, n)
     d = rng.normal(0, 1, (n, 3))

@@ -37,8 +37,9 @@ class Hits:
     dirs: np.ndarray  # (N, 3) unit ray directions
 
 
-def cast(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> Hits:
-    """First hits of rays (origins (N,3) or (3,), directions (N,3), normalised here); misses dropped."""
+def cast(scene: Scene, origins: np.ndarray, dirs: np.ndarray, in_box: bool = True) -> Hits:
+    """First hits of rays (origins (N,3) or (3,), directions (N,3), normalised here); misses (and,
+    with ``in_box``, hits outside the tile box) dropped."""
     import open3d as o3d
 
     dirs = np.asarray(dirs, dtype=np.float64)
@@ -48,6 +49,9 @@ def cast(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> Hits:
     ans = scene.raycaster().cast_rays(o3d.core.Tensor(rays), nthreads=1)
     t = ans["t_hit"].numpy()
     ok = np.isfinite(t)
+    if in_box:
+        p = (origins + np.where(ok, t, 0)[:, None] * dirs).astype(np.float64)
+        ok &= _in_box(scene, p)
     idx = np.flatnonzero(ok)
     t = t[ok].astype(np.float64)
     d = dirs[idx]
@@ -63,7 +67,7 @@ def cast(scene: Scene, origins: np.ndarray, dirs: np.ndarray) -> Hits:
 
 def _snap_apples(scene: Scene, h: Hits) -> None:
     """Move apple hits onto the true sphere (the mesh is a 12x8 facet approximation)."""
-    is_apple = scene.tri_sem[h.tri] == APPLE
+    is_apple = (scene.tri_sem[h.tri] == APPLE) & (scene.tri_inst[h.tri] > 0)  # context-row apples stay facets
     if not is_apple.any() or len(scene.apples) == 0:
         return
     inst = scene.tri_inst[h.tri[is_apple]]
@@ -79,20 +83,18 @@ def _snap_apples(scene: Scene, h: Hits) -> None:
 def occluded(scene: Scene, points: np.ndarray, normals: np.ndarray, targets: np.ndarray | None = None,
              direction: np.ndarray | None = None) -> np.ndarray:
     """True where the segment from each point (lifted 5 mm along its normal) to ``targets`` (or
-    along ``direction``, to infinity) hits the scene."""
+    along ``direction``, to infinity) hits the scene (any-hit test, cheaper than first hits)."""
     import open3d as o3d
 
     start = points + 0.005 * normals
     if targets is not None:
-        d = targets - start
-        dist = np.linalg.norm(d, axis=1)
-        d = d / dist[:, None]
+        d = targets - start  # un-normalised: t = 1 at the target
+        tfar = 0.995
     else:
         d = np.broadcast_to(direction, start.shape)
-        dist = np.full(len(start), np.inf)
+        tfar = np.inf
     rays = np.concatenate([start, d], axis=1).astype(np.float32)
-    t = scene.raycaster().cast_rays(o3d.core.Tensor(rays), nthreads=1)["t_hit"].numpy()
-    return t < dist - 0.02
+    return scene.raycaster().test_occlusions(o3d.core.Tensor(rays), tfar=tfar, nthreads=1).numpy().astype(bool)
 
 
 def surface_color(scene: Scene, h: Hits, shadows: bool = True) -> np.ndarray:
@@ -109,9 +111,9 @@ def surface_color(scene: Scene, h: Hits, shadows: bool = True) -> np.ndarray:
             tex[sel] = 1 + amp * 2 * (fbm(p, scale, scene.texture_seed + 97 * m, octaves=3) - 0.5)
     col = col * tex[:, None]
     lam = np.abs(h.normal @ SUN)
-    light = 0.45 + 0.55 * lam
+    light = 0.6 + 0.6 * lam
     if shadows and len(h.xyz):
-        light = np.where(occluded(scene, h.xyz, h.normal, direction=SUN), 0.45 + 0.1 * lam, light)
+        light = np.where(occluded(scene, h.xyz, h.normal, direction=SUN), 0.5 + 0.1 * lam, light)
     return np.clip(col * light[:, None], 0, 1)
 
 
@@ -179,12 +181,19 @@ def _merge(hs: list[Hits]) -> Hits:
     )  # fmt: skip
 
 
-def _multiview(scene: Scene, rng: np.random.Generator, hits: list[Hits], cams: np.ndarray, need: float) -> Hits:
-    """Keep hits that a second, randomly chosen camera also sees (photogrammetry needs two views);
-    points in shadow (little texture) survive with probability ``need`` only."""
+def _multiview(scene: Scene, rng: np.random.Generator, hits: list[Hits], cams: np.ndarray, need: float,
+               near: int | None = None) -> Hits:
+    """Keep hits that a second, randomly chosen camera (within ``near`` places in the flight order,
+    when given) also sees (photogrammetry needs two views); points in shadow (little texture)
+    survive with probability ``need`` only."""
     h = _merge(hits)
     own = np.concatenate([np.full(len(x.t), i) for i, x in enumerate(hits)])
-    other = (own + rng.integers(1, len(cams), len(own))) % len(cams)
+    if near:
+        step = rng.integers(1, near + 1, len(own)) * rng.choice([-1, 1], len(own))
+        other = np.clip(own + step, 0, len(cams) - 1)
+        other = np.where(other == own, own - step, other)
+    else:
+        other = (own + rng.integers(1, len(cams), len(own))) % len(cams)
     target = cams[other]
     facing = np.sum((target - h.xyz) * h.normal, axis=1) > 0
     vis = facing & ~occluded(scene, h.xyz, h.normal, targets=target)
@@ -272,20 +281,20 @@ def _sfm(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
     cx = (b[0] + b[1]) / 2
     cams, targets = [], []
     for sgn in (-1.0, 1.0):
-        for x in np.arange(b[0] - 0.5, b[1] + 0.6, 0.5):
-            for z in (0.7, 1.6, 2.5):
+        for z in (0.8, 2.0):
+            for x in np.arange(b[0] - 0.5, b[1] + 0.6, 0.5):
                 cams.append([x, sgn * rng.uniform(1.2, 1.6), z])
                 targets.append([x + rng.normal(0, 0.2), 0.0, z * 0.8 + 0.3])
     cams = np.array(cams)
     cams[:, 2] += scene.ground_z(cams[:, 0], cams[:, 1])
     per = n_rays // len(cams)
     hits = [cast(scene, c, _look_rays(c, np.array(tg), 1.4, 1.2, per, rng)) for c, tg in zip(cams, targets)]
-    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.2, 0.8, 0.5))
+    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.2, 0.8, 0.5), near=4)
     # clumpy density: keep with a probability from a smooth noise field
     clump = fbm(h.xyz, _rand(rng, randomize, 0.1, 0.5, 0.25), scene.texture_seed + 71, octaves=2)
-    strength = _rand(rng, randomize, 2.0, 10.0, 5.0)
+    strength = _rand(rng, randomize, 1.5, 8.0, 3.5)
     p = np.exp(strength * (clump - clump.max()))
-    h = _subset(h, rng.uniform(size=len(p)) < p / np.quantile(p, 0.9))
+    h = _subset(h, rng.uniform(size=len(p)) < p / np.quantile(p, 0.8))
     noise = _rand(rng, randomize, 0.4, 3.0, 1.0)
     _ = cx
     return h, {"range_sigma": 0.006 * noise, "xyz_sigma": 0.003 * noise,
@@ -294,7 +303,7 @@ def _sfm(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
 
 
 _PROFILES = {"TLS": _tls, "UAV": _uav, "UGV": _ugv, "SFM": _sfm}
-_HIT_RATE = {"TLS": 0.35, "UAV": 0.35, "UGV": 0.5, "SFM": 0.2}
+_HIT_RATE = {"TLS": 0.3, "UAV": 0.3, "UGV": 0.4, "SFM": 0.15}
 
 
 def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator, randomize: bool = False) -> PointCloud:
@@ -306,15 +315,16 @@ def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator,
     if n_points < 100:
         raise InputError(f"--points {n_points} is too small", "use at least 100 points")
     state = rng.bit_generator.state
-    rate = _HIT_RATE[sensor]
-    for _ in range(3):  # grow the ray budget until enough points land in the tile
+    # pilot run at a tenth of the rays to measure the yield (points per ray), then the real run
+    rays = max(2000, int(n_points / _HIT_RATE[sensor] * 0.1))
+    for _ in range(3):
         rng.bit_generator.state = state
-        h, par = _PROFILES[sensor](scene, rng, int(n_points / rate * 1.1), randomize)
-        inside = _in_box(scene, h.xyz)
-        got = int(inside.sum())
+        h, par = _PROFILES[sensor](scene, rng, rays, randomize)
+        got = len(h.t)
         if got >= n_points:
             break
-        rate = max(rate * got / (n_points / rate * 1.1) * 0.9, 0.01) if got else rate * 0.3
+        rays = int(rays * min(n_points * 1.08 / max(got, 1), 50.0))
+    inside = _in_box(scene, h.xyz)
     h = _subset(h, inside)
     for k in ("gain", "range_sigma"):
         if isinstance(par.get(k), np.ndarray):

@@ -1,0 +1,127 @@
+"""Save/load HAPT3D checkpoints and predict one tile: per-point classes, confidences, instances, trees."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import time
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..fsutil import atomic_path
+from ..labels import CLASS_NAMES
+from ..postprocess import cluster_instances
+from .config import ModelConfig
+from .model import HAPT3D
+from .preprocess import prepare_tile
+
+FORMAT = "orchard-yield-hapt3d"
+FORMAT_VERSION = 1
+
+
+def default_model_path() -> Path:
+    """Where the packaged trained model lives: ``orchard_yield/models/default.pt``."""
+    return Path(__file__).resolve().parents[1] / "models" / "default.pt"
+
+
+def save_model(path: str | os.PathLike, model: HAPT3D, cfg: ModelConfig, extra: dict | None = None) -> None:
+    """Atomically write a checkpoint dict loadable with ``torch.load(weights_only=True)``. ``extra`` must hold
+    plain Python values (numbers, strings, lists, dicts) or tensors."""
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    obj = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": cfg.model_dump(mode="json"),
+        "state_dict": state,
+        "classes": list(CLASS_NAMES),
+        "extra": dict(extra or {}),
+    }
+    with atomic_path(path, suffix=".pt") as tmp:
+        torch.save(obj, tmp)
+
+
+def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[HAPT3D, ModelConfig, dict]:
+    """(model in eval mode on ``device``, its config, meta {"extra", "format_version", "path"}).
+
+    Raises InputError (one line) for a missing, truncated, foreign or wrong-classes file."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"model file {p} does not exist", "train one with `orchard-yield train` or pass --model")
+    if str(device).startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"device {device} requested but CUDA is not available", "use --device cpu")
+    try:
+        obj = torch.load(p, map_location=device, weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, OSError) as e:
+        reason = str(e).splitlines()[0][:120] if str(e) else type(e).__name__
+        raise InputError(f"model file {p} is truncated or not a torch checkpoint ({reason})") from None
+    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+        raise InputError(f"{p} is not an orchard-yield HAPT3D model", "pass a file written by `orchard-yield train`")
+    if int(obj.get("format_version", 0)) > FORMAT_VERSION:
+        raise InputError(
+            f"{p} has model format version {obj.get('format_version')}, this program reads <= {FORMAT_VERSION}",
+            "upgrade orchard-yield",
+        )
+    classes = tuple(obj.get("classes", ()))
+    if classes != tuple(CLASS_NAMES):
+        raise InputError(f"{p} predicts classes {list(classes)}, expected {list(CLASS_NAMES)}")
+    try:
+        cfg = ModelConfig.model_validate(obj["config"])
+        model = HAPT3D(cfg)
+        model.load_state_dict(obj["state_dict"])
+    except Exception as e:  # pydantic ValidationError, missing/unexpected/mis-shaped tensors
+        raise InputError(f"{p} has an inconsistent config or weights: {str(e).splitlines()[0][:160]}") from None
+    model.to(device).eval()
+    meta = {"extra": obj.get("extra", {}), "format_version": obj["format_version"], "path": str(p)}
+    return model, cfg, meta
+
+
+def predict_tile(
+    model: HAPT3D,
+    cfg: ModelConfig,
+    xyz_local: np.ndarray,
+    rgb: np.ndarray,
+    device: str | torch.device = "cpu",
+    ground_z: float | None = None,
+    timings: dict[str, Any] | None = None,
+) -> dict[str, np.ndarray]:
+    """Per ORIGINAL point: ``semantic`` int32 (1..5), ``confidence`` float32 (softmax max), ``instance``
+    int32 (fruit/trunk id, 0 none), ``tree`` int32 (tree id, 0 none), ``tree_embed``/``inst_embed`` float32
+    (N, 3) in normalised units. If given, ``timings`` receives seconds per phase (voxelize, network,
+    clustering) and n_voxels, min_sizes, centre, scale."""
+    t0 = time.perf_counter()
+    batch = prepare_tile(xyz_local, rgb, cfg, ground_z=ground_z)
+    t1 = time.perf_counter()
+    model.eval()
+    with torch.inference_mode():
+        out = model(batch.to(device))
+        prob = torch.softmax(out["semantic_logits"].float(), 1)
+        conf, cls = prob[:, 1:].max(1)  # void is not a prediction
+        sem_v = (cls + 1).to(torch.int32).cpu().numpy()
+        conf_v = conf.cpu().numpy().astype(np.float32)
+        te = out["tree_embed"].float().cpu().numpy()
+        ie = out["inst_embed"].float().cpu().numpy()
+        if str(device).startswith("cuda"):
+            torch.cuda.synchronize()
+    t2 = time.perf_counter()
+    vox_xyz = batch.positions.numpy().astype(np.float64) * batch.scale + batch.centre
+    inst_v, tree_v, info = cluster_instances(sem_v, ie, te, vox_xyz, cfg.postprocess)
+    t3 = time.perf_counter()
+    inv = batch.inverse.numpy()
+    if timings is not None:
+        timings.update(
+            voxelize=t1 - t0, network=t2 - t1, clustering=t3 - t2, n_voxels=batch.n_voxels,
+            min_sizes=info["min_sizes"], centre=batch.centre.tolist(), scale=batch.scale,
+        )  # fmt: skip
+    return {
+        "semantic": sem_v[inv],
+        "confidence": conf_v[inv],
+        "instance": inst_v[inv],
+        "tree": tree_v[inv],
+        "tree_embed": te[inv],
+        "inst_embed": ie[inv],
+    }

@@ -1,0 +1,197 @@
+"""Place and scale a reconstruction: EXIF GPS → similarity to local metric ENU/UTM, or level + `--scale-from`.
+
+All functions change the ``pycolmap.Reconstruction`` in place and return what they did (for
+report.json). Local coordinates stay small; the absolute position is the recorded offset."""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError, ProcessingError
+
+
+def _centres(rec) -> dict[str, np.ndarray]:
+    return {rec.images[i].name: np.asarray(rec.images[i].projection_center()) for i in rec.reg_image_ids()}
+
+
+def _sim(rec, scale: float, R: np.ndarray, t: np.ndarray) -> None:
+    import pycolmap
+
+    rec.transform(pycolmap.Sim3d(float(scale), pycolmap.Rotation3d(np.asarray(R, float)), np.asarray(t, float)))
+
+
+def ground_plane(rec, seed: int = 0) -> tuple[np.ndarray, float] | None:
+    """(unit normal pointing to the cameras, d) of the dominant plane n·x + d = 0 of the sparse points."""
+    xyz = np.array([p.xyz for p in rec.points3D.values()])
+    if len(xyz) < 50:
+        return None
+    import open3d as o3d
+
+    ext = float(np.linalg.norm(np.percentile(xyz, 95, axis=0) - np.percentile(xyz, 5, axis=0)))
+    o3d.utility.random.seed(seed)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    (a, b, c, d), inl = pc.segment_plane(max(ext * 0.01, 1e-6), 3, 500)
+    if len(inl) < 0.1 * len(xyz):
+        return None
+    n = np.array([a, b, c])
+    s = np.linalg.norm(n)
+    n, d = n / s, d / s
+    cams = np.array(list(_centres(rec).values()))
+    if np.median(cams @ n + d) < 0:
+        n, d = -n, -d
+    return n, float(d)
+
+
+def _rot_a_to_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(a @ b)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else Rotation.from_rotvec(np.pi * _any_perp(a)).as_matrix()
+    return Rotation.from_rotvec(axis / s * math.atan2(s, c)).as_matrix()
+
+
+def _any_perp(a: np.ndarray) -> np.ndarray:
+    v = np.cross(a, [1.0, 0, 0])
+    if np.linalg.norm(v) < 1e-6:
+        v = np.cross(a, [0, 1.0, 0])
+    return v / np.linalg.norm(v)
+
+
+def level_with_ground(rec, seed: int = 0) -> dict[str, Any]:
+    """Without GPS: rotate so the ground plane is z = 0 with +Z up and the camera path runs along +X."""
+    gp = ground_plane(rec, seed)
+    if gp is None:
+        raise ProcessingError("could not find a ground plane in the sparse points to level the model",
+                              "photograph more ground, or use images with GPS")  # fmt: skip
+    n, d = gp
+    R = _rot_a_to_b(n, np.array([0, 0, 1.0]))
+    p0 = -d * n  # a point on the plane
+    _sim(rec, 1.0, R, -R @ p0)
+    cams = np.array(list(_centres(rec).values()))
+    xy = cams[:, :2] - cams[:, :2].mean(axis=0)
+    if len(xy) >= 2 and np.linalg.norm(xy) > 0:
+        _, _, vt = np.linalg.svd(xy, full_matrices=False)
+        ang = -math.atan2(vt[0, 1], vt[0, 0])
+        Rz = np.array([[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0], [0, 0, 1]])
+        c = np.r_[cams[:, :2].mean(axis=0), 0.0]
+        _sim(rec, 1.0, Rz, -Rz @ c)
+    return {"method": "ground plane", "metric": False}
+
+
+def parse_scale_from(spec: str | None) -> tuple[str, Any] | None:
+    """``height:H`` (median camera height above ground, m) or ``distance:A.jpg,B.jpg,D`` (camera centres, m)."""
+    if not spec:
+        return None
+    m = re.fullmatch(r"\s*height\s*[:=]\s*([0-9.eE+-]+)\s*", spec)
+    if m:
+        h = float(m.group(1))
+        if not (math.isfinite(h) and h > 0):
+            raise InputError(f"--scale-from height must be positive metres (got {spec!r})")
+        return ("height", h)
+    m = re.fullmatch(r"\s*distance\s*[:=]\s*([^,]+),([^,]+),\s*([0-9.eE+-]+)\s*", spec)
+    if m:
+        d = float(m.group(3))
+        if not (math.isfinite(d) and d > 0):
+            raise InputError(f"--scale-from distance must be positive metres (got {spec!r})")
+        return ("distance", (m.group(1).strip(), m.group(2).strip(), d))
+    raise InputError(f"--scale-from {spec!r} is not understood",
+                     "use height:1.5 (camera height above ground, m) or distance:A.jpg,B.jpg,2.0 (m between cameras)")  # fmt: skip
+
+
+def apply_scale(rec, spec: tuple[str, Any]) -> dict[str, Any]:
+    """Scale a levelled model (ground at z = 0) to metres from a known height or distance."""
+    cams = _centres(rec)
+    kind, val = spec
+    if kind == "height":
+        h = float(np.median([c[2] for c in cams.values()]))
+        if h <= 0:
+            raise ProcessingError("cameras are not above the fitted ground plane; cannot scale from height")
+        s = val / h
+    else:
+        a, b, d = val
+        for n in (a, b):
+            if n not in cams:
+                raise InputError(f"--scale-from image {n} is not registered in the reconstruction",
+                                 f"pick two registered images, e.g. {', '.join(sorted(cams)[:2])}")  # fmt: skip
+        dist = float(np.linalg.norm(cams[a] - cams[b]))
+        if dist <= 0:
+            raise ProcessingError(f"images {a} and {b} have the same camera centre; cannot scale from them")
+        s = d / dist
+    _sim(rec, s, np.eye(3), np.zeros(3))
+    return {"method": f"scale-from {kind}", "scale": s, "metric": True}
+
+
+def gps_local(photos, crs: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Local metric positions of the photos with GPS and the recorded origin/offset."""
+    import pycolmap
+
+    named = [(p.name, p.gps) for p in photos if p.gps is not None]
+    lla = np.array([g for _, g in named], float)
+    g = pycolmap.GPSTransform()
+    if crs == "utm":
+        xyz, zone = g.ellipsoid_to_utm(lla)
+        offset = np.floor(xyz.min(axis=0))
+        local = xyz - offset
+        origin = {"crs": "utm", "zone": int(zone), "hemisphere": "N" if lla[0, 0] >= 0 else "S",
+                  "offset": offset.tolist()}  # fmt: skip
+    else:
+        lat, lon, alt = lla[0]
+        local = g.ellipsoid_to_enu(lla, lat, lon, alt)
+        origin = {"crs": "enu", "lat": lat, "lon": lon, "alt": alt, "offset": [0.0, 0.0, 0.0]}
+    return {n: local[i] for i, (n, _) in enumerate(named)}, origin
+
+
+def align_to_gps(rec, photos, crs: str = "enu", max_error: float = 5.0, seed: int = 0) -> dict[str, Any]:
+    """Similarity alignment of the model to GPS positions (RANSAC); fixes roll with the ground on a line."""
+    import pycolmap
+
+    local, origin = gps_local(photos, crs)
+    reg = _centres(rec)
+    names = [n for n in local if n in reg]
+    if len(names) < 3:
+        raise ProcessingError(f"only {len(names)} registered images carry GPS; 3 are needed to georeference")
+    tgt = np.array([local[n] for n in names])
+    ro = pycolmap.RANSACOptions()
+    ro.max_error = max_error
+    ro.random_seed = seed
+    sim = pycolmap.align_reconstruction_to_locations(rec, names, tgt, 3, ro)
+    if sim is None:
+        raise ProcessingError("GPS alignment failed: camera positions do not agree with the EXIF GPS",
+                              "check the GPS tags, or rerun without them via --no-gps")  # fmt: skip
+    rec.transform(sim)
+    after = _centres(rec)
+    res = np.array([np.linalg.norm(after[n] - local[n]) for n in names])
+    out: dict[str, Any] = {"method": "gps", "metric": True, "scale": float(sim.scale), "origin": origin,
+                           "gps_images": len(names), "gps_residual_median_m": float(np.median(res))}  # fmt: skip
+    # collinear positions (a straight UGV row) leave the roll about the line free
+    c = tgt - tgt.mean(axis=0)
+    sv = np.linalg.svd(c[:, :2] if len(c) > 1 else c, compute_uv=False)
+    if len(sv) < 2 or sv[1] < 0.05 * max(sv[0], 1e-9):
+        axis = np.linalg.svd(c, full_matrices=False)[2][0]
+        gp = ground_plane(rec, seed)
+        if gp is None:
+            out["roll_fixed"] = False
+            out["warning"] = "GPS positions lie on a line: the roll about the driving direction is NOT fixed"
+        else:
+            n = gp[0]
+            z = np.array([0, 0, 1.0])
+            npp, zp = n - (n @ axis) * axis, z - (z @ axis) * axis
+            ang = math.atan2(np.cross(npp, zp) @ axis, npp @ zp)
+            from scipy.spatial.transform import Rotation
+
+            R = Rotation.from_rotvec(axis * ang).as_matrix()
+            ctr = tgt.mean(axis=0)
+            _sim(rec, 1.0, R, ctr - R @ ctr)
+            out["roll_fixed"] = "ground plane"
+            out["warning"] = ("GPS positions lie on a line: the roll about the driving direction was set by "
+                              "levelling the ground plane (no IMU gravity or markers)")  # fmt: skip
+    else:
+        out["roll_fixed"] = True
+    return out

@@ -1,0 +1,134 @@
+"""Input photos: validate by fully decoding, drop byte-identical copies, read EXIF GPS.
+
+pycolmap accepts truncated JPEGs (and matches them), keys images by name only and says nothing
+about duplicates, so every photo is checked here before any SfM work."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import InputError
+from ..fsutil import hash_file
+
+IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"}
+MIN_SIDE = 64
+
+
+@dataclass
+class Photo:
+    name: str  # file name inside the images folder (the COLMAP image name)
+    path: Path
+    hash: str
+    width: int
+    height: int
+    gps: tuple[float, float, float] | None = None  # (lat, lon, alt) WGS84 degrees, metres
+
+
+@dataclass
+class PhotoSet:
+    folder: Path
+    photos: list[Photo] = field(default_factory=list)
+    left_out: list[dict[str, str]] = field(default_factory=list)  # {"name", "reason"}
+
+    @property
+    def names(self) -> list[str]:
+        return [p.name for p in self.photos]
+
+    @property
+    def with_gps(self) -> int:
+        return sum(p.gps is not None for p in self.photos)
+
+
+def _rational(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError, ZeroDivisionError):
+        num, den = v
+        return float(num) / float(den)
+
+
+def read_gps(img) -> tuple[float, float, float] | None:
+    """(lat, lon, alt) from a PIL image's EXIF GPS IFD, or None."""
+    try:
+        gps = img.getexif().get_ifd(0x8825)
+    except Exception:  # noqa: BLE001 - malformed EXIF means "no GPS", never a failure
+        return None
+    if not gps or 2 not in gps or 4 not in gps:
+        return None
+    try:
+        lat = sum(_rational(x) / 60**i for i, x in enumerate(gps[2]))
+        lon = sum(_rational(x) / 60**i for i, x in enumerate(gps[4]))
+        if str(gps.get(1, "N")).upper().startswith("S"):
+            lat = -lat
+        if str(gps.get(3, "E")).upper().startswith("W"):
+            lon = -lon
+        alt = _rational(gps[6]) if 6 in gps else 0.0
+        if gps.get(5) in (1, b"\x01"):
+            alt = -alt
+    except (TypeError, ValueError, ZeroDivisionError, IndexError):
+        return None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180) or (lat == 0 and lon == 0):
+        return None
+    return (lat, lon, alt)
+
+
+def check_photo(path: Path) -> tuple[int, int, tuple[float, float, float] | None]:
+    """Decode the whole image (a truncated or corrupt file raises ``ValueError`` with the reason)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as img:
+            gps = read_gps(img)
+            img.load()  # full decode: PIL raises on truncated data (LOAD_TRUNCATED_IMAGES is off)
+            w, h = img.size
+    except UnidentifiedImageError:
+        raise ValueError("not a readable image") from None
+    except (OSError, SyntaxError, Image.DecompressionBombError) as exc:
+        msg = str(exc) or type(exc).__name__
+        raise ValueError("corrupt or truncated: " + msg.split("\n")[0][:80]) from None
+    if min(w, h) < MIN_SIDE:
+        raise ValueError(f"too small ({w}×{h} px)")
+    return w, h, gps
+
+
+def scan_photos(folder: str | os.PathLike, min_images: int = 3, hasher=None) -> PhotoSet:
+    """Valid, unique photos of ``folder`` (sorted by name) and what was left out, by name, with why."""
+    folder = Path(folder).expanduser().absolute()
+    if not folder.exists():
+        raise InputError(f"images folder {folder} does not exist", "check the path")
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a folder", "pass the folder that holds the photos")
+    entries = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    if not entries:
+        raise InputError(f"images folder {folder} is empty", "copy the flight's photos into it")
+    hasher = hasher or hash_file
+    out = PhotoSet(folder)
+    seen: dict[str, str] = {}
+    for p in entries:
+        if p.suffix.lower() not in IMAGE_EXTS:
+            out.left_out.append({"name": p.name, "reason": f"not an image file ({p.suffix or 'no extension'})"})
+            continue
+        if p.stat().st_size == 0:
+            out.left_out.append({"name": p.name, "reason": "empty file (0 bytes)"})
+            continue
+        try:
+            w, h, gps = check_photo(p)
+        except ValueError as exc:
+            out.left_out.append({"name": p.name, "reason": str(exc)})
+            continue
+        h_ = hasher(p)
+        if h_ in seen:
+            out.left_out.append({"name": p.name, "reason": f"byte-identical copy of {seen[h_]}"})
+            continue
+        seen[h_] = p.name
+        out.photos.append(Photo(p.name, p, h_, w, h, gps))
+    if len(out.photos) < min_images:
+        why = "; ".join(f"{r['name']}: {r['reason']}" for r in out.left_out[:5])
+        raise InputError(
+            f"{folder} has {len(out.photos)} usable photo(s), at least {min_images} are needed"
+            + (f" (left out: {why}{' …' if len(out.left_out) > 5 else ''})" if why else ""),
+            "add overlapping photos of the block",
+        )
+    return out

@@ -1,0 +1,324 @@
+"""pycolmap Structure-from-Motion steps, each with explicit input/output paths, skipping finished work.
+
+Every pycolmap call runs in a spawned child process (:func:`run_step`): some pycolmap failures abort
+the interpreter, which would otherwise kill the CLI without a message. The child's stdout/stderr
+(glog) go to a log file whose last lines become the error message.
+
+Resume (Hierarchical-Localization style): the feature database is kept between runs; images
+already extracted are skipped (pycolmap skips them by name, and :func:`sync_database` first drops
+images whose content hash changed, since pycolmap would never re-extract them), the existing
+shared camera is reused (otherwise a resumed extraction creates a second camera), and matching
+skips pairs already in the database (pycolmap does this itself)."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+import sqlite3
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from ..errors import ProcessingError
+
+MAX_IMAGE_ID = 2147483647  # COLMAP pair_id = id1 * MAX_IMAGE_ID + id2
+
+
+# ============================================================================ child process
+def _child(step: str, kwargs: dict[str, Any], result_path: str, log_path: str) -> None:
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    try:
+        res = STEPS[step](**kwargs)
+        Path(result_path).write_text(json.dumps(res or {}))
+    except BaseException:  # noqa: BLE001 - reported to the parent through the log and exit code
+        traceback.print_exc()
+        os._exit(3)
+
+
+def _last_lines(log: Path, n: int = 3) -> str:
+    try:
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    useful = [ln for ln in lines if not ln.startswith("I2")] or lines
+    return " | ".join(useful[-n:])[-400:]
+
+
+def run_step(step: str, log_path: Path, timeout: float | None = None, **kwargs: Any) -> dict[str, Any]:
+    """Run ``STEPS[step](**kwargs)`` in a spawned child; any failure becomes a one-line ProcessingError."""
+    log_path = Path(log_path)
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    result = log_path.parent / f".{log_path.stem}.{step}.result.json"
+    result.unlink(missing_ok=True)
+    with open(log_path, "a") as fh:
+        fh.write(f"==== {step} {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    ctx = mp.get_context("spawn")
+    proc = ctx.Process(target=_child, args=(step, kwargs, str(result), str(log_path)), daemon=True)
+    proc.start()
+    try:
+        proc.join(timeout)
+    except KeyboardInterrupt:
+        proc.terminate()
+        proc.join(5)
+        raise
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(5)
+        raise ProcessingError(f"pycolmap {step} did not finish within {timeout:.0f} s", f"see {log_path}")
+    if proc.exitcode != 0 or not result.exists():
+        how = f"was killed by signal {-proc.exitcode}" if proc.exitcode and proc.exitcode < 0 else "failed"
+        raise ProcessingError(f"pycolmap {step} {how}: {_last_lines(log_path) or 'no message'}", f"full log: {log_path}")
+    return json.loads(result.read_text())
+
+
+# ============================================================================ database bookkeeping
+def _pair_id(a: int, b: int) -> int:
+    a, b = min(a, b), max(a, b)
+    return a * MAX_IMAGE_ID + b
+
+
+def db_images(db_path: Path) -> dict[str, tuple[int, int]]:
+    """name → (image_id, camera_id) of images with keypoints in the database."""
+    if not Path(db_path).exists():
+        return {}
+    con = sqlite3.connect(db_path)
+    try:
+        rows = con.execute(
+            "SELECT images.name, images.image_id, images.camera_id FROM images "
+            "JOIN keypoints ON keypoints.image_id = images.image_id"
+        ).fetchall()
+    except sqlite3.DatabaseError:
+        return {}
+    finally:
+        con.close()
+    return {n: (int(i), int(c)) for n, i, c in rows}
+
+
+def _drop_images(con: sqlite3.Connection, ids: list[int]) -> None:
+    # pycolmap.Database has no delete_image; the rows are removed directly (as hloc does).
+    for i in ids:
+        con.execute("DELETE FROM keypoints WHERE image_id=?", (i,))
+        con.execute("DELETE FROM descriptors WHERE image_id=?", (i,))
+        con.execute("DELETE FROM pose_priors WHERE corr_data_id=?", (i,))
+        frames = [r[0] for r in con.execute("SELECT frame_id FROM frame_data WHERE data_id=? AND sensor_type=1", (i,))]
+        con.execute("DELETE FROM frame_data WHERE data_id=? AND sensor_type=1", (i,))
+        for f in frames:
+            if not con.execute("SELECT 1 FROM frame_data WHERE frame_id=?", (f,)).fetchone():
+                con.execute("DELETE FROM frames WHERE frame_id=?", (f,))
+        con.execute("DELETE FROM images WHERE image_id=?", (i,))
+        lo, hi = i * MAX_IMAGE_ID, (i + 1) * MAX_IMAGE_ID
+        for table in ("matches", "two_view_geometries"):
+            con.execute(f"DELETE FROM {table} WHERE pair_id >= ? AND pair_id < ?", (lo, hi))  # i is the first
+            con.execute(f"DELETE FROM {table} WHERE pair_id % ? = ?", (MAX_IMAGE_ID, i))  # i is the second
+
+
+def sync_database(db_path: Path, hashes: dict[str, str], state_path: Path) -> dict[str, Any]:
+    """Drop images from the database whose file changed (hash) or that are no longer part of the set.
+
+    Returns {"keep": names already extracted, "todo": names to extract, "dropped": names removed}."""
+    state = json.loads(state_path.read_text()) if state_path.exists() else {}
+    known = state.get("hashes", {})
+    have = db_images(db_path)
+    stale = [n for n in have if n not in hashes or known.get(n) != hashes[n]]
+    # an image row without keypoints (an interrupted extraction) is dropped as well
+    if Path(db_path).exists():
+        con = sqlite3.connect(db_path)
+        try:
+            rows = con.execute("SELECT name, image_id FROM images").fetchall()
+            ids = {n: i for n, i in rows}
+            half = [n for n in ids if n not in have]
+            drop = sorted(set(stale) | set(half))
+            if drop:
+                _drop_images(con, [ids[n] for n in drop])
+                con.commit()
+        finally:
+            con.close()
+    else:
+        drop = []
+    keep = sorted(n for n in have if n not in stale)
+    todo = sorted(n for n in hashes if n not in keep)
+    return {"keep": keep, "todo": todo, "dropped": [n for n in drop if n in have]}
+
+
+def record_hashes(state_path: Path, db_path: Path, hashes: dict[str, str]) -> None:
+    from ..fsutil import atomic_write_json
+
+    have = db_images(db_path)
+    atomic_write_json(state_path, {"hashes": {n: h for n, h in sorted(hashes.items()) if n in have}})
+
+
+def db_stats(db_path: Path) -> dict[str, int]:
+    con = sqlite3.connect(db_path)
+    try:
+        q = lambda s: int(con.execute(s).fetchone()[0])  # noqa: E731
+        return {
+            "images": q("SELECT COUNT(*) FROM images"),
+            "cameras": q("SELECT COUNT(*) FROM cameras"),
+            "matched_pairs": q("SELECT COUNT(*) FROM matches WHERE rows > 0"),
+            "verified_pairs": q("SELECT COUNT(*) FROM two_view_geometries WHERE rows > 0"),
+        }
+    finally:
+        con.close()
+
+
+# ============================================================================ steps (run in the child)
+def _threads(n: int | None) -> int:
+    return int(n) if n and n > 0 else (os.cpu_count() or 1)
+
+
+def step_extract(
+    database: str, image_dir: str, names: list[str], camera_model: str, camera_params: list[float] | None,
+    existing_camera_id: int, max_image_size: int, max_num_features: int, threads: int | None,
+) -> dict[str, Any]:  # fmt: skip
+    """SIFT features of ``names`` into ``database`` (CPU; one shared camera)."""
+    import pycolmap
+
+    ro = pycolmap.ImageReaderOptions()
+    ro.camera_model = camera_model
+    if camera_params:
+        ro.camera_params = ",".join(repr(float(x)) for x in camera_params)
+    if existing_camera_id > 0:
+        ro.existing_camera_id = existing_camera_id  # reuse the shared camera on resume
+    eo = pycolmap.FeatureExtractionOptions()
+    eo.num_threads = _threads(threads)
+    eo.max_image_size = max_image_size
+    eo.sift.max_num_features = max_num_features
+    eo.use_gpu = False
+    pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=ro, extraction_options=eo, device=pycolmap.Device.cpu)  # fmt: skip
+    return {"extracted": len(names)}
+
+
+def step_pose_priors(database: str, priors: dict[str, list[float]]) -> dict[str, Any]:
+    """Write WGS84 pose priors (lat, lon, alt) for images that have none (spatial matching uses them)."""
+    import numpy as np
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    n = 0
+    try:
+        have = {p.corr_data_id.id for p in db.read_all_pose_priors()}
+        for img in db.read_all_images():
+            if img.name in priors and img.image_id not in have:
+                prior = pycolmap.PosePrior()
+                prior.corr_data_id = img.data_id
+                prior.position = np.asarray(priors[img.name], float)
+                prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.WGS84
+                db.write_pose_prior(prior)
+                n += 1
+    finally:
+        db.close()
+    return {"written": n}
+
+
+def step_match(database: str, method: str, overlap: int, threads: int | None, max_ratio: float) -> dict[str, Any]:
+    """Match and verify image pairs; pairs already in the database are skipped by pycolmap."""
+    import pycolmap
+
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = _threads(threads)
+    mo.use_gpu = False
+    mo.sift.max_ratio = max_ratio
+    dev = pycolmap.Device.cpu
+    if method == "exhaustive":
+        pycolmap.match_exhaustive(database, matching_options=mo, device=dev)
+    elif method == "sequential":
+        po = pycolmap.SequentialPairingOptions()
+        po.overlap = overlap
+        po.quadratic_overlap = True
+        po.loop_detection = False  # needs a vocabulary tree, which pycolmap would try to download
+        pycolmap.match_sequential(database, matching_options=mo, pairing_options=po, device=dev)
+    elif method == "spatial":
+        po = pycolmap.SpatialPairingOptions()
+        po.max_num_neighbors = max(overlap * 2, 20)
+        po.ignore_z = True
+        pycolmap.match_spatial(database, matching_options=mo, pairing_options=po, device=dev)
+    else:
+        raise ValueError(f"unknown matcher {method}")
+    return {}
+
+
+def step_map(
+    database: str, image_dir: str, output: str, mapper: str, names: list[str], fix_intrinsics: bool,
+    threads: int | None, seed: int,
+) -> dict[str, Any]:  # fmt: skip
+    """Incremental or global mapping + bundle adjustment of ``names``; models into ``output/<i>/``."""
+    import pycolmap
+
+    pycolmap.set_random_seed(seed)
+    out = Path(output)
+    shutil.rmtree(out, ignore_errors=True)  # an interrupted mapping restarts cleanly
+    out.mkdir(parents=True)
+    nt = _threads(threads)
+    if mapper == "global":
+        o = pycolmap.GlobalPipelineOptions()
+        o.image_names = names
+        o.num_threads = nt
+        o.random_seed = seed
+        o.mapper.num_threads = nt
+        o.mapper.random_seed = seed
+        o.mapper.global_positioning.use_gpu = False
+        o.mapper.bundle_adjustment.ceres.use_gpu = False
+        if fix_intrinsics:
+            o.mapper.bundle_adjustment.refine_focal_length = False
+            o.mapper.bundle_adjustment.refine_extra_params = False
+            o.mapper.bundle_adjustment.refine_principal_point = False
+        recs = pycolmap.global_mapping(database, image_dir, str(out), o)
+    else:
+        o = pycolmap.IncrementalPipelineOptions()
+        o.image_names = names
+        o.num_threads = nt
+        o.random_seed = seed
+        o.min_model_size = 3
+        o.mapper.random_seed = seed
+        o.triangulation.random_seed = seed
+        if fix_intrinsics:
+            o.ba_refine_focal_length = False
+            o.ba_refine_extra_params = False
+            o.ba_refine_principal_point = False
+            o.mapper.abs_pose_refine_focal_length = False
+            o.mapper.abs_pose_refine_extra_params = False
+        recs = pycolmap.incremental_mapping(database, image_dir, str(out), o)
+    models = []
+    for idx, rec in sorted(recs.items()):
+        d = out / f"model{idx}"
+        d.mkdir(exist_ok=True)
+        rec.write(str(d))
+        models.append({"path": str(d), "registered": rec.num_reg_images(), "points": rec.num_points3D(),
+                       "names": sorted(rec.images[i].name for i in rec.reg_image_ids())})  # fmt: skip
+    models.sort(key=lambda m: (-m["registered"], -m["points"]))
+    return {"models": models}
+
+
+def step_undistort(model: str, image_dir: str, output: str, max_image_size: int) -> dict[str, Any]:
+    import pycolmap
+
+    shutil.rmtree(output, ignore_errors=True)
+    uo = pycolmap.UndistortCameraOptions()
+    uo.max_image_size = max_image_size
+    pycolmap.undistort_images(output, model, image_dir, output_type="COLMAP", undistort_options=uo)
+    return {}
+
+
+def step_patch_match(workspace: str, output_ply: str) -> dict[str, Any]:
+    """CUDA patch-match stereo and fusion (only with a CUDA build of pycolmap)."""
+    import pycolmap
+
+    pycolmap.patch_match_stereo(workspace)
+    rec = pycolmap.stereo_fusion(output_ply, workspace)
+    return {"points": len(rec.points) if hasattr(rec, "points") else -1}
+
+
+STEPS = {
+    "extract": step_extract,
+    "pose_priors": step_pose_priors,
+    "match": step_match,
+    "map": step_map,
+    "undistort": step_undistort,
+    "patch_match": step_patch_match,
+}

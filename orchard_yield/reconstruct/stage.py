@@ -1,0 +1,375 @@
+"""The `reconstruct` stage: a folder of photos → ``WS/reconstruct/`` (sparse model, coloured cloud, report)."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from ..errors import InputError, ProcessingError
+from ..fsutil import atomic_write_json, hash_json
+from ..workspace import Plan, StageRun, Workspace, run_stage
+from . import sfm
+from .images import PhotoSet, scan_photos
+
+STAGE = "reconstruct"
+CODE_VERSION = "1"
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "stages" / "reconstruct.yaml"
+
+# parameters per COLMAP camera model (the ones worth offering)
+CAMERA_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8,
+                 "OPENCV_FISHEYE": 8, "FULL_OPENCV": 12, "SIMPLE_RADIAL_FISHEYE": 4, "RADIAL_FISHEYE": 5}  # fmt: skip
+_BY_COUNT = {3: "SIMPLE_PINHOLE", 4: "PINHOLE", 5: "RADIAL", 8: "OPENCV", 12: "FULL_OPENCV"}
+# options that do not change the result, so they stay out of the stage key
+_RUNTIME = {"threads", "step_timeout_s"}
+
+
+class ReconstructOptions(BaseModel):
+    """Resolved options of the reconstruct stage (defaults: configs/stages/reconstruct.yaml)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    sensor: Literal["uav", "ugv"] = "uav"
+    camera_model: str | None = None  # None: SIMPLE_RADIAL, or inferred from the number of camera_params
+    camera_params: list[float] | None = None  # calibrated intrinsics in original-image pixels (kept fixed)
+    refine_intrinsics: bool | None = None  # None: refine unless camera_params are given
+    matcher: Literal["auto", "exhaustive", "sequential", "spatial"] = "auto"
+    exhaustive_max_images: int = Field(80, ge=2)
+    sequential_overlap: int = Field(10, ge=1)
+    max_ratio: float = Field(0.8, gt=0, le=1)
+    mapper: Literal["incremental", "global"] = "incremental"
+    max_image_size: int = Field(1600, ge=64)  # SIFT works on images downscaled to this longest side
+    max_num_features: int = Field(8192, ge=100)
+    use_gps: bool = True
+    crs: Literal["enu", "utm"] = "enu"
+    gps_max_error: float = Field(5.0, gt=0)
+    scale_from: str | None = None  # height:H or distance:A.jpg,B.jpg,D (no GPS)
+    dense: bool = True
+    dense_max_image_size: int = Field(640, ge=64)
+    dense_neighbours: int = Field(2, ge=1, le=6)
+    dense_voxel: float | None = None  # metres (None: about 1.5 dense pixels on the ground)
+    min_images: int = Field(3, ge=2)
+    min_registered_fraction: float = Field(0.5, ge=0, le=1)
+    seed: int = 0
+    threads: int | None = None  # None: all cores
+    step_timeout_s: float | None = None
+
+    @field_validator("camera_model")
+    @classmethod
+    def _model(cls, v: str | None) -> str | None:
+        if v is None:
+            return v
+        v = v.upper()
+        if v not in CAMERA_MODELS:
+            raise ValueError(f"unknown camera model {v}; use one of {', '.join(CAMERA_MODELS)}")
+        return v
+
+    @model_validator(mode="after")
+    def _params(self) -> ReconstructOptions:
+        if self.camera_params is not None:
+            n = len(self.camera_params)
+            if not all(math.isfinite(x) for x in self.camera_params) or self.camera_params[0] <= 0:
+                raise ValueError("camera params must be finite numbers with a positive focal length")
+            if self.camera_model is None:
+                if n not in _BY_COUNT:
+                    raise ValueError(f"{n} camera params match no camera model; give --camera-model too")
+                self.camera_model = _BY_COUNT[n]
+            elif CAMERA_MODELS[self.camera_model] != n:
+                raise ValueError(f"camera model {self.camera_model} takes {CAMERA_MODELS[self.camera_model]} "
+                                 f"params, got {n}")  # fmt: skip
+        if self.camera_model is None:
+            self.camera_model = "SIMPLE_RADIAL"
+        from .georef import parse_scale_from
+
+        try:
+            parse_scale_from(self.scale_from)
+        except InputError as exc:
+            raise ValueError(exc.message) from None
+        return self
+
+    @classmethod
+    def from_config(cls, path: str | Path | None = None, **overrides: Any) -> ReconstructOptions:
+        """Defaults from the YAML config (when present), then ``overrides`` (None values ignored)."""
+        import yaml
+        from pydantic import ValidationError
+
+        data: dict[str, Any] = {}
+        p = Path(path) if path else CONFIG
+        if p.exists():
+            try:
+                data = yaml.safe_load(p.read_text()) or {}
+            except yaml.YAMLError as exc:
+                raise InputError(f"config {p} is not valid YAML: {str(exc).splitlines()[0]}") from None
+            data = data.get("reconstruct", data)
+        elif path:
+            raise InputError(f"config {p} does not exist")
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        try:
+            return cls(**data)
+        except ValidationError as exc:
+            e = exc.errors()[0]
+            where = ".".join(str(x) for x in e.get("loc", ())) or "options"
+            raise InputError(f"reconstruct option {where}: {e['msg'].removeprefix('Value error, ')}") from None
+
+    def key_options(self) -> dict[str, Any]:
+        return self.model_dump(exclude=_RUNTIME)
+
+
+def parse_camera_params(text: str | None) -> list[float] | None:
+    """``"fx,fy,cx,cy"`` (comma or space separated) → floats."""
+    if text is None or not text.strip():
+        return None
+    try:
+        return [float(x) for x in text.replace(",", " ").split()]
+    except ValueError:
+        raise InputError(f"--camera-params {text!r} is not a list of numbers", "e.g. --camera-params 1000,1000,320,240") from None
+
+
+def choose_matcher(opts: ReconstructOptions, photos: PhotoSet) -> tuple[str, str]:
+    """(method, why): sequential for UGV sequences, spatial with GPS, exhaustive for small sets."""
+    if opts.matcher != "auto":
+        return opts.matcher, "chosen with --matcher"
+    n = len(photos.photos)
+    gps = opts.use_gps and photos.with_gps >= max(3, int(0.8 * n))
+    if opts.sensor == "ugv":
+        return "sequential", "UGV sequence"
+    if n <= opts.exhaustive_max_images:
+        return "exhaustive", f"{n} images (≤ {opts.exhaustive_max_images})"
+    if gps:
+        return "spatial", f"{n} images with GPS"
+    return "sequential", f"{n} images without GPS (> {opts.exhaustive_max_images}; no vocabulary tree offline)"
+
+
+def _feature_key(opts: ReconstructOptions) -> str:
+    return hash_json({"model": opts.camera_model, "params": opts.camera_params, "size": opts.max_image_size,
+                      "features": opts.max_num_features})[:12]  # fmt: skip
+
+
+def _extract(run: StageRun, photos: PhotoSet, opts: ReconstructOptions, db: Path, log: Path) -> dict[str, Any]:
+    from ..progress import info
+
+    state = db.parent / "images.json"
+    hashes = {p.name: p.hash for p in photos.photos}
+    sync = sfm.sync_database(db, hashes, state)
+    if sync["dropped"]:
+        info(f"reconstruct: {len(sync['dropped'])} image(s) changed or removed since the last run; re-extracting")
+    have = sfm.db_images(db)
+    groups: dict[tuple[int, int], list[str]] = {}
+    for p in photos.photos:
+        groups.setdefault((p.width, p.height), []).append(p.name)
+    todo = set(sync["todo"])
+    extracted = 0
+    for size, names in sorted(groups.items()):
+        need = [n for n in names if n in todo]
+        if not need:
+            continue
+        cams = {have[n][1] for n in names if n in have}
+        info(f"reconstruct: extracting SIFT features of {len(need)} image(s) ({size[0]}×{size[1]})")
+        sfm.run_step("extract", log, opts.step_timeout_s, database=str(db), image_dir=str(photos.folder),
+                     names=need, camera_model=opts.camera_model, camera_params=opts.camera_params,
+                     existing_camera_id=min(cams) if cams else -1, max_image_size=opts.max_image_size,
+                     max_num_features=opts.max_num_features, threads=opts.threads)  # fmt: skip
+        extracted += len(need)
+        have = sfm.db_images(db)
+    sfm.record_hashes(state, db, hashes)
+    missing = [n for n in hashes if n not in have]
+    if missing:
+        raise ProcessingError(f"pycolmap extracted no features from {len(missing)} image(s): {', '.join(missing[:5])}",
+                              f"see {log}")  # fmt: skip
+    run.log("unit", unit="extract", extracted=extracted, reused=len(sync["keep"]))
+    return {"extracted": extracted, "reused": len(sync["keep"]), "re_extracted": sync["dropped"]}
+
+
+def _left_out_unregistered(photos: PhotoSet, registered: set[str], models: list[dict]) -> list[dict[str, str]]:
+    other = {n: i for i, m in enumerate(models[1:], 1) for n in m["names"]}
+    out = []
+    for n in photos.names:
+        if n in registered:
+            continue
+        if n in other:
+            out.append({"name": n, "reason": f"registered only in a separate model #{other[n]} (no link to the main one)"})
+        else:
+            out.append({"name": n, "reason": "not registered (too few matches to the others)"})
+    return out
+
+
+def _stats(rec) -> dict[str, Any]:
+    return {"registered_images": rec.num_reg_images(), "points": rec.num_points3D(),
+            "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+            "mean_track_length": float(rec.compute_mean_track_length()),
+            "mean_observations_per_image": float(rec.compute_mean_observations_per_reg_image())}  # fmt: skip
+
+
+def sparse_cloud(rec, offset: np.ndarray):
+    """The sparse points as a coloured PointCloud (absolute = local + offset)."""
+    from ..cloud import PointCloud
+
+    pts = list(rec.points3D.values())
+    xyz = np.array([p.xyz for p in pts], float).reshape(-1, 3)
+    rgb = np.array([p.color for p in pts], np.uint8).reshape(-1, 3)
+    return PointCloud.from_absolute(xyz + offset, rgb)
+
+
+def _write_model(rec, dst: Path) -> None:
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    rec.write(str(tmp))
+    shutil.rmtree(dst, ignore_errors=True)
+    tmp.rename(dst)
+
+
+def _check_params(opts: ReconstructOptions, photos: PhotoSet) -> None:
+    """Catch intrinsics that cannot belong to these photos (mapping would just fail to connect)."""
+    p = opts.camera_params
+    fixed_pp = opts.camera_model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE",
+                                     "RADIAL_FISHEYE")  # fmt: skip
+    cx, cy = (p[1], p[2]) if fixed_pp else (p[2], p[3])
+    for w, h in sorted({(ph.width, ph.height) for ph in photos.photos}):
+        if not (0 < cx < w and 0 < cy < h) or not (0.1 * max(w, h) < p[0] < 20 * max(w, h)):
+            raise InputError(f"--camera-params {p} do not fit {w}×{h} px photos (focal {p[0]}, centre {cx}, {cy})",
+                             "give the calibration in the photos' own pixels, e.g. fx,fy,cx,cy")  # fmt: skip
+
+
+def run_reconstruct(
+    images_dir: str | Path, workspace: str | Path, options: ReconstructOptions | None = None,
+    force: bool = False, dry_run: bool = False,
+) -> Plan:  # fmt: skip
+    """Photos in ``images_dir`` → ``WS/reconstruct/``: ``sparse/``, ``cloud.ply``, ``cloud.laz``, ``report.json``."""
+    from ..progress import info, warn
+
+    opts = options or ReconstructOptions.from_config()
+    ws = Workspace(workspace)
+    t0 = time.perf_counter()
+    photos = scan_photos(images_dir, opts.min_images, hasher=ws.file_hash)
+    t_scan = time.perf_counter() - t0
+    for r in photos.left_out:
+        warn(f"left out {r['name']}: {r['reason']}")
+    if opts.camera_params is not None:
+        _check_params(opts, photos)
+    if opts.sensor == "ugv" and opts.camera_params is None:
+        warn("UGV without --camera-params: the focal length is estimated and can converge far off with a "
+             "perfect-looking error; pass calibrated intrinsics (they are then kept fixed)")  # fmt: skip
+
+    def body(run: StageRun) -> dict[str, Path]:
+        import pycolmap
+
+        run.timings["scan"] = t_scan
+        db_dir = run.dir / "db" / _feature_key(opts)
+        db_dir.mkdir(parents=True, exist_ok=True)
+        db = db_dir / "database.db"
+        log = run.dir / "pycolmap.log"
+        report: dict[str, Any] = {"images": len(photos.photos) + len(photos.left_out), "usable": len(photos.photos),
+                                  "left_out": list(photos.left_out), "warnings": []}  # fmt: skip
+        with run.timed("extract"):
+            report["extraction"] = _extract(run, photos, opts, db, log)
+        gps_ok = opts.use_gps and photos.with_gps >= 3
+        method, why = choose_matcher(opts, photos)
+        if method == "spatial" or gps_ok:
+            priors = {p.name: list(p.gps) for p in photos.photos if p.gps is not None}
+            sfm.run_step("pose_priors", log, opts.step_timeout_s, database=str(db), priors=priors)
+        with run.timed("match"):
+            before = sfm.db_stats(db)
+            info(f"reconstruct: matching ({method}: {why})")
+            sfm.run_step("match", log, opts.step_timeout_s, database=str(db), method=method,
+                         overlap=opts.sequential_overlap, threads=opts.threads, max_ratio=opts.max_ratio)  # fmt: skip
+            after = sfm.db_stats(db)
+        report["matching"] = {"method": method, "why": why, **after,
+                              "pairs_reused": before["matched_pairs"], "pairs_new": after["matched_pairs"] - before["matched_pairs"]}  # fmt: skip
+        run.log("unit", unit="match", **report["matching"])
+        if after["verified_pairs"] == 0:
+            raise ProcessingError(f"none of the {len(photos.photos)} images could be matched to another",
+                                  "the photos must overlap (60-80 % between neighbours)")  # fmt: skip
+        fix = opts.refine_intrinsics is False or (opts.refine_intrinsics is None and opts.camera_params is not None)
+        with run.timed("map"):
+            done = run.work / "mapped.json"
+            if done.exists():
+                res = json.loads(done.read_text())
+                info("reconstruct: mapping already done (resuming)")
+            else:
+                info(f"reconstruct: {opts.mapper} mapping of {len(photos.photos)} images")
+                res = sfm.run_step("map", log, opts.step_timeout_s, database=str(db), image_dir=str(photos.folder),
+                                   output=str(run.work / "mapping"), mapper=opts.mapper, names=photos.names,
+                                   fix_intrinsics=fix, threads=opts.threads, seed=opts.seed)  # fmt: skip
+                atomic_write_json(done, res)
+        models = res["models"]
+        if not models or models[0]["registered"] == 0:
+            raise ProcessingError(f"mapping found no reconstruction: the {len(photos.photos)} images do not connect "
+                                  f"({after['verified_pairs']} verified pairs)", "the photos must overlap more")  # fmt: skip
+        rec = pycolmap.Reconstruction(models[0]["path"])
+        registered = {rec.images[i].name for i in rec.reg_image_ids()}
+        unreg = _left_out_unregistered(photos, registered, models)
+        frac = len(registered) / len(photos.photos)
+        if frac < opts.min_registered_fraction or len(registered) < 3:
+            names = ", ".join(r["name"] for r in unreg[:8])
+            raise ProcessingError(f"only {len(registered)} of {len(photos.photos)} images connect into one model "
+                                  f"(not registered: {names}{' …' if len(unreg) > 8 else ''})",
+                                  "take photos closer together (more overlap), or lower min_registered_fraction")  # fmt: skip
+        for r in unreg:
+            warn(f"left out {r['name']}: {r['reason']}")
+        report["left_out"] += unreg
+        report["other_models"] = [{"registered": m["registered"], "names": m["names"]} for m in models[1:]]
+        with run.timed("georef"):
+            from . import georef
+
+            offset = np.zeros(3)
+            scale_spec = georef.parse_scale_from(opts.scale_from)
+            if gps_ok:
+                gr = georef.align_to_gps(rec, photos.photos, opts.crs, opts.gps_max_error, opts.seed)
+                offset = np.asarray(gr["origin"]["offset"], float)
+                if opts.scale_from:
+                    report["warnings"].append("--scale-from ignored: the images carry GPS")
+            else:
+                gr = georef.level_with_ground(rec, opts.seed)
+                if scale_spec:
+                    gr.update(georef.apply_scale(rec, scale_spec))
+                else:
+                    gr["warning"] = ("no GPS and no --scale-from: the model is NOT metric; sizes and kilograms "
+                                     "are wrong until it is scaled")  # fmt: skip
+            if gr.get("warning"):
+                warn(gr["warning"])
+                report["warnings"].append(gr["warning"])
+        report["georef"] = gr
+        report["sparse"] = _stats(rec)
+        report["cameras"] = [{"id": int(cid), "model": c.model.name, "width": c.width, "height": c.height,
+                              "params": [float(x) for x in c.params]} for cid, c in rec.cameras.items()]  # fmt: skip
+        report["intrinsics_fixed"] = bool(fix)
+        sparse_dir = run.dir / "sparse"
+        _write_model(rec, sparse_dir)
+        cloud = None
+        if opts.dense:
+            from .dense import densify
+
+            with run.timed("dense"):
+                cloud, dinfo = densify(run, rec, photos.folder, sparse_dir, opts, log, offset)
+            report["dense"] = dinfo
+            run.timings.update({f"dense_{k}": v for k, v in dinfo.get("timings", {}).items()})
+        if cloud is None:
+            cloud = sparse_cloud(rec, offset)
+        with run.timed("write"):
+            from ..io import write_cloud
+
+            write_cloud(run.dir / "cloud.ply", cloud)
+            write_cloud(run.dir / "cloud.laz", cloud)
+        report["cloud_points"] = len(cloud)
+        report["offset"] = offset.tolist()
+        report["timings_s"] = {k: round(v, 3) for k, v in run.timings.items()}
+        atomic_write_json(run.dir / "report.json", report)
+        run.counts.update(images=len(photos.photos), registered=len(registered), sparse_points=rec.num_points3D(),
+                          cloud_points=len(cloud), left_out=len(report["left_out"]))  # fmt: skip
+        run.extra.update(georef=gr.get("method"), matcher=method, mapper=opts.mapper, offset=offset.tolist())
+        info(f"reconstruct: {len(registered)}/{len(photos.photos)} images registered, {rec.num_points3D():,} sparse "
+             f"points, cloud {len(cloud):,} points, reprojection error {report['sparse']['mean_reprojection_error_px']:.2f} px")  # fmt: skip
+        outs = {"cloud_ply": run.dir / "cloud.ply", "cloud_laz": run.dir / "cloud.laz", "report": run.dir / "report.json"}
+        for f in sorted(sparse_dir.iterdir()):
+            outs[f"sparse:{f.stem}"] = f
+        return outs
+
+    return run_stage(ws, STAGE, {"images": [p.path for p in photos.photos]}, opts.key_options(), body,
+                     CODE_VERSION, force=force, dry_run=dry_run)  # fmt: skip

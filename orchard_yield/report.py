@@ -1,0 +1,568 @@
+"""The `report` stage/command: counted workspaces → a Parquet dataset, CSV per block and one HTML report.
+
+Inputs are workspaces with a finished `count` stage, given directly (block and date taken from
+the folder name, e.g. ``blockA_2026-08-20``, else the folder name and the count's date) or by a
+batch YAML (``pipelines/batch_example.yaml``) naming blocks, rows and dates. Outputs in ``OUT/``:
+
+    dataset/trees/block=<b>/date=<d>/part-0.parquet    per-tree rows (hive-partitioned)
+    dataset/fruits/block=<b>/date=<d>/part-0.parquet   per-fruit rows
+    csv/<block>.csv                                     per-tree rows of the block, all its dates
+    yield_table.csv, report.json                        totals per block and date
+    report.html                                         self-contained (CSS inline, plots as PNG data URIs)
+
+A rerun replaces exactly the partitions of its (block, date) pairs, so it is idempotent and
+other dates already in the dataset stay. Same inputs → same bytes (no timestamps written)."""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html
+import io
+import json
+import math
+import re
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from string import Template
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+
+STAGE = "report"
+CODE_VERSION = "1"
+_SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 ._+-]{0,63}$")
+_DATE_IN_NAME = re.compile(r"(\d{4}-\d{2}-\d{2})")
+
+
+@dataclass(frozen=True)
+class ReportOptions:
+    title: str | None = None
+    force: bool = False  # per-workspace report: rerun even when up to date
+
+
+@dataclass
+class Entry:
+    """One workspace in a report: a block on a date (optionally only some rows)."""
+
+    block: str
+    date: str  # ISO yyyy-mm-dd
+    workspace: Path
+    rows: list[int] | None = None
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+# ============================================================================ inputs
+def _check_block(block: Any, where: str) -> str:
+    b = str(block).strip()
+    if not _SAFE.match(b):
+        raise InputError(
+            f"{where}: block name {block!r} is not usable in file names",
+            "use letters, digits, space, . _ + - (up to 64 characters)",
+        )
+    return b
+
+
+def _check_date(d: Any, where: str) -> str:
+    if isinstance(d, _dt.datetime):
+        return d.date().isoformat()
+    if isinstance(d, _dt.date):
+        return d.isoformat()
+    try:
+        return _dt.date.fromisoformat(str(d).strip()).isoformat()
+    except ValueError:
+        raise InputError(f"{where}: date {d!r} is not a date", "write dates as YYYY-MM-DD") from None
+
+
+def _check_rows(rows: Any, where: str) -> list[int] | None:
+    if rows is None:
+        return None
+    if isinstance(rows, int) and not isinstance(rows, bool):
+        rows = [rows]
+    if not isinstance(rows, list) or not rows or not all(isinstance(r, int) and r >= 1 for r in rows):
+        raise InputError(f"{where}: rows must be a list of row numbers ≥ 1 (got {rows!r})")
+    return sorted(set(rows))
+
+
+def load_batch(path: str | Path) -> tuple[list[Entry], dict[str, Any]]:
+    """Entries and settings (title, out) of a batch YAML; paths are relative to the YAML's folder."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"batch file {path} does not exist", "pass a YAML like pipelines/batch_example.yaml")
+    try:
+        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise InputError(f"batch file {path}{where} is not valid YAML") from None
+    except UnicodeDecodeError:
+        raise InputError(f"batch file {path} is not UTF-8 text") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("blocks"), list) or not doc["blocks"]:
+        raise InputError(f"batch file {path} needs a non-empty 'blocks:' list", "see pipelines/batch_example.yaml")
+    base = path.parent
+    entries: list[Entry] = []
+    for bi, b in enumerate(doc["blocks"]):
+        where = f"{path} blocks[{bi}]"
+        if not isinstance(b, dict) or "block" not in b or not isinstance(b.get("dates"), list) or not b["dates"]:
+            raise InputError(f"{where} needs 'block:' and a non-empty 'dates:' list")
+        block = _check_block(b["block"], where)
+        rows = _check_rows(b.get("rows"), where)
+        for di, d in enumerate(b["dates"]):
+            w = f"{where}.dates[{di}]"
+            if not isinstance(d, dict) or "date" not in d or "workspace" not in d:
+                raise InputError(f"{w} needs 'date:' and 'workspace:'")
+            ws = Path(str(d["workspace"])).expanduser()
+            ws = ws if ws.is_absolute() else (base / ws)
+            r = _check_rows(d["rows"], w) if "rows" in d else rows
+            entries.append(Entry(block, _check_date(d["date"], w), ws.absolute(), r))
+    settings = {"title": doc.get("title")}
+    if doc.get("out"):
+        o = Path(str(doc["out"])).expanduser()
+        settings["out"] = o if o.is_absolute() else base / o
+    return entries, settings
+
+
+def entry_for_workspace(ws: str | Path) -> Entry:
+    """Block and date of a workspace named on the command line: from its folder name, else its count."""
+    from .count import load_count
+
+    ws = Path(ws).expanduser().absolute()
+    data = load_count(ws)
+    name = ws.name
+    m = _DATE_IN_NAME.search(name)
+    date = None
+    if m:
+        try:
+            date = _dt.date.fromisoformat(m.group(1)).isoformat()
+            name = (name[: m.start()] + name[m.end() :]).strip(" _-.") or ws.name
+        except ValueError:
+            date = None
+    if date is None:
+        date = str(data["manifest"].get("finished", "1970-01-01"))[:10]
+    block = re.sub(r"[^A-Za-z0-9 ._+-]", "_", name)[:64] or "block"
+    return Entry(_check_block(block, str(ws)), date, ws, None, data)
+
+
+# ============================================================================ tables
+def _load(e: Entry) -> None:
+    from .count import load_count
+
+    if not e.data:
+        e.data = load_count(e.workspace)
+    pt, fr = e.data["per_tree"].copy(), e.data["fruits"].copy()
+    if e.rows is not None:
+        missing = sorted(set(e.rows) - set(pt["row"].unique()))
+        if missing:
+            raise InputError(f"block {e.block} {e.date}: workspace {e.workspace} has no row(s) {missing}",
+                             f"its rows are {sorted(pt['row'].unique().tolist())}")  # fmt: skip
+        pt = pt[pt["row"].isin(e.rows)].reset_index(drop=True)
+        fr = fr[fr["row"].isin(e.rows)].reset_index(drop=True)
+    e.data["trees"], e.data["fruit_rows"] = pt, fr
+
+
+def _totals(e: Entry) -> dict[str, Any]:
+    pt, fr = e.data["trees"], e.data["fruit_rows"]
+    cal = e.data["summary"].get("calibration")
+    sized = fr[fr["diameter_fit_ok"] & (fr["tree_id"] > 0)]
+    t = {
+        "block": e.block, "date": e.date, "rows": int(pt["row"].nunique()), "trees": len(pt),
+        "fruits": int(pt["n_fruits"].sum()),
+        "fruits_per_tree": float(pt["n_fruits"].mean()) if len(pt) else math.nan,
+        "diameter_mean_mm": float(sized["diameter_mm"].mean()) if len(sized) else math.nan,
+        "yield_kg": float(pt["yield_kg"].sum()),
+        "kg_per_tree": float(pt["yield_kg"].mean()) if len(pt) else math.nan,
+        "orphans": int((fr["tree_id"] == 0).sum()),
+        "flagged_trees": int(pt[[c for c in pt.columns if c.startswith("flag_")]].any(axis=1).sum()),
+        "calibrated": bool(cal),
+        "calibration_factor": cal["factor"] if cal else math.nan,
+        "fruits_calibrated": float(pt["n_fruits_calibrated"].sum()) if cal else math.nan,
+        "fruits_calibrated_low": float(pt["n_fruits_calibrated_low"].sum()) if cal else math.nan,
+        "fruits_calibrated_high": float(pt["n_fruits_calibrated_high"].sum()) if cal else math.nan,
+        "yield_kg_calibrated": float(pt["yield_kg_calibrated"].sum()) if cal else math.nan,
+        "yield_kg_calibrated_low": float(pt["yield_kg_calibrated_low"].sum()) if cal else math.nan,
+        "yield_kg_calibrated_high": float(pt["yield_kg_calibrated_high"].sum()) if cal else math.nan,
+    }  # fmt: skip
+    return t
+
+
+def _write_partition(root: Path, block: str, date: str, df) -> Path:
+    """Replace one hive partition atomically (write beside it, then swap)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    part = root / f"block={block}" / f"date={date}"
+    tmp = part.with_name(f".{part.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    pq.write_table(pa.Table.from_pandas(df.reset_index(drop=True), preserve_index=False), tmp / "part-0.parquet")
+    old = part.with_name(f".{part.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if part.exists():
+        part.rename(old)
+    tmp.rename(part)
+    shutil.rmtree(old, ignore_errors=True)
+    return part / "part-0.parquet"
+
+
+def read_dataset(root: str | Path, table: str = "trees"):
+    """The report dataset ``root/dataset/<table>`` as one DataFrame with ``block`` and ``date`` columns."""
+    import pyarrow.dataset as ds
+
+    d = ds.dataset(Path(root) / "dataset" / table, format="parquet", partitioning="hive")
+    return d.to_table().to_pandas()
+
+
+# ============================================================================ plots
+def _png(fig) -> str:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=96, metadata={"Software": None}, bbox_inches="tight")
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _img(pid: str, b64: str, alt: str) -> str:
+    return f'<img class="plot" id="plot-{pid}" alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
+
+
+def _plots(entries: list[Entry]) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out: dict[str, str] = {}
+    blocks = sorted({e.block for e in entries})
+    latest = {b: max((e for e in entries if e.block == b), key=lambda e: e.date) for b in blocks}
+
+    # totals per block (latest date)
+    fig, ax = plt.subplots(figsize=(max(5, 1.3 * len(blocks) + 3), 3.4))
+    kg = [latest[b].data["totals"]["yield_kg"] for b in blocks]
+    ax.bar(blocks, kg, color="#c0392b")
+    for b, e in latest.items():
+        t = e.data["totals"]
+        if t["calibrated"]:
+            i = blocks.index(b)
+            ax.errorbar([i], [t["yield_kg_calibrated"]], yerr=[[t["yield_kg_calibrated"] - t["yield_kg_calibrated_low"]],
+                        [t["yield_kg_calibrated_high"] - t["yield_kg_calibrated"]]], fmt="D", color="#1d2a1d",
+                        capsize=4, label="calibrated (95 % interval)")  # fmt: skip
+    ax.set_ylabel("yield (kg)")
+    ax.set_title("Estimated yield per block (latest date)")
+    if any(latest[b].data["totals"]["calibrated"] for b in blocks):
+        h, lab = ax.get_legend_handles_labels()
+        ax.legend(h[:1], lab[:1], loc="best")
+    out["blocks"] = _png(fig)
+
+    # per-row totals (latest date per block)
+    labels, vals = [], []
+    for b in blocks:
+        pt = latest[b].data["trees"]
+        for r, g in pt.groupby("row"):
+            labels.append(f"{b}\nrow {r}")
+            vals.append(float(g["n_fruits"].sum()))
+    fig, ax = plt.subplots(figsize=(max(5, 0.7 * len(labels) + 3), 3.4))
+    ax.bar(range(len(vals)), vals, color="#2f8f3a")
+    ax.set_xticks(range(len(vals)), labels, fontsize=8)
+    ax.set_ylabel("fruits")
+    ax.set_title("Fruits per row (latest date)")
+    out["rows"] = _png(fig)
+
+    # map of trees coloured by fruit count, one panel per block
+    n = len(blocks)
+    fig, axes = plt.subplots(1, n, figsize=(min(16, 5.5 * n), 4.6), squeeze=False)
+    for ax, b in zip(axes[0], blocks):
+        pt = latest[b].data["trees"]
+        if len(pt):
+            ox, oy = math.floor(pt["x"].min()), math.floor(pt["y"].min())
+            sc = ax.scatter(pt["x"] - ox, pt["y"] - oy, c=pt["n_fruits"], cmap="YlOrRd", s=70, edgecolors="#333",
+                            linewidths=0.5, vmin=0)  # fmt: skip
+            flagged = pt[pt[[c for c in pt.columns if c.startswith("flag_")]].any(axis=1)]
+            ax.scatter(flagged["x"] - ox, flagged["y"] - oy, s=160, facecolors="none", edgecolors="#1f4e9c",
+                       linewidths=1.2, label="flagged")  # fmt: skip
+            fig.colorbar(sc, ax=ax, label="fruits per tree")
+            ax.set_xlabel(f"x − {ox:.0f} (m)")
+            ax.set_ylabel(f"y − {oy:.0f} (m)")
+            if len(flagged):
+                ax.legend(loc="best", fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"Block {b}, {latest[b].date}")
+    out["map"] = _png(fig)
+
+    # fruit-size histograms per block (dates overlaid)
+    fig, axes = plt.subplots(1, n, figsize=(min(16, 5.5 * n), 3.4), squeeze=False)
+    bins = np.arange(40, 112, 2)
+    for ax, b in zip(axes[0], blocks):
+        for e in sorted((e for e in entries if e.block == b), key=lambda e: e.date):
+            fr = e.data["fruit_rows"]
+            d = fr.loc[fr["diameter_fit_ok"] & (fr["tree_id"] > 0), "diameter_mm"]
+            ax.hist(d.clip(bins[0], bins[-1]), bins=bins, histtype="step", linewidth=1.8, label=e.date)
+        ax.set_xlabel("fruit diameter (mm)")
+        ax.set_ylabel("fruits")
+        ax.set_title(f"Fruit sizes, block {b}")
+        ax.legend(fontsize=8)
+    out["sizes"] = _png(fig)
+
+    # comparison across dates
+    dates = sorted({e.date for e in entries})
+    if len(dates) > 1:
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.6))
+        for b in blocks:
+            es = sorted((e for e in entries if e.block == b), key=lambda e: e.date)
+            x = [_dt.date.fromisoformat(e.date) for e in es]
+            a1.plot(x, [e.data["totals"]["fruits"] for e in es], marker="o", label=b)
+            a2.plot(x, [e.data["totals"]["diameter_mean_mm"] for e in es], marker="o", label=b)
+        a1.set_ylabel("fruits")
+        a1.set_title("Fruits per block by date")
+        a2.set_ylabel("mean diameter (mm)")
+        a2.set_title("Fruit size by date")
+        for a in (a1, a2):
+            a.legend(fontsize=8)
+            a.tick_params(axis="x", labelrotation=30)
+        out["dates"] = _png(fig)
+    return out
+
+
+# ============================================================================ HTML
+def _fmt(v: Any, nd: int = 1) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int | np.integer):
+        return f"{int(v):,}"
+    if isinstance(v, float | np.floating):
+        return f"{float(v):,.{nd}f}"
+    return html.escape(str(v))
+
+
+def _table(header: list[str], rows: list[list[Any]], left: int = 1, tid: str = "") -> str:
+    ths = "".join(f'<th class="l">{html.escape(h)}</th>' if i < left else f"<th>{html.escape(h)}</th>"
+                  for i, h in enumerate(header))  # fmt: skip
+    body = []
+    for r in rows:
+        tds = "".join(f'<td class="l">{_fmt(v)}</td>' if i < left else f"<td>{_fmt(v)}</td>" for i, v in enumerate(r))
+        body.append(f"<tr>{tds}</tr>")
+    idattr = f' id="{tid}"' if tid else ""
+    return f"<table{idattr}><thead><tr>{ths}</tr></thead><tbody>{''.join(body)}</tbody></table>"
+
+
+def _range(lo: float, mid: float, hi: float, nd: int = 0) -> str:
+    if not math.isfinite(mid):
+        return "–"
+    return f"{mid:,.{nd}f} ({lo:,.{nd}f}–{hi:,.{nd}f})"
+
+
+def render_html(entries: list[Entry], title: str) -> str:
+    from importlib.resources import files
+
+    from . import __version__
+
+    plots = _plots(entries)
+    es = sorted(entries, key=lambda e: (e.block, e.date))
+    parts = []
+    dates = sorted({e.date for e in es})
+    parts.append(
+        f"<p>{len({e.block for e in es})} block(s), {len(dates)} date(s) ({html.escape(', '.join(dates))}), "
+        f"{sum(e.data['totals']['trees'] for e in es):,} trees.</p>"
+    )
+    # yield table
+    parts.append("<h2>Yield table</h2>")
+    rows = []
+    for e in es:
+        t = e.data["totals"]
+        rows.append([t["block"], t["date"], t["rows"], t["trees"], t["fruits"], t["fruits_per_tree"],
+                     t["diameter_mean_mm"], t["yield_kg"], t["kg_per_tree"],
+                     _range(t["fruits_calibrated_low"], t["fruits_calibrated"], t["fruits_calibrated_high"]),
+                     _range(t["yield_kg_calibrated_low"], t["yield_kg_calibrated"], t["yield_kg_calibrated_high"], 1),
+                     t["orphans"], t["flagged_trees"]])  # fmt: skip
+    parts.append(_table(["block", "date", "rows", "trees", "fruits", "fruits/tree", "mean Ø (mm)", "yield (kg)",
+                         "kg/tree", "calibrated fruits (95 %)", "calibrated kg (95 %)", "orphan fruits",
+                         "flagged trees"], rows, left=2, tid="yield-table"))  # fmt: skip
+    # per-block totals
+    parts.append("<h2>Per-block totals</h2>")
+    parts.append(_img("blocks", plots["blocks"], "yield per block"))
+    # per-row totals
+    parts.append("<h2>Per-row totals</h2>")
+    rrows = []
+    for e in es:
+        pt = e.data["trees"]
+        for r, g in pt.groupby("row"):
+            cal = e.data["totals"]["calibrated"]
+            rrows.append([e.block, e.date, int(r), len(g), int(g["n_fruits"].sum()), float(g["yield_kg"].sum()),
+                          float(g["yield_kg_calibrated"].sum()) if cal else math.nan])  # fmt: skip
+    parts.append(_table(["block", "date", "row", "trees", "fruits", "yield (kg)", "calibrated kg"], rrows, left=2,
+                        tid="row-table"))  # fmt: skip
+    parts.append(_img("rows", plots["rows"], "fruits per row"))
+    # map
+    parts.append("<h2>Map of trees</h2>")
+    parts.append('<p class="note">Trunk positions coloured by detected fruit count; blue rings: trees with a quality '
+                 "flag. Axes in metres from the rounded block corner (absolute coordinates in the tables).</p>")
+    parts.append(_img("map", plots["map"], "map of trees coloured by fruit count"))
+    # sizes
+    parts.append("<h2>Fruit sizes</h2>")
+    parts.append(_img("sizes", plots["sizes"], "fruit-size histograms"))
+    # dates
+    if "dates" in plots:
+        parts.append("<h2>Comparison across dates</h2>")
+        crow = []
+        for b in sorted({e.block for e in es}):
+            be = [e for e in es if e.block == b]
+            for prev, cur in zip(be, be[1:]):
+                tp, tc = prev.data["totals"], cur.data["totals"]
+                crow.append([b, f"{prev.date} → {cur.date}", tc["fruits"] - tp["fruits"],
+                             tc["yield_kg"] - tp["yield_kg"], tc["diameter_mean_mm"] - tp["diameter_mean_mm"]])  # fmt: skip
+        parts.append(_table(["block", "dates", "Δ fruits", "Δ yield (kg)", "Δ mean Ø (mm)"], crow, left=2,
+                            tid="date-table"))  # fmt: skip
+        parts.append(_img("dates", plots["dates"], "comparison across dates"))
+    # calibration
+    parts.append("<h2>Calibration</h2>")
+    for e in es:
+        s = e.data["summary"]
+        parts.append(f'<p class="cal"><b>{html.escape(e.block)}, {e.date}:</b> '
+                     f"{html.escape(s.get('calibration_statement') or 'Not calibrated.')}</p>")  # fmt: skip
+    if not any(e.data["totals"]["calibrated"] for e in es):
+        parts.append('<p class="note">Uncalibrated counts are fruit seen by the sensor; fruit hidden inside the canopy '
+                     "is missed, so hand counts are usually higher. Pass <code>count --calibration hand.csv</code> "
+                     "with a few hand-counted trees to correct every tree.</p>")  # fmt: skip
+    # quality
+    parts.append("<h2>Quality flags</h2>")
+    qrows = []
+    for e in es:
+        pt = e.data["trees"]
+        for _, r in pt[pt["flags"].astype(str) != ""].head(60).iterrows():
+            qrows.append([e.block, e.date, int(r["tree_id"]), int(r["row"]), int(r["n_fruits"]), str(r["flags"])])
+    if qrows:
+        parts.append(_table(["block", "date", "tree", "row", "fruits", "flags"], qrows, left=2, tid="flag-table"))
+    else:
+        parts.append("<p>No tree was flagged.</p>")
+    parts.append('<p class="note">border: trunk near the scan edge (tree may be cut); low_points: many fruit with few '
+                 "points (sizes unreliable); orphans_nearby: many fruit not assigned to a tree around it; "
+                 "low_confidence: low segmentation confidence; no_trunk: tree seen only through its fruit.</p>")
+    # sources
+    parts.append("<h2>Sources</h2>")
+    srows = [[e.block, e.date, str(e.workspace), ", ".join(map(str, e.rows)) if e.rows else "all",
+              e.data["manifest"].get("orchard_yield", "?")] for e in es]  # fmt: skip
+    parts.append(_table(["block", "date", "workspace", "rows", "version"], srows, left=4))
+    tpl = Template(files("orchard_yield").joinpath("templates/report.html").read_text(encoding="utf-8"))
+    return tpl.substitute(title=html.escape(title), body="\n".join(parts), version=html.escape(__version__))
+
+
+# ============================================================================ run
+def _write_report(entries: list[Entry], out: Path, title: str) -> dict[str, Path]:
+    import pandas as pd
+
+    from .count import write_table
+    from .fsutil import atomic_write_json, atomic_write_text
+
+    out.mkdir(parents=True, exist_ok=True)
+    seen: set[tuple[str, str]] = set()
+    for e in entries:
+        if (e.block, e.date) in seen:
+            raise InputError(f"block {e.block} on {e.date} is listed twice", "give each block one workspace per date")
+        seen.add((e.block, e.date))
+        _load(e)
+        e.data["totals"] = _totals(e)
+    outs: dict[str, Path] = {}
+    for e in entries:
+        outs[f"trees:{e.block}:{e.date}"] = _write_partition(out / "dataset" / "trees", e.block, e.date, e.data["trees"])
+        outs[f"fruits:{e.block}:{e.date}"] = _write_partition(
+            out / "dataset" / "fruits", e.block, e.date, e.data["fruit_rows"]
+        )
+    for b in sorted({e.block for e in entries}):
+        frames = []
+        for e in sorted((e for e in entries if e.block == b), key=lambda e: e.date):
+            df = e.data["trees"].copy()
+            df.insert(0, "date", e.date)
+            df.insert(0, "block", e.block)
+            frames.append(df)
+        p = out / "csv" / f"{b}.csv"
+        write_table(pd.concat(frames, ignore_index=True), p)
+        outs[f"csv:{b}"] = p
+    totals = pd.DataFrame([e.data["totals"] for e in sorted(entries, key=lambda e: (e.block, e.date))])
+    write_table(totals, out / "yield_table.csv")
+    outs["yield_table"] = out / "yield_table.csv"
+    rep = {"title": title, "entries": [{"block": e.block, "date": e.date, "workspace": str(e.workspace),
+                                        "rows": e.rows, "totals": e.data["totals"],
+                                        "calibration": e.data["summary"].get("calibration")}
+                                       for e in sorted(entries, key=lambda e: (e.block, e.date))]}  # fmt: skip
+    atomic_write_json(out / "report.json", json.loads(json.dumps(rep, default=_nan_none), parse_constant=lambda c: None))
+    outs["summary"] = out / "report.json"
+    atomic_write_text(out / "report.html", render_html(entries, title))
+    outs["html"] = out / "report.html"
+    return outs
+
+
+def _nan_none(o: Any) -> Any:
+    if isinstance(o, np.integer | np.bool_):
+        return o.item()
+    if isinstance(o, np.floating):
+        return float(o)
+    return str(o)
+
+
+def run_report(
+    workspaces: list[str | Path] | str | Path | None = None,
+    out: str | Path | None = None,
+    options: ReportOptions | None = None,
+    batch: str | Path | None = None,
+) -> Path:
+    """Write the report of ``workspaces`` (or of a ``batch`` YAML, which may also be passed as the
+    first argument) to ``out``; returns the HTML path. One workspace and no ``out``: ``WS/report/``,
+    run as a stage (skipped when its count is unchanged)."""
+    from .progress import info
+
+    opts = options or ReportOptions()
+    if isinstance(workspaces, str | Path):
+        p = Path(workspaces)
+        if p.suffix.lower() in (".yaml", ".yml"):
+            batch, workspaces = (p if batch is None else batch), None
+        else:
+            workspaces = [p]
+    if batch is not None and workspaces:
+        raise InputError("give either workspaces or --batch, not both")
+    if batch is None and not workspaces:
+        raise InputError("nothing to report", "pass one or more workspaces or --batch pipelines/<file>.yaml")
+    if batch is not None:
+        entries, settings = load_batch(batch)
+        out = out or settings.get("out")
+        if out is None:
+            raise InputError(f"batch file {batch} sets no 'out:'", "pass --out DIR")
+        title = opts.title or settings.get("title") or "Orchard yield report"
+    else:
+        entries = [entry_for_workspace(w) for w in workspaces]
+        title = opts.title or (f"Orchard yield report — block {entries[0].block}" if len(entries) == 1
+                               else "Orchard yield report")  # fmt: skip
+    if out is None and len(entries) == 1:
+        return _run_as_stage(entries[0], title, opts)
+    if out is None:
+        raise InputError("several workspaces need --out DIR for the combined report")
+    out = Path(out).expanduser().absolute()
+    for e in entries:
+        if out == e.workspace:
+            raise InputError(f"--out {out} is the workspace itself", "choose another folder, e.g. reports/")
+    outs = _write_report(entries, out, title)
+    info(f"report: {len(entries)} workspace(s) → {outs['html']}")
+    return outs["html"]
+
+
+def _run_as_stage(e: Entry, title: str, opts: ReportOptions) -> Path:
+    from .workspace import StageRun, Workspace, run_stage
+
+    ws = Workspace(e.workspace, create=False)
+    m = ws.require("count")
+    inputs = {name: ws.root / rec["path"] for name, rec in m["outputs"].items() if name in ("per_tree", "fruits", "summary")}
+
+    def body(run: StageRun) -> dict[str, Path]:
+        outs = _write_report([e], run.dir, title)
+        run.counts.update(trees=e.data["totals"]["trees"], fruits=e.data["totals"]["fruits"])
+        return outs
+
+    run_stage(ws, STAGE, inputs, {"title": title, "block": e.block, "date": e.date}, body, CODE_VERSION,
+              force=opts.force)  # fmt: skip
+    return ws.stage_dir(STAGE) / "report.html"

@@ -1,0 +1,567 @@
+"""The `segment` stage: tiled HAPT3D inference, overlaps resolved, instances stitched, labeled outputs.
+
+Per tile (one resumable unit under ``segment/.work/<key>/units/``): :func:`segment_tile` runs a
+predictor on the tile's points and keeps per-point semantic, confidence and tile-local instance
+and tree ids. Tiles run in this process or in ``--workers`` spawned processes; each tile's result
+depends only on the tile, so any number of workers gives the same bytes. Then
+:func:`orchard_yield.stitch.stitch` streams over the units (one or two at a time) into per-point
+memmaps of N, and the outputs are written from those memmaps in chunks: memory stays bounded by a
+tile plus chunks, whatever the cloud size.
+
+Outputs in ``WS/segment/`` (docs/workspace.md): ``labeled.ply``, ``labeled.laz``,
+``instances.parquet``, ``preview_semantic.ply``, ``preview_instances.ply``, ``manifest.json``."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .errors import InputError
+from .fsutil import atomic_path, atomic_write_json, load_npz, save_npz
+from .labels import APPLE, CLASS_COLORS, LAS_CLASSIFICATION, TRUNK
+from .stitch import TilePos, compact_labels, stitch
+from .workspace import StageRun, Workspace, run_stage
+
+STAGE = "segment"
+CODE_VERSION = "1"
+UNIT_FIELDS = ("point_index", "border_distance", "semantic", "confidence", "instance", "tree")
+PHASES = ("load", "voxelize", "network", "clustering", "stitching", "write")
+
+
+class SegmentOptions(BaseModel):
+    """Options of the segment stage (``workers`` and ``chunk_points`` do not change the results)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    model: str | None = Field(None, description="model file (.pt); default: the shipped model")
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    workers: int = Field(1, ge=1, le=256, description="tiles segmented in parallel processes")
+    min_overlap: float = Field(
+        0.5, gt=0, le=1, description="overlap coefficient that merges two tiles' instances"
+    )
+    min_shared_points: int = Field(3, ge=1, description="shared points needed to merge two tiles' instances")
+    preview_points: int = Field(2_000_000, ge=1000, description="at most this many points per preview cloud")
+    chunk_points: int = Field(2_000_000, ge=1000, description="rows per chunk when writing outputs")
+
+    def key_options(self, device: str) -> dict[str, Any]:
+        """The options that decide the output bytes (the model file is an input, hashed)."""
+        return {"device": device, "min_overlap": self.min_overlap, "min_shared_points": self.min_shared_points,
+                "preview_points": self.preview_points}  # fmt: skip
+
+
+# ============================================================================ predictors
+class Predictor(Protocol):
+    """Anything called like ``orchard_yield.nn.inference.predict_tile`` without model/cfg/device."""
+
+    def __call__(
+        self, xyz_local: np.ndarray, rgb: np.ndarray, ground_z: float | None = None
+    ) -> dict[str, Any]: ...
+
+
+_MODEL_CACHE: dict[tuple[str, str], tuple[Any, Any, Any]] = {}
+
+
+def resolve_device(device: str) -> str:
+    if device == "cpu":
+        return device
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if not torch.cuda.is_available():
+        raise InputError(
+            "--device cuda was asked for but this machine has no usable CUDA GPU", "use --device cpu"
+        )
+    return device
+
+
+class NetworkPredictor:
+    """The HAPT3D network as a predictor. Picklable: only the path travels; each process loads once."""
+
+    def __init__(self, model_path: str | os.PathLike, device: str = "cpu") -> None:
+        self.model_path = str(Path(model_path).absolute())
+        self.device = device
+
+    @property
+    def key(self) -> str:
+        return f"network:{Path(self.model_path).name}"
+
+    def load(self) -> tuple[Any, Any, Any]:
+        from .nn.inference import load_model
+
+        k = (self.model_path, self.device)
+        if k not in _MODEL_CACHE:
+            _MODEL_CACHE.clear()
+            _MODEL_CACHE[k] = load_model(self.model_path, self.device)
+        return _MODEL_CACHE[k]
+
+    def __call__(
+        self, xyz_local: np.ndarray, rgb: np.ndarray, ground_z: float | None = None
+    ) -> dict[str, Any]:
+        from .nn.inference import predict_tile
+
+        model, cfg, _ = self.load()
+        timings: dict[str, Any] = {}
+        out = predict_tile(model, cfg, xyz_local, rgb, self.device, ground_z=ground_z, timings=timings)
+        return {**out, "timings": timings}
+
+
+def default_model() -> Path:
+    """The shipped model (``orchard_yield/models/default.pt``)."""
+    try:
+        from .nn.inference import default_model_path
+    except ImportError:  # the network package is optional until it lands
+        return Path(__file__).parent / "models" / "default.pt"
+    return Path(default_model_path())
+
+
+# ============================================================================ one tile
+def segment_tile(tile: dict[str, np.ndarray], predictor: Predictor) -> dict[str, Any]:
+    """Per-point predictions of one tile (pure: depends only on the tile arrays and the predictor).
+
+    Returns ``point_index``, ``border_distance`` (copied from the tile), ``semantic`` int32,
+    ``confidence`` float32, ``instance`` and ``tree`` int32 (tile-local ids, compacted to 1..k by
+    first point, 0 none) and ``timings`` {phase: seconds}."""
+    n = len(tile["point_index"])
+    rgb = tile.get("rgb")
+    if rgb is None:
+        rgb = np.full((n, 3), 128, dtype=np.uint8)  # no colour: mid grey, like PointCloud.colors
+    t0 = time.perf_counter()
+    pred = predictor(tile["xyz"], rgb, ground_z=None)
+    wall = time.perf_counter() - t0
+    for name in ("semantic", "confidence", "instance", "tree"):
+        if name not in pred or len(pred[name]) != n:
+            raise ValueError(f"predictor returned no per-point '{name}' of length {n}")
+    timings = _phase_timings(pred.get("timings") or {}, wall)
+    return {
+        "point_index": np.asarray(tile["point_index"], dtype=np.int64),
+        "border_distance": np.asarray(tile["border_distance"], dtype=np.float32),
+        "semantic": np.asarray(pred["semantic"], dtype=np.int32),
+        "confidence": np.asarray(pred["confidence"], dtype=np.float32),
+        "instance": compact_labels(pred["instance"]),
+        "tree": compact_labels(pred["tree"]),
+        "timings": timings,
+    }
+
+
+def _phase_timings(t: dict[str, Any], wall: float) -> dict[str, float]:
+    """The predictor's voxelize/network/clustering seconds; time it did not account for counts as network."""
+    out = {k: float(t.get(k, 0.0)) for k in ("voxelize", "network", "clustering")}
+    out["network"] += max(0.0, wall - sum(out.values()))
+    return out
+
+
+def _unit_done(unit: Path, meta: Path) -> bool:
+    return unit.exists() and meta.exists()
+
+
+def _run_unit(tile_file: str, unit_file: str, meta_file: str, predictor: Predictor) -> dict[str, Any]:
+    """Segment one tile file into a unit file (runs in a worker process or in-process)."""
+    from .tiling import load_tile
+
+    t0 = time.perf_counter()
+    tile = load_tile(tile_file)
+    t_load = time.perf_counter() - t0
+    res = segment_tile(tile, predictor)
+    timings = res.pop("timings")
+    t1 = time.perf_counter()
+    save_npz(unit_file, **res)
+    meta = {"points": len(res["point_index"]), "timings": {"load": t_load, **timings,
+            "write": time.perf_counter() - t1}}  # fmt: skip
+    atomic_write_json(meta_file, meta)
+    return meta
+
+
+def _init_worker(threads: int, uses_torch: bool) -> None:
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    if uses_torch:  # other predictors (an oracle, a remote service) need not pay torch's import
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+# ============================================================================ output writers
+class _PlyStream:
+    """Binary little-endian PLY written chunk by chunk (``write_ply`` needs the whole cloud in memory)."""
+
+    _PLY = {"f8": "double", "f4": "float", "i4": "int", "u1": "uchar"}
+
+    def __init__(self, fh, n: int, desc: list[tuple[str, str]]) -> None:
+        self.dtype = np.dtype([(a, "<" + t) for a, t in desc])
+        lines = [
+            "ply",
+            "format binary_little_endian 1.0",
+            "comment orchard-yield segment",
+            f"element vertex {n}",
+        ]
+        lines += [f"property {self._PLY[t]} {a}" for a, t in desc] + ["end_header"]
+        fh.write(("\n".join(lines) + "\n").encode("ascii"))
+        self.fh = fh
+
+    def write(self, cols: dict[str, np.ndarray]) -> None:
+        n = len(next(iter(cols.values())))
+        rec = np.empty(n, dtype=self.dtype)
+        for name in self.dtype.names:
+            rec[name] = cols[name]
+        rec.tofile(self.fh)
+
+
+def instance_colors(ids: np.ndarray) -> np.ndarray:
+    """A stable, well-spread colour per positive id (golden-ratio hues); 0 → light grey."""
+    ids = np.asarray(ids, dtype=np.int64)
+    h = (ids * 0.6180339887) % 1.0
+    s = 0.55 + 0.4 * ((ids * 7919) % 3) / 2.0
+    v = 0.75 + 0.25 * ((ids * 104729) % 2)
+    i = np.floor(h * 6).astype(np.int64) % 6
+    f = h * 6 - np.floor(h * 6)
+    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
+    r = np.choose(i, [v, q, p, p, t, v])
+    g = np.choose(i, [t, v, v, q, p, p])
+    b = np.choose(i, [p, p, t, v, v, q])
+    rgb = np.clip(np.rint(np.stack([r, g, b], axis=1) * 255), 0, 255).astype(np.uint8)
+    rgb[ids <= 0] = 200
+    return rgb
+
+
+def _las_header(lo: np.ndarray, hi: np.ndarray, has_rgb: bool):
+    """LAS 1.4 point format 7 header as ``io.las.write_las`` makes it (0.1 mm, labels as extra bytes)."""
+    import datetime
+
+    import laspy
+
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.offsets = np.floor(lo)
+    header.scales = np.array([0.0001] * 3)
+    if np.any((hi - header.offsets) / header.scales > 2**31 - 1):
+        header.scales = np.array([0.001] * 3)
+    header.creation_date = datetime.date(2000, 1, 1)  # fixed: same inputs give the same bytes
+    header.add_extra_dims([laspy.ExtraBytesParams(name="semantic", type=np.int32),
+                           laspy.ExtraBytesParams(name="instance", type=np.int32),
+                           laspy.ExtraBytesParams(name="tree", type=np.int32),
+                           laspy.ExtraBytesParams(name="confidence", type=np.float32)])  # fmt: skip
+    return header
+
+
+def _chunks(n: int, size: int) -> Iterator[tuple[int, int]]:
+    for s in range(0, n, size):
+        yield s, min(n, s + size)
+
+
+def _fit_diameter(xyz: np.ndarray, seed: int) -> float:
+    from .spherefit import fit_sphere
+
+    c = xyz.mean(axis=0)
+    fit = fit_sphere(xyz - c, seed=seed)
+    return float(fit.diameter) if fit.ok and math.isfinite(fit.radius) else float("nan")
+
+
+def instances_table(
+    index: np.ndarray, inst: np.ndarray, sem: np.ndarray, tree: np.ndarray, conf: np.ndarray,
+    xyz_of: Callable[[np.ndarray], np.ndarray],
+):  # fmt: skip
+    """One row per instance (docs/workspace.md) from the points with an instance id.
+
+    ``xyz_of(rows)`` returns absolute coordinates of input rows (sorted ascending)."""
+    import pandas as pd
+
+    cols = ["id", "kind", "tree_id", "points", "cx", "cy", "cz", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax",
+            "diameter", "confidence"]  # fmt: skip
+    if len(index) == 0:
+        df = pd.DataFrame({c: pd.Series(dtype=t) for c, t in zip(cols, ["int32", "str", "int32", "int32"]
+                                                                 + ["float64"] * 10 + ["float32"])})  # fmt: skip
+        return df
+    order = np.lexsort((index, inst))
+    index, inst, sem, tree, conf = index[order], inst[order], sem[order], tree[order], conf[order]
+    cuts = np.r_[0, np.flatnonzero(np.diff(inst)) + 1]
+    ids = inst[cuts]
+    counts = np.diff(np.r_[cuts, len(inst)])
+    rows: list[dict[str, Any]] = []
+    # majority tree per instance (points without a tree ignored; ties → smaller tree id)
+    pair, pc = np.unique(np.stack([inst[tree > 0], tree[tree > 0]], axis=1), axis=0, return_counts=True)
+    tree_of: dict[int, int] = {}
+    for (i, t), c in zip(pair.tolist(), pc.tolist()):
+        if i not in tree_of or c > tree_of[i][1]:
+            tree_of[i] = (t, c)
+    for g, (s, n) in enumerate(zip(cuts.tolist(), counts.tolist())):
+        rows_g = index[s : s + n]
+        xyz = xyz_of(np.sort(rows_g))
+        n_apple = int((sem[s : s + n] == APPLE).sum())
+        n_trunk = int((sem[s : s + n] == TRUNK).sum())
+        kind = "apple" if n_apple >= n_trunk else "trunk"
+        iid = int(ids[g])
+        c = xyz.mean(axis=0)
+        lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+        diam = _fit_diameter(xyz, seed=iid) if kind == "apple" else float("nan")
+        rows.append({"id": iid, "kind": kind, "tree_id": int(tree_of.get(iid, (0, 0))[0]), "points": n,
+                     "cx": c[0], "cy": c[1], "cz": c[2], "xmin": lo[0], "ymin": lo[1], "zmin": lo[2],
+                     "xmax": hi[0], "ymax": hi[1], "zmax": hi[2], "diameter": diam,
+                     "confidence": float(conf[s : s + n].mean())})  # fmt: skip
+    df = pd.DataFrame(rows, columns=cols)
+    for c, t in (("id", "int32"), ("tree_id", "int32"), ("points", "int32"), ("confidence", "float32")):
+        df[c] = df[c].astype(t)
+    return df
+
+
+# ============================================================================ the stage
+def _tiles_of(ws: Workspace) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any]]:
+    import pandas as pd
+
+    m = ws.manifest("tile")
+    if m is None:
+        raise InputError(f"workspace {ws.root} has no tiles (no finished 'tile' stage)",
+                         "run `orchard-yield tile CLOUD -w WS` or `orchard-yield segment CLOUD -w WS`")  # fmt: skip
+    index = ws.root / m["outputs"]["index"]["path"]
+    cloud_json = ws.root / m["outputs"]["cloud"]["path"]
+    for p in (index, cloud_json):
+        if not p.exists():
+            raise InputError(f"tile output {p} is missing", "rerun `orchard-yield tile` with --force")
+    rows = pd.read_parquet(index).to_dict("records")
+    if not rows:
+        raise InputError(
+            f"workspace {ws.root} has no tiles (the tile index is empty)", "tile a non-empty cloud"
+        )
+    for r in rows:
+        if not (index.parent / r["file"]).exists():
+            raise InputError(
+                f"tile file {index.parent / r['file']} is missing", "rerun `orchard-yield tile --force`"
+            )
+    rows.sort(key=lambda r: r["tile_id"])
+    return m, rows, json.loads(cloud_json.read_text())
+
+
+def run_segment(
+    workspace: str | os.PathLike,
+    options: SegmentOptions | None = None,
+    cloud: str | os.PathLike | None = None,
+    force: bool = False,
+    dry_run: bool = False,
+    tile_options=None,
+    predictor: Predictor | None = None,
+):
+    """Segment the workspace's tiles into ``WS/segment/`` (tiling ``cloud`` first when given).
+
+    ``predictor`` replaces the network (anything called like ``predict_tile`` without model/cfg/
+    device, picklable for ``workers`` > 1); its ``key`` attribute then stands for the model."""
+    from .progress import bar, info
+
+    opts = options or SegmentOptions()
+    if cloud is not None:
+        from .tiling import TileOptions, run_tile
+
+        plan = run_tile(cloud, workspace, tile_options or TileOptions(), force=force, dry_run=dry_run)
+        if dry_run and plan.run:
+            info(f"[bold]{STAGE}[/]: would run — after tiling")
+            return None
+    ws = Workspace(workspace, create=False)
+    tile_m, tiles, cloud_info = _tiles_of(ws)
+    inputs: dict[str, Any] = {"tiles": [ws.root / tile_m["outputs"]["index"]["path"]]
+                              + [ws.root / "tile" / r["file"] for r in tiles]}  # fmt: skip
+    if predictor is None:
+        model_path = Path(opts.model) if opts.model else default_model()
+        if not model_path.exists():
+            raise InputError(f"model file {model_path} does not exist",
+                             "pass --model PATH or train one with `orchard-yield train`")  # fmt: skip
+        if model_path.is_dir():
+            raise InputError(f"model {model_path} is a folder; expected a .pt file")
+        device = resolve_device(opts.device)
+        inputs["model"] = model_path
+        predictor = NetworkPredictor(model_path, device)
+        if not dry_run:
+            predictor.load()  # a foreign, truncated or wrong-class model fails here, before any work
+        key_opts = {**opts.key_options(device), "predictor": "network"}
+    else:
+        device = "n/a"
+        key_opts = {
+            **opts.key_options(device),
+            "predictor": str(getattr(predictor, "key", type(predictor).__name__)),
+        }
+    n_points = int(cloud_info["points"])
+    has_rgb = bool(cloud_info.get("has_rgb"))
+
+    def body(run: StageRun) -> dict[str, Path]:
+        t_start = time.perf_counter()
+        phase = dict.fromkeys(PHASES, 0.0)
+        tile_files = [str(ws.root / "tile" / r["file"]) for r in tiles]
+        units = [run.unit_path(r["tile_id"]) for r in tiles]
+        metas = [run.unit_path(r["tile_id"], ".json") for r in tiles]
+        todo = [k for k in range(len(tiles)) if not _unit_done(units[k], metas[k])]
+        if len(todo) < len(tiles):
+            info(f"segment: resuming, {len(tiles) - len(todo)} of {len(tiles)} tiles already done")
+        with run.timed("tiles"), bar("segment: tiles", len(tiles)) as b:
+            b.advance(len(tiles) - len(todo))
+            for k in range(len(tiles)):
+                if k not in todo:
+                    run.log("skip_unit", unit=tiles[k]["tile_id"])
+
+            def done(k: int, meta: dict[str, Any]) -> None:
+                run.log("unit", unit=tiles[k]["tile_id"], points=meta["points"], timings=meta["timings"])
+                b.advance()
+
+            workers = min(opts.workers, max(1, len(todo)))
+            if workers <= 1:
+                for k in todo:
+                    done(k, _run_unit(tile_files[k], str(units[k]), str(metas[k]), predictor))
+            else:
+                _run_pool(workers, todo, tile_files, units, metas, predictor, done)
+        unit_points = 0
+        for mf in metas:
+            meta = json.loads(Path(mf).read_text())
+            unit_points += meta["points"]
+            for p, v in meta["timings"].items():
+                phase[p] = phase.get(p, 0.0) + float(v)
+        # stitch into per-point memmaps of N (file-backed: bounded RSS for any cloud size)
+        t0 = time.perf_counter()
+        mm_dir = run.work / "assemble"
+        mm_dir.mkdir(exist_ok=True)
+
+        def mm(name: str, dtype, shape) -> np.ndarray:
+            return np.lib.format.open_memmap(mm_dir / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+
+        out = {"semantic": mm("semantic", np.int32, (n_points,)), "confidence": mm("confidence", np.float32, (n_points,)),
+               "instance": mm("instance", np.int32, (n_points,)), "tree": mm("tree", np.int32, (n_points,)),
+               "owner": mm("owner", np.int32, (n_points,)), "best": mm("best", np.float32, (n_points,))}  # fmt: skip
+        xyz_mm = mm("xyz", np.float64, (n_points, 3))
+        xyz_mm[:] = np.nan
+        rgb_mm = mm("rgb", np.uint8, (n_points, 3)) if has_rgb else None
+        from .tiling import load_tile
+
+        def on_owned(k: int, unit: dict[str, np.ndarray], mine: np.ndarray) -> None:
+            t = load_tile(tile_files[k])
+            idx = unit["point_index"][mine]
+            xyz_mm[idx] = t["xyz"][mine] + t["offset"]
+            if rgb_mm is not None:
+                rgb_mm[idx] = t["rgb"][mine]
+
+        rep = stitch([TilePos(r["tile_id"], int(r["i"]), int(r["j"])) for r in tiles],
+                     lambda k: load_npz(units[k]), n_points, out, opts.min_overlap, opts.min_shared_points,
+                     on_owned=on_owned, chunk=opts.chunk_points)  # fmt: skip
+        phase["stitching"] += time.perf_counter() - t0
+        run.timings["stitching"] = time.perf_counter() - t0
+        with run.timed("write"):
+            t0 = time.perf_counter()
+            outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts)
+            phase["write"] += time.perf_counter() - t0
+        elapsed = time.perf_counter() - t_start
+        pts_s = n_points / elapsed if elapsed > 0 else float("inf")
+        df = outputs.pop("_table")
+        run.counts.update(points=n_points, tiles=len(tiles), tile_points=unit_points,
+                          unassigned=rep.unassigned, trees=rep.objects["tree"],
+                          apples=int((df["kind"] == "apple").sum()), trunks=int((df["kind"] == "trunk").sum()),
+                          merged_instances=rep.merges["instance"], merged_trees=rep.merges["tree"])  # fmt: skip
+        run.extra.update(device=device, workers=opts.workers, points_per_s=round(pts_s, 1),
+                         phases={k: round(v, 4) for k, v in phase.items()})  # fmt: skip
+        info(f"segment: {n_points:,} points, {len(tiles)} tiles in {elapsed:.1f} s — {pts_s:,.0f} points/s; "
+             f"{run.counts['trees']} trees, {run.counts['apples']} apples, {run.counts['trunks']} trunks")  # fmt: skip
+        return outputs
+
+    return run_stage(ws, STAGE, inputs, key_opts, body, CODE_VERSION, force=force, dry_run=dry_run)
+
+
+def _run_pool(workers, todo, tile_files, units, metas, predictor, done) -> None:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    ctx = mp.get_context("spawn")  # fork after torch/OpenMP start-up can deadlock
+    with ProcessPoolExecutor(
+        workers,
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(threads, isinstance(predictor, NetworkPredictor)),
+    ) as ex:
+        futs = {ex.submit(_run_unit, tile_files[k], str(units[k]), str(metas[k]), predictor): k for k in todo}
+        for f in as_completed(futs):
+            done(futs[f], f.result())
+
+
+def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarray, rgb_mm: np.ndarray | None,
+                   opts: SegmentOptions) -> dict[str, Any]:  # fmt: skip
+    """labeled.ply / .laz, previews and instances.parquet, streamed from the memmaps in chunks."""
+    import laspy
+
+    chunk = opts.chunk_points
+    finite = np.zeros(n, dtype=bool)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for s, e in _chunks(n, chunk):
+        x = xyz_mm[s:e]
+        ok = np.all(np.isfinite(x), axis=1)
+        finite[s:e] = ok
+        if ok.any():
+            lo, hi = np.minimum(lo, x[ok].min(axis=0)), np.maximum(hi, x[ok].max(axis=0))
+    if not np.isfinite(lo).all():
+        lo = hi = np.zeros(3)
+    n_fin = int(finite.sum())
+    stride = max(1, math.ceil(n_fin / opts.preview_points))
+    fin_rank = np.cumsum(finite) - 1  # rank among finite points: preview keeps every stride-th
+    keep = finite & (fin_rank % stride == 0)
+    n_prev = int(keep.sum())
+    del fin_rank
+    desc = [("x", "f8"), ("y", "f8"), ("z", "f8")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if rgb_mm
+            is not None else []) + [("semantic", "i4"), ("instance", "i4"), ("tree", "i4"), ("confidence", "f4")]  # fmt: skip
+    pdesc = [("x", "f8"), ("y", "f8"), ("z", "f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+             ("semantic", "i4"), ("instance", "i4"), ("tree", "i4")]  # fmt: skip
+    header = _las_header(lo, hi, rgb_mm is not None)
+    lut = np.ones(256, dtype=np.uint8)
+    for k, v in LAS_CLASSIFICATION.items():
+        lut[k] = v
+    paths = {"labeled_ply": d / "labeled.ply", "labeled_laz": d / "labeled.laz",
+             "preview_semantic": d / "preview_semantic.ply", "preview_instances": d / "preview_instances.ply"}  # fmt: skip
+    things: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("index", "instance", "semantic", "tree", "confidence")
+    }
+    with (atomic_path(paths["labeled_ply"]) as t_ply, atomic_path(paths["labeled_laz"]) as t_laz,
+          atomic_path(paths["preview_semantic"]) as t_ps, atomic_path(paths["preview_instances"]) as t_pi,
+          open(t_ply, "wb") as f_ply, open(t_ps, "wb") as f_ps, open(t_pi, "wb") as f_pi,
+          laspy.open(t_laz, mode="w", header=header, do_compress=True) as w_laz):  # fmt: skip
+        ply = _PlyStream(f_ply, n, desc)
+        ps, pi = _PlyStream(f_ps, n_prev, pdesc), _PlyStream(f_pi, n_prev, pdesc)
+        for s, e in _chunks(n, chunk):
+            cols = {"semantic": np.asarray(out["semantic"][s:e]), "instance": np.asarray(out["instance"][s:e]),
+                    "tree": np.asarray(out["tree"][s:e]), "confidence": np.asarray(out["confidence"][s:e])}  # fmt: skip
+            xyz = np.asarray(xyz_mm[s:e])
+            cols.update(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2])
+            rgb = None if rgb_mm is None else np.asarray(rgb_mm[s:e])
+            if rgb is not None:
+                cols.update(red=rgb[:, 0], green=rgb[:, 1], blue=rgb[:, 2])
+            ply.write(cols)
+            # LAZ: LAS cannot store NaN; points without coordinates (dropped by `tile`) go to the header offset
+            rec = laspy.ScaleAwarePointRecord.zeros(e - s, header=header)
+            ok = finite[s:e]
+            rec.x = np.where(ok, xyz[:, 0], header.offsets[0])
+            rec.y = np.where(ok, xyz[:, 1], header.offsets[1])
+            rec.z = np.where(ok, xyz[:, 2], header.offsets[2])
+            if rgb is not None:
+                c16 = rgb.astype(np.uint16) * 257
+                rec.red, rec.green, rec.blue = c16[:, 0], c16[:, 1], c16[:, 2]
+            for name in ("semantic", "instance", "tree", "confidence"):
+                rec[name] = cols[name]
+            rec.classification = lut[np.clip(cols["semantic"], 0, 255)]
+            w_laz.write_points(rec)
+            kp = keep[s:e]
+            if kp.any():
+                pc = {k: v[kp] for k, v in cols.items() if k in dict(pdesc)}
+                sem_rgb = CLASS_COLORS[np.clip(pc["semantic"], 0, len(CLASS_COLORS) - 1)]
+                ps.write({**pc, "red": sem_rgb[:, 0], "green": sem_rgb[:, 1], "blue": sem_rgb[:, 2]})
+                ins_rgb = instance_colors(pc["instance"])
+                pi.write({**pc, "red": ins_rgb[:, 0], "green": ins_rgb[:, 1], "blue": ins_rgb[:, 2]})
+            th = cols["instance"] > 0
+            if th.any():
+                things["index"].append(np.flatnonzero(th) + s)
+                for k in ("instance", "semantic", "tree", "confidence"):
+                    things[k].append(cols[k][th])
+    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in things.items()}
+    df = instances_table(cat["index"].astype(np.int64), cat["instance"].astype(np.int32),
+                         cat["semantic"].astype(np.int32), cat["tree"].astype(np.int32),
+                         cat["confidence"].astype(np.float32), lambda rows: np.asarray(xyz_mm[rows]))  # fmt: skip
+    paths["instances"] = d / "instances.parquet"
+    with atomic_path(paths["instances"]) as tmp:
+        df.to_parquet(tmp, index=False)
+    return {**paths, "_table": df}

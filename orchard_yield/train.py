@@ -1,0 +1,472 @@
+"""Training of HAPT3D on a HOPS-layout data root: seeded, resumable, checkpointed every epoch.
+
+The run folder holds ``config.yaml`` (the resolved config), ``last.pt`` (full training state, written
+atomically every epoch), ``best.pt`` (the model with the best validation mPQ, in the inference format
+of :func:`orchard_yield.nn.inference.save_model`) and ``metrics.csv`` (one row per epoch).
+
+Determinism: the model is initialised from ``torch.manual_seed(seed)``; the tile order of epoch ``e``
+and the augmentation of its step ``s`` come from generators seeded with ``(seed, e)`` and
+``(seed, e, s)``, so resuming from the checkpoint after epoch ``e`` replays exactly what an
+uninterrupted run would do. The torch RNG state is stored and restored as well."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .augment import AugmentConfig, augment_tile
+from .cloud import PointCloud
+from .errors import InputError, ProcessingError
+from .fsutil import atomic_path, atomic_write_text
+from .labels import NUM_CLASSES
+from .metrics import SplitMetrics
+from .nn.config import ModelConfig
+
+CHECKPOINT_VERSION = 1
+
+
+class OptimizerConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: Literal["adamw"] = "adamw"
+    lr: float = Field(5e-3, gt=0)
+    weight_decay: float = Field(0.01, ge=0)
+    betas: tuple[float, float] = (0.9, 0.999)
+    grad_clip: float | None = Field(None, gt=0, description="clip the gradient norm; none in the reference")
+
+
+class SchedulerConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: Literal["exponential"] = "exponential"
+    gamma: float = Field(0.99, gt=0, le=1, description="lr factor per epoch")
+
+
+class LossConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    class_weights: Literal["auto"] | list[float] = Field(
+        "auto", description="'auto': w_k = total / count_k over the training set; or 6 numbers (void first)"
+    )
+
+
+class DataConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    train_sensors: list[str] | None = None
+    val_sensors: list[str] | None = None
+    max_train_tiles: int | None = Field(None, ge=1)
+    max_val_tiles: int | None = Field(None, ge=1)
+    max_points: int | None = Field(
+        None, ge=100, description="randomly subsample larger tiles to this many points before augmenting"
+    )
+    cache_tiles: bool = Field(True, description="keep the training tiles in memory between epochs")
+
+
+class TrainConfig(BaseModel):
+    """A training recipe (``configs/train/*.yaml``); unknown keys are rejected."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    seed: int = Field(0, ge=0)
+    epochs: int = Field(500, ge=1)
+    batch_size: Literal[1] = Field(1, description="whole tiles, one per step (the reference)")
+    threads: int | None = Field(None, ge=1, description="torch threads; default torch's choice")
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    deterministic: bool = True
+    validate_every: int = Field(1, ge=1, description="epochs between validations")
+    model: ModelConfig = ModelConfig()
+    optimizer: OptimizerConfig = OptimizerConfig()
+    scheduler: SchedulerConfig = SchedulerConfig()
+    loss: LossConfig = LossConfig()
+    augment: AugmentConfig = AugmentConfig()
+    data: DataConfig = DataConfig()
+
+
+def _first_error(e: ValidationError) -> str:
+    err = e.errors()[0]
+    where = ".".join(str(x) for x in err["loc"]) or "(top level)"
+    if err["type"] == "extra_forbidden":
+        return f"unknown key '{where}'"
+    return f"'{where}': {err['msg']}"
+
+
+def load_train_config(path: str | os.PathLike, **overrides) -> TrainConfig:
+    """Read a training recipe from YAML (overrides use dotted keys, e.g. ``{"model.skip_scheme": "B"}``)."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"training config {p} does not exist", "pass a file such as configs/train/cpu_short.yaml")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise InputError(f"training config {p} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"training config {p} must be a mapping of keys to values")
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        node = data
+        *parents, leaf = key.split(".")
+        for k in parents:
+            if node.get(k) is None:
+                node[k] = {}
+            node = node[k]
+            if not isinstance(node, dict):
+                raise InputError(f"training config {p}: '{k}' must be a mapping")
+        node[leaf] = value
+    try:
+        return TrainConfig.model_validate(data)
+    except ValidationError as e:
+        raise InputError(f"training config {p}: {_first_error(e)}", "see configs/train/reference.yaml") from None
+
+
+# ----------------------------------------------------------------------------- data
+
+
+@dataclass
+class TrainData:
+    train: list[tuple[str, Path]]
+    val: list[tuple[str, Path]]
+
+
+def find_data(root: str | os.PathLike, cfg: TrainConfig) -> TrainData:
+    """Training and validation tiles of a HOPS-layout root (validation optional, with a warning)."""
+    from .hops import list_tiles
+    from .progress import warn
+
+    root = Path(root)
+    train = list_tiles(root, "train", cfg.data.train_sensors)
+    if cfg.data.max_train_tiles:
+        train = train[: cfg.data.max_train_tiles]
+    val: list[tuple[str, Path]] = []
+    if (root / "val").is_dir():
+        try:
+            val = list_tiles(root, "val", cfg.data.val_sensors)
+        except InputError:
+            val = []
+    if not val:
+        warn(f"{root} has no val tiles; best.pt is chosen by the lowest training loss")
+    if cfg.data.max_val_tiles:
+        val = val[: cfg.data.max_val_tiles]
+    return TrainData(train, val)
+
+
+def load_tile(path: Path, max_points: int | None, seed: int) -> PointCloud:
+    """A training tile, subsampled (seeded by the file name) when it has more than ``max_points``."""
+    from .fsutil import hash_bytes
+    from .hops import read_tile
+
+    c = read_tile(path)
+    if len(c) == 0:
+        raise InputError(f"training tile {path} has no points")
+    if max_points and len(c) > max_points:
+        key = int(hash_bytes(f"{seed}:{path.name}".encode())[:8], 16)
+        idx = np.sort(np.random.default_rng(key).choice(len(c), max_points, replace=False))
+        c = c.subset(idx)
+    return c
+
+
+def class_weights(tiles: list[PointCloud]) -> np.ndarray:
+    """``w_k = total / count_k`` over the labelled (non-void) training points; void and absent classes 1."""
+    counts = np.zeros(NUM_CLASSES, dtype=np.int64)
+    for c in tiles:
+        counts += np.bincount(c.fields["semantic"], minlength=NUM_CLASSES)[:NUM_CLASSES]
+    total = counts[1:].sum()
+    if total == 0:
+        raise InputError("the training tiles hold no labelled (non-void) points")
+    w = np.ones(NUM_CLASSES)
+    present = counts > 0
+    present[0] = False
+    w[present] = total / counts[present]
+    return w
+
+
+def count_classes(paths: list[Path], max_points: int | None, seed: int) -> np.ndarray:
+    return class_weights([load_tile(p, max_points, seed) for p in paths])
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _rng_state() -> dict:
+    import torch
+
+    return {"torch": torch.get_rng_state()}
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """``torch.save`` into a temporary file renamed over ``path`` (never a half-written checkpoint)."""
+    import torch
+
+    with atomic_path(path, suffix=".pt") as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: Path) -> dict:
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 -- any unpickling failure means the same thing to the user
+        raise InputError(f"checkpoint {path} cannot be read ({type(e).__name__})", "start without --resume") from None
+
+
+METRIC_COLUMNS = [
+    "epoch", "lr", "loss", "loss_semantic", "loss_tree", "loss_instance", "seconds", "s_per_it",
+    "val_miou", "val_pq", "val_pq_tree", "val_mpq", "best",
+]
+
+
+def _csv_text(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, METRIC_COLUMNS, lineterminator="\n", extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------- training
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    epochs_done: int
+    best_epoch: int | None
+    best_mpq: float | None
+    history: list[dict]
+    class_weights: list[float]
+
+
+def _device(cfg: TrainConfig):
+    import torch
+
+    if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise InputError("device: cuda was asked for but torch sees no CUDA device")
+        return torch.device("cuda")
+    return torch.device("cpu")
+
+
+def _seed_all(seed: int, deterministic: bool, device) -> None:
+    import random
+
+    import torch
+
+    random.seed(seed)
+    torch.manual_seed(seed)
+    if deterministic and device.type == "cuda":
+        # Only on CUDA: the CPU kernels used here are deterministic already, and the switch imports
+        # torch._inductor (~10 s). warn_only: float index_add_ has no deterministic CUDA kernel.
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
+
+
+def _resumable(cfg: dict) -> dict:
+    """The parts of a config that must not change on --resume (epochs, threads and device may)."""
+    return {k: v for k, v in cfg.items() if k not in ("epochs", "threads", "device")}
+
+
+def train_step(model, optimizer, cloud: PointCloud, cfg: TrainConfig, weights, device) -> dict[str, float]:
+    """One optimisation step on one (augmented) tile; returns the loss parts."""
+    import torch
+
+    from .nn.losses import hapt3d_loss
+    from .nn.preprocess import prepare_tile
+
+    f = cloud.fields
+    batch = prepare_tile(cloud.xyz, cloud.colors, cfg.model,
+                         labels={"semantic": f["semantic"], "instance": f["instance"], "tree": f["tree"]})
+    if device.type != "cpu":
+        batch = batch.to(device)
+    out = model(batch)
+    loss, parts = hapt3d_loss(out, batch, weights, var_inst=cfg.model.var_inst, var_tree=cfg.model.var_tree)
+    if not torch.isfinite(loss):
+        raise ProcessingError("the training loss became NaN/inf", "lower optimizer.lr or check the input colours")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.optimizer.grad_clip:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optimizer.grad_clip)
+    optimizer.step()
+    return {"loss": float(loss.detach()), "loss_semantic": parts["semantic"], "loss_tree": parts["tree"],
+            "loss_instance": parts["instance"]}
+
+
+def validate(model, model_cfg: ModelConfig, val: list[tuple[str, Path]], device) -> SplitMetrics:
+    """Validation metrics (counts pooled over all validation tiles) of the model in eval mode."""
+    from .hops import read_tile
+    from .metrics import PanopticEvaluator
+    from .nn.inference import predict_tile
+
+    ev = PanopticEvaluator()
+    for _, path in val:
+        gt = read_tile(path)
+        pred = predict_tile(model, model_cfg, gt.xyz, gt.colors, device=device)
+        f = gt.fields
+        ev.add(f["semantic"], f["instance"], f["tree"], pred["semantic"], pred["instance"], pred["tree"])
+    model.train()
+    return ev.result()
+
+
+def train(
+    data_root: str | os.PathLike,
+    cfg: TrainConfig,
+    run_dir: str | os.PathLike,
+    resume: bool = False,
+) -> TrainResult:
+    """Train (or resume) a run; every epoch writes ``last.pt`` and a ``metrics.csv`` row."""
+    import torch
+    import yaml
+
+    from .nn.model import HAPT3D
+    from .progress import bar, info
+
+    run = Path(run_dir)
+    last = run / "last.pt"
+    if run.exists() and not run.is_dir():
+        raise InputError(f"run folder {run} is a file")
+    if not resume and last.exists():
+        raise InputError(f"{run} already holds a run (last.pt)", "pass --resume to continue it or choose a new --out")
+    if resume and not last.exists():
+        raise InputError(f"--resume: {run} holds no last.pt", "start without --resume")
+
+    data = find_data(data_root, cfg)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = _device(cfg)
+    _seed_all(cfg.seed, cfg.deterministic, device)
+
+    cache: dict[int, PointCloud] = {}
+
+    def tile(i: int) -> PointCloud:
+        if i in cache:
+            return cache[i]
+        c = load_tile(data.train[i][1], cfg.data.max_points, cfg.seed)
+        if cfg.data.cache_tiles:
+            cache[i] = c
+        return c
+
+    if cfg.loss.class_weights == "auto":
+        weights = class_weights([tile(i) for i in range(len(data.train))])
+    else:
+        if len(cfg.loss.class_weights) != NUM_CLASSES:
+            raise InputError(f"loss.class_weights needs {NUM_CLASSES} numbers (void first)")
+        weights = np.asarray(cfg.loss.class_weights, dtype=np.float64)
+    w_t = torch.as_tensor(weights, dtype=torch.float32, device=device)
+
+    model = HAPT3D(cfg.model).to(device)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=cfg.optimizer.lr, weight_decay=cfg.optimizer.weight_decay, betas=cfg.optimizer.betas
+    )
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.scheduler.gamma)
+    start, history, best_mpq, best_epoch, best_loss = 0, [], None, None, math.inf
+    if resume:
+        ck = load_checkpoint(last)
+        saved = ck.get("config")
+        if saved is not None and _resumable(saved) != _resumable(cfg.model_dump(mode="json")):
+            raise InputError(f"--resume: the config differs from the one {run} was started with",
+                             f"use {run / 'config.yaml'} (only epochs may change)")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        torch.set_rng_state(ck["rng"]["torch"])
+        start = int(ck["epoch"])
+        history = list(ck["history"])
+        best_mpq, best_epoch, best_loss = ck["best_mpq"], ck["best_epoch"], ck["best_loss"]
+        info(f"resuming {run} after epoch {start}")
+    run.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run / "config.yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+
+    n = len(data.train)
+    model.train()
+    with bar("train", (cfg.epochs - start) * n) as b:
+        for epoch in range(start, cfg.epochs):
+            t0 = time.perf_counter()
+            order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
+            sums: dict[str, float] = {}
+            for step, i in enumerate(order):
+                rng = np.random.default_rng([cfg.seed, epoch, step])
+                sample = augment_tile(tile(int(i)), rng, cfg.augment)
+                parts = train_step(model, opt, sample, cfg, w_t, device)
+                for k, v in parts.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                b.advance()
+                b.update(status=f"epoch {epoch + 1}/{cfg.epochs} loss {parts['loss']:.3f}")
+            lr = opt.param_groups[0]["lr"]
+            sched.step()
+            secs = time.perf_counter() - t0
+            row = {"epoch": epoch + 1, "lr": lr, "seconds": secs, "s_per_it": secs / n}
+            row.update({k: v / n for k, v in sums.items()})
+            is_best = False
+            if data.val and ((epoch + 1) % cfg.validate_every == 0 or epoch + 1 == cfg.epochs):
+                m = validate(model, cfg.model, data.val, device)
+                row.update(val_miou=m.miou, val_pq=m.pq, val_pq_tree=m.pq_tree, val_mpq=m.mpq)
+                is_best = best_mpq is None or m.mpq > best_mpq
+                if is_best:
+                    best_mpq, best_epoch = m.mpq, epoch + 1
+            elif not data.val and row["loss"] < best_loss:
+                is_best, best_loss, best_epoch = True, row["loss"], epoch + 1
+            row["best"] = int(is_best)
+            history.append(row)
+            if is_best:
+                from .nn.inference import save_model
+
+                save_model(run / "best.pt", model, cfg.model, extra={
+                    "epoch": epoch + 1, "val_mpq": row.get("val_mpq"), "train_loss": row["loss"],
+                    "seed": cfg.seed, "class_weights": weights.tolist()})
+            save_checkpoint(last, {
+                "version": CHECKPOINT_VERSION,
+                "epoch": epoch + 1,
+                "config": cfg.model_dump(mode="json"),
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "rng": _rng_state(),
+                "history": history,
+                "best_mpq": best_mpq,
+                "best_epoch": best_epoch,
+                "best_loss": best_loss,
+                "class_weights": weights.tolist(),
+            })
+            atomic_write_text(run / "metrics.csv", _csv_text(history))
+            b.update(status=f"epoch {epoch + 1}/{cfg.epochs} loss {row['loss']:.3f}"
+                            + (f" val mPQ {row['val_mpq']:.3f}" if "val_mpq" in row else ""))
+    return TrainResult(run, cfg.epochs, best_epoch, best_mpq, history, weights.tolist())
+
+
+def run_train(
+    data_root: str | os.PathLike,
+    config_path: str | os.PathLike,
+    run_dir: str | os.PathLike,
+    resume: bool = False,
+    skip: str | None = None,
+    epochs: int | None = None,
+    max_tiles: int | None = None,
+) -> TrainResult:
+    """The ``train`` command: load the recipe, apply the command-line overrides, train."""
+    from .progress import info
+
+    overrides = {"model.skip_scheme": skip, "epochs": epochs,
+                 "data.max_train_tiles": max_tiles, "data.max_val_tiles": max_tiles}
+    cfg = load_train_config(config_path, **overrides)
+    res = train(data_root, cfg, run_dir, resume=resume)
+    if res.history:
+        h = res.history[-1]
+        best = f", best val mPQ {100 * res.best_mpq:.1f} (epoch {res.best_epoch})" if res.best_mpq is not None else ""
+        info(f"trained {res.epochs_done} epochs, last loss {h.get('loss', float('nan')):.4f}{best}; "
+             f"run folder {res.run_dir}")
+    return res
+
+

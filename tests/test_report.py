@@ -1,0 +1,195 @@
+"""The `report` command: hive-partitioned dataset, CSV per block, self-contained HTML (checked in Chromium)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_count import make_scene, write_segment  # noqa: E402  (the same labeled scene)
+
+
+def _counted(root: Path, name: str, seed: int, calibration: bool = False) -> Path:
+    from orchard_yield.count import CountOptions, run_count
+
+    xyz, fields, _, _ = make_scene(seed)
+    ws = write_segment(root / name, xyz, fields)
+    opts = CountOptions()
+    if calibration:
+        pt_hand = root / f"{name}_hand.csv"
+        pd.DataFrame({"tree_id": [1, 3, 6, 8], "hand_count": [14, 12, 15, 13]}).to_csv(pt_hand, index=False)
+        opts = CountOptions(calibration=str(pt_hand))
+    run_count(ws, opts)
+    return ws
+
+
+@pytest.fixture(scope="module")
+def blocks(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    return {
+        "a1": _counted(root, "blockA_2026-07-15", 0),
+        "a2": _counted(root, "blockA_2026-08-20", 1, calibration=True),
+        "b": _counted(root, "blockB_2026-08-20", 2),
+        "root": root,
+    }
+
+
+def _files(d: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_report_dataset_csv_html_idempotent(blocks, tmp_path):
+    from orchard_yield.report import read_dataset, run_report
+
+    out = tmp_path / "rep"
+    html_path = run_report([blocks["a1"], blocks["a2"], blocks["b"]], out)
+    parts = sorted(str(p.relative_to(out)) for p in out.glob("dataset/*/block=*/date=*/part-0.parquet"))
+    assert parts == [f"dataset/{t}/block={b}/date={d}/part-0.parquet" for t in ("fruits", "trees")
+                     for b, d in (("blockA", "2026-07-15"), ("blockA", "2026-08-20"), ("blockB", "2026-08-20"))]  # fmt: skip
+    trees = read_dataset(out, "trees")
+    pt = pd.read_parquet(blocks["a1"] / "count" / "per_tree.parquet")
+    got = trees[(trees.block == "blockA") & (trees.date == "2026-07-15")].sort_values("tree_id")
+    assert len(trees) == 30 and np.array_equal(got["n_fruits"].to_numpy(), pt["n_fruits"].to_numpy())
+    assert np.allclose(got["x"], pt["x"], rtol=0, atol=0) and got["x"].dtype == np.float64
+    csv = pd.read_csv(out / "csv" / "blockA.csv")
+    assert list(csv.columns[:2]) == ["block", "date"] and sorted(csv.date.unique()) == ["2026-07-15", "2026-08-20"]
+    yt = pd.read_csv(out / "yield_table.csv")
+    assert yt.set_index(["block", "date"]).loc[("blockB", "2026-08-20"), "trees"] == 10
+    assert yt.loc[yt.calibrated, "date"].tolist() == ["2026-08-20"]
+    text = html_path.read_text()
+    for pid in ("blocks", "rows", "map", "sizes", "dates"):
+        assert re.search(rf'<img class="plot" id="plot-{pid}"[^>]+src="data:image/png;base64,[A-Za-z0-9+/=]{{2000,}}"', text)
+    assert "http://" not in text and "https://" not in text and "<script" not in text  # self-contained
+    assert "calibrated with 4 hand-counted trees" in text and 'id="yield-table"' in text and 'id="row-table"' in text
+    # rerun: same bytes, no duplicated rows
+    before = _files(out)
+    run_report([blocks["a1"], blocks["a2"], blocks["b"]], out)
+    assert _files(out) == before
+    # a later run with one block/date replaces only that partition
+    run_report([blocks["b"]], out)
+    assert len(read_dataset(out, "trees")) == 30
+
+
+def test_report_batch_yaml_rows_and_dates(blocks, tmp_path):
+    from conftest import run_cli
+
+    from orchard_yield.report import read_dataset
+
+    root = blocks["root"]
+    y = root / "batch.yaml"
+    y.write_text(f"""
+title: "Test farm 2026"
+out: rep_batch
+blocks:
+  - block: North
+    rows: [2]
+    dates:
+      - {{date: 2026-07-15, workspace: {blocks['a1'].name}}}
+      - {{date: 2026-08-20, workspace: {blocks['a2'].name}}}
+  - block: South
+    dates:
+      - date: 2026-08-21
+        workspace: {blocks['b']}
+""")
+    r = run_cli("report", "--batch", y)
+    assert r.returncode == 0, r.stderr
+    out = root / "rep_batch"
+    t = read_dataset(out, "trees")
+    assert set(t.loc[t.block == "North", "row"]) == {2} and len(t[t.block == "North"]) == 10
+    assert set(t.loc[t.block == "South", "date"]) == {"2026-08-21"}
+    text = (out / "report.html").read_text()
+    assert "<title>Test farm 2026</title>" in text and 'id="date-table"' in text
+    # --out overrides the file's out
+    r = run_cli("report", "--batch", y, "--out", tmp_path / "o2")
+    assert r.returncode == 0 and (tmp_path / "o2" / "report.html").exists()
+
+
+def test_report_single_workspace_is_a_stage(blocks):
+    from orchard_yield.report import run_report
+    from orchard_yield.workspace import Workspace
+
+    ws = blocks["b"]
+    p = run_report(ws)
+    assert p == ws / "report" / "report.html" and p.exists()
+    m = Workspace(ws).manifest("report")
+    assert m and m["counts"]["trees"] == 10
+    key = m["key"]
+    run_report([ws])  # up to date: skipped, same manifest
+    assert Workspace(ws).manifest("report")["key"] == key
+
+
+def test_report_bad_input_one_line(blocks, tmp_path):
+    from conftest import run_cli
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "workspace.json").write_text('{"format": 1}')
+    cases = [
+        (["report", empty, "--out", tmp_path / "o"], "no finished 'count' stage"),
+        (["report"], "nothing to report"),
+        (["report", blocks["a1"], blocks["b"]], "--out"),
+    ]
+    bad = tmp_path / "bad.yaml"
+    for text, msg in [("blocks: [a, b\n", "not valid YAML"), ("title: x\n", "'blocks:'"),
+                      ("blocks:\n  - block: A\n    dates:\n      - {date: 2026-13-45, workspace: x}\n", "not a date"),
+                      ("blocks:\n  - block: 'A/B'\n    dates: [{date: 2026-01-01, workspace: x}]\n", "block name"),
+                      ("blocks:\n  - block: A\n    rows: [0]\n    dates: [{date: 2026-01-01, workspace: x}]\n", "rows")]:  # fmt: skip
+        p = tmp_path / f"b{len(cases)}.yaml"
+        p.write_text(text)
+        cases.append((["report", "--batch", p, "--out", tmp_path / "o"], msg))
+    dup = tmp_path / "dup.yaml"
+    dup.write_text(f"blocks:\n  - block: A\n    dates:\n      - {{date: 2026-01-01, workspace: {blocks['a1']}}}\n"
+                   f"      - {{date: 2026-01-01, workspace: {blocks['b']}}}\n")  # fmt: skip
+    cases.append((["report", "--batch", dup, "--out", tmp_path / "o"], "listed twice"))
+    bad.write_text("blocks:\n  - block: A\n    rows: [7]\n    dates:\n"
+                   f"      - {{date: 2026-01-01, workspace: {blocks['a1']}}}\n")  # fmt: skip
+    cases.append((["report", "--batch", bad, "--out", tmp_path / "o"], "no row(s) [7]"))
+    for args, msg in cases:
+        r = run_cli(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        p = shutil.which(name)
+        if p:
+            return p
+    return None
+
+
+@pytest.mark.skipif(_chromium() is None, reason="chromium not installed (apt-get install -y chromium)")
+def test_report_renders_in_chromium(blocks, tmp_path):
+    """Headless Chromium screenshot: not blank, and the plots' colours are on the page."""
+    import cv2
+
+    from orchard_yield.report import run_report
+
+    html_path = run_report([blocks["a1"], blocks["a2"], blocks["b"]], tmp_path / "rep")
+    shot = Path(os.environ.get("REPORT_SCREENSHOT_DIR", tmp_path)) / "report_screenshot.png"
+    cmd = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+           "--disable-component-update", "--no-first-run", "--disable-sync", "--hide-scrollbars",
+           f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}", "--window-size=1280,4200",
+           html_path.as_uri()]  # fmt: skip
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert shot.exists(), r.stderr[-500:]
+    img = cv2.imread(str(shot))[:, :, ::-1].astype(np.int16)  # RGB
+    assert img.shape[0] >= 2000 and img.std() > 20  # not blank
+    near = lambda rgb, tol=30: int((np.abs(img - np.array(rgb)).max(axis=2) < tol).sum())  # noqa: E731
+    assert near((192, 57, 43)) > 2000  # the red per-block bars (#c0392b)
+    assert near((47, 143, 58)) > 2000  # the green per-row bars (#2f8f3a)
+    # YlOrRd map markers: orange-to-red pixels somewhere below the bars
+    warm = (img[:, :, 0] > 200) & (img[:, :, 1] > 60) & (img[:, :, 1] < 200) & (img[:, :, 2] < 90)
+    assert int(warm.sum()) > 300
+    # the page's text rendered (dark title pixels near the top)
+    assert int((img[:120].sum(axis=2) < 200).sum()) > 200
+    json.dumps({"screenshot": str(shot)})

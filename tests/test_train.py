@@ -1,0 +1,192 @@
+"""Training: recipes validate, class weights, clear data errors, same seed -> same weights, resume == straight."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError
+from orchard_yield.hops import write_tile
+from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE, TRUNK
+
+REPO = Path(__file__).resolve().parents[1]
+torch = pytest.importorskip("torch")
+
+
+def toy_tile(seed: int, n_trees: int = 2) -> PointCloud:
+    """~3.6 k points: bumpy ground, trunks, ellipsoid canopies with 5 apples each, one pole."""
+    rng = np.random.default_rng(seed)
+    xyz, sem, inst, tree, rgb = [], [], [], [], []
+
+    def add(p, s, i, t, col):
+        xyz.append(p)
+        sem.append(np.full(len(p), s))
+        inst.append(np.full(len(p), i))
+        tree.append(np.full(len(p), t))
+        rgb.append(np.clip(np.asarray(col) + rng.normal(0, 12, (len(p), 3)), 0, 255))
+
+    def sphere(m):
+        d = rng.normal(size=(m, 3))
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    length = 1.5 * n_trees
+    add(np.c_[rng.uniform(0, length, 800), rng.uniform(-1, 1, 800), rng.normal(0, 0.01, 800)], GROUND, 0, 0,
+        (120, 90, 50))
+    nid = 1
+    for k in range(n_trees):
+        cx, h = 0.75 + 1.5 * k, rng.uniform(1.6, 2.0)
+        a, z = rng.uniform(0, 2 * np.pi, 250), rng.uniform(0, h, 250)
+        add(np.c_[cx + 0.04 * np.cos(a), 0.04 * np.sin(a), z], TRUNK, nid, k + 1, (90, 60, 30))
+        nid += 1
+        r = 0.5 * rng.uniform(0.6, 1, 900) ** (1 / 3)
+        add(np.array([cx, 0, 0.7 * h]) + sphere(900) * r[:, None] * [1, 1, 1.4], CANOPY, 0, 0, (40, 140, 40))
+        for _ in range(5):
+            c = np.array([cx, 0, 0.7 * h]) + rng.normal(0, 0.25, 3)
+            add(c + 0.035 * sphere(40), APPLE, nid, k + 1, (210, 30, 30))
+            nid += 1
+    a = rng.uniform(0, 2 * np.pi, 150)
+    add(np.c_[length + 0.05 * np.cos(a), 0.05 * np.sin(a), rng.uniform(0, 2.2, 150)], POLE, 0, 0, (150, 150, 170))
+    f = {"semantic": np.concatenate(sem), "instance": np.concatenate(inst), "tree": np.concatenate(tree)}
+    return PointCloud(np.concatenate(xyz), np.zeros(3), np.concatenate(rgb).astype(np.uint8), f)
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("hops")
+    for split, n in (("train", 2), ("val", 1)):
+        for j in range(n):
+            write_tile(root / split / "TLS" / f"t{j}.ply", toy_tile(100 * (split == "val") + j))
+    return root
+
+
+TINY = """
+seed: 3
+epochs: 2
+threads: 1
+device: cpu
+model: {width: 0.125, stem_kernel: 3, voxel_size: 0.03}
+augment: {elastic_granularity_m: [0.05, 0.1]}
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_cfg(tmp_path_factory):
+    p = tmp_path_factory.mktemp("cfg") / "tiny.yaml"
+    p.write_text(TINY)
+    return p
+
+
+def test_shipped_recipes_validate():
+    from orchard_yield.train import load_train_config
+
+    ref = load_train_config(REPO / "configs/train/reference.yaml")
+    assert (ref.optimizer.lr, ref.optimizer.weight_decay, ref.scheduler.gamma) == (5e-3, 0.01, 0.99)
+    assert (ref.epochs, ref.batch_size, ref.model.width, ref.model.skip_scheme) == (500, 1, 1.0, "D")
+    for name in ("cpu_short", "ablation"):
+        cfg = load_train_config(REPO / f"configs/train/{name}.yaml")
+        assert cfg.optimizer.lr == 5e-3 and cfg.device == "cpu"
+    abl = load_train_config(REPO / "configs/train/ablation.yaml", **{"model.skip_scheme": "B", "epochs": 3})
+    assert abl.model.skip_scheme == "B" and abl.epochs == 3
+
+
+def test_bad_config_names_the_key(tmp_path):
+    from orchard_yield.train import load_train_config
+
+    p = tmp_path / "bad.yaml"
+    p.write_text("optimizer: {lr: 0.01, momentum: 0.9}\n")
+    with pytest.raises(InputError, match="unknown key 'optimizer.momentum'"):
+        load_train_config(p)
+    p.write_text("epochs: -3\n")
+    with pytest.raises(InputError, match="'epochs'"):
+        load_train_config(p)
+    p.write_text("model: {skip_scheme: E}\n")
+    with pytest.raises(InputError, match="model.skip_scheme"):
+        load_train_config(p)
+    with pytest.raises(InputError, match="does not exist"):
+        load_train_config(tmp_path / "none.yaml")
+
+
+def test_class_weights_are_total_over_count():
+    from orchard_yield.train import class_weights
+
+    sem = np.array([0] * 7 + [1] * 50 + [2] * 40 + [3] * 5 + [4] * 5)
+    c = PointCloud(np.zeros((len(sem), 3)), fields={"semantic": sem})
+    w = class_weights([c])
+    # total of labelled points = 100: ground 100/50, canopy 100/40, apple 100/5, trunk 100/5; pole absent -> 1
+    assert np.allclose(w, [1, 2.0, 2.5, 20, 20, 1])
+
+
+def test_empty_or_malformed_root_is_one_clear_error(tmp_path, tiny_cfg):
+    from orchard_yield.train import load_train_config, train
+
+    cfg = load_train_config(tiny_cfg)
+    with pytest.raises(InputError, match="does not exist"):
+        train(tmp_path / "nothing", cfg, tmp_path / "run")
+    (tmp_path / "empty" / "train" / "TLS").mkdir(parents=True)
+    with pytest.raises(InputError, match="no .ply tiles"):
+        train(tmp_path / "empty", cfg, tmp_path / "run")
+    bad = tmp_path / "bad" / "train" / "TLS"
+    bad.mkdir(parents=True)
+    (bad / "x.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n0\n")
+    with pytest.raises(InputError):
+        train(tmp_path / "bad", cfg, tmp_path / "run")
+
+
+def _weights(run: Path) -> dict:
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
+    return ck
+
+
+def test_same_seed_same_weights_and_resume_matches_straight_run(data_root, tiny_cfg, tmp_path):
+    from orchard_yield.train import load_train_config, train
+
+    cfg = load_train_config(tiny_cfg)
+    a = train(data_root, cfg, tmp_path / "a")
+    b = train(data_root, cfg, tmp_path / "b")
+    one = load_train_config(tiny_cfg, epochs=1)
+    train(data_root, one, tmp_path / "c")
+    with pytest.raises(InputError, match="--resume"):
+        train(data_root, cfg, tmp_path / "c")  # refuses to overwrite a run
+    c = train(data_root, cfg, tmp_path / "c", resume=True)
+    wa, wb, wc = _weights(tmp_path / "a"), _weights(tmp_path / "b"), _weights(tmp_path / "c")
+    for k, v in wa["model"].items():
+        assert torch.equal(v, wb["model"][k]), k
+        assert torch.equal(v, wc["model"][k]), k
+    sa, sc = wa["optimizer"]["state"], wc["optimizer"]["state"]
+    assert all(torch.equal(sa[i]["exp_avg_sq"], sc[i]["exp_avg_sq"]) for i in sa)
+    assert wa["scheduler"]["last_epoch"] == wc["scheduler"]["last_epoch"] == 2
+    assert wa["optimizer"]["param_groups"][0]["lr"] == pytest.approx(5e-3 * 0.99**2)
+    assert [r["loss"] for r in a.history] == [r["loss"] for r in b.history] == [r["loss"] for r in c.history]
+
+    rows = list(csv.DictReader((tmp_path / "c" / "metrics.csv").open()))
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    assert all(r["val_mpq"] != "" for r in rows)
+    assert (tmp_path / "a" / "best.pt").is_file() and (tmp_path / "a" / "config.yaml").is_file()
+    assert not list((tmp_path / "a").glob(".*tmp*"))  # no leftovers of atomic writes
+
+    from orchard_yield.nn.inference import load_model
+
+    model, mcfg, meta = load_model(tmp_path / "a" / "best.pt")
+    assert sum(p.numel() for p in model.parameters()) > 0
+
+
+def test_train_cli_runs_and_reports_bad_skip(data_root, tiny_cfg, tmp_path):
+    from typer.testing import CliRunner
+
+    from orchard_yield.cli import app
+
+    r = CliRunner().invoke(app, ["train", "--data", str(data_root), "--config", str(tiny_cfg), "--out",
+                                 str(tmp_path / "run"), "--epochs", "1", "--skip", "A", "--max-tiles", "1"])
+    assert r.exit_code == 0, r.output
+    saved = (tmp_path / "run" / "config.yaml").read_text()
+    assert "skip_scheme: A" in saved and "epochs: 1" in saved
+    r = CliRunner().invoke(app, ["train", "--data", str(data_root), "--config", str(tiny_cfg), "--out",
+                                 str(tmp_path / "run2"), "--skip", "Z"])
+    assert r.exit_code == 2 and "--skip" in r.output
+    r = CliRunner().invoke(app, ["train", "--data", str(tmp_path / "none"), "--config", str(tiny_cfg), "--out",
+                                 str(tmp_path / "run3")])
+    assert r.exit_code == 2 and "does not exist" in r.output and "Traceback" not in r.output
