@@ -16,10 +16,14 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import InputError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 CONFIDENCE = 0.95
 
@@ -39,7 +43,9 @@ class Calibration:
     unmatched: int  # rows of the CSV that matched no tree
 
     def as_dict(self) -> dict:
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
+        return {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()
+        }
 
     def statement(self) -> str:
         """One sentence for reports."""
@@ -50,7 +56,7 @@ class Calibration:
         )
 
 
-def read_hand_counts(path: str | Path) -> "pd.DataFrame":  # noqa: F821, UP037
+def read_hand_counts(path: str | Path) -> pd.DataFrame:
     """The validated hand-count table: columns ``tree_id`` or ``x``/``y``, and ``hand_count``."""
     import pandas as pd
 
@@ -81,7 +87,9 @@ def read_hand_counts(path: str | Path) -> "pd.DataFrame":  # noqa: F821, UP037
         bad = ~np.isfinite(v.to_numpy(dtype=float))
         if bad.any():
             line = int(np.flatnonzero(bad)[0]) + 2
-            raise InputError(f"calibration file {path} line {line}: '{c}' is not a number ({df[c].iloc[line - 2]!r})")
+            raise InputError(
+                f"calibration file {path} line {line}: '{c}' is not a number ({df[c].iloc[line - 2]!r})"
+            )
         df[c] = v
     if (df["hand_count"] < 0).any():
         raise InputError(f"calibration file {path} has negative hand counts")
@@ -91,7 +99,7 @@ def read_hand_counts(path: str | Path) -> "pd.DataFrame":  # noqa: F821, UP037
 
 
 def match_hand_counts(
-    hand: "pd.DataFrame", tree_id: np.ndarray, xy: np.ndarray, radius: float = 1.0  # noqa: F821, UP037
+    hand: pd.DataFrame, tree_id: np.ndarray, xy: np.ndarray, radius: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """(row index into the trees, hand count) of each matched sample tree, and the number unmatched."""
     tree_id = np.asarray(tree_id)
@@ -104,7 +112,9 @@ def match_hand_counts(
         if len(xy) == 0:
             idx = np.full(len(hand), -1, dtype=np.int64)
         else:
-            d, j = cKDTree(np.asarray(xy, dtype=np.float64)).query(hand[["x", "y"]].to_numpy(dtype=np.float64))
+            d, j = cKDTree(np.asarray(xy, dtype=np.float64)).query(
+                hand[["x", "y"]].to_numpy(dtype=np.float64)
+            )
             idx = np.where(d <= radius, j, -1).astype(np.int64)
     ok = idx >= 0
     # one hand count per tree: the first row wins when two rows match the same tree
@@ -114,7 +124,12 @@ def match_hand_counts(
 
 
 def fit_calibration(
-    detected: np.ndarray, hand: np.ndarray, seed: int = 0, boot: int = 2000, source: str = "", unmatched: int = 0
+    detected: np.ndarray,
+    hand: np.ndarray,
+    seed: int = 0,
+    boot: int = 2000,
+    source: str = "",
+    unmatched: int = 0,
 ) -> Calibration:
     """Ratio-estimator factor Σhand/Σdetected with a conservative 95 % interval."""
     from scipy import stats
@@ -128,7 +143,9 @@ def fit_calibration(
             "check the tree ids or positions in the calibration CSV",
         )
     if c.sum() <= 0:
-        raise InputError("the hand-counted trees have no detected fruit, so no correction factor can be fitted")
+        raise InputError(
+            "the hand-counted trees have no detected fruit, so no correction factor can be fitted"
+        )
     r = float(h.sum() / c.sum())
     rng = np.random.default_rng(seed)
     ii = rng.integers(0, n, size=(boot, n))
@@ -149,4 +166,6 @@ def fit_calibration(
             loo.append(abs(c[i] * h[m].sum() / c[m].sum() - h[i]) / h[i])
     mape_loo = float(np.mean(loo) * 100) if loo else float("nan")
     method = f"ratio estimator; {CONFIDENCE:.0%} interval: wider of bootstrap ({boot}, seed {seed}) and t (delta method)"
-    return Calibration(r, low, high, n, float(h.sum()), float(c.sum()), mape_raw, mape_loo, method, source, unmatched)
+    return Calibration(
+        r, low, high, n, float(h.sum()), float(c.sum()), mape_raw, mape_loo, method, source, unmatched
+    )

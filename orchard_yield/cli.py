@@ -99,9 +99,34 @@ def tile(
 @app.command()
 def synth(
     out: Annotated[Path, typer.Argument(help="Output root (HOPS layout <out>/<split>/<SENSOR>/*.ply).")],
+    sensor: Annotated[str, typer.Option(help="Sensor profile: TLS, UAV, UGV or SFM.")] = "TLS",
+    tiles: Annotated[int, typer.Option(help="Number of tiles (row segments of 3-5 trees).")] = 1,
+    seed: Annotated[int, typer.Option(help="Random seed; same seed, same bytes.")] = 0,
+    split: Annotated[str, typer.Option(help="Split folder: train, val or test.")] = "train",
+    points: Annotated[int, typer.Option(help="Points per tile.")] = 300_000,
+    random: Annotated[
+        bool, typer.Option("--random", help="Domain randomisation: sensor noise, density, colour and viewpoints.")
+    ] = False,
+    images: Annotated[
+        bool, typer.Option("--images", help="Also render UAV and UGV images of tile 0 with COLMAP truth.")
+    ] = False,
+    n_images: Annotated[int, typer.Option(help="Images per flight/drive with --images.")] = 20,
+    image_width: Annotated[int, typer.Option(help="Rendered image width (px).")] = 960,
+    image_height: Annotated[int, typer.Option(help="Rendered image height (px).")] = 720,
+    preview: Annotated[bool, typer.Option("--preview", help="Write a PNG top/side view per tile.")] = False,
 ) -> None:
-    """Generate labeled synthetic orchards in the HOPS layout."""
-    _fail("synth is not built yet", 1)
+    """Generate labeled synthetic orchards in the HOPS layout (plus *.trees.csv ground truth)."""
+    from .synth.generate import generate
+
+    def _progress(done: int, total: int) -> None:
+        typer.echo(f"tile {done}/{total} written", err=True)
+
+    paths = run_cli(
+        generate, out, sensor=sensor, tiles=tiles, seed=seed, split=split, n_points=points, randomize=random,
+        images=images, preview=preview, n_images=n_images, image_size=(image_width, image_height),
+        progress=_progress,
+    )  # fmt: skip
+    typer.echo(f"{len(paths)} tile(s) in {out / split / sensor.upper()}")
 
 
 # ----------------------------------------------------------------------------- train
@@ -165,6 +190,7 @@ def segment(
     ] = None,
     model: Annotated[Path | None, typer.Option(help="Model file (.pt); default: the shipped model.")] = None,
     workers: Annotated[int, typer.Option(help="Tiles segmented in parallel processes (same results).")] = 1,
+    threads: Annotated[int, typer.Option(help="Torch CPU threads per tile (results depend on it).")] = 1,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
     force: Force = False,
     dry_run: DryRun = False,
@@ -175,7 +201,7 @@ def segment(
     from .segment import SegmentOptions, run_segment
 
     try:
-        opts = SegmentOptions(model=str(model) if model else None, workers=workers, device=device)
+        opts = SegmentOptions(model=str(model) if model else None, workers=workers, threads=threads, device=device)
     except ValidationError as exc:
         err = exc.errors()[0]
         _fail(f"--{err['loc'][0]}: {err['msg']} (got {err.get('input')!r})", 2)
@@ -268,9 +294,38 @@ def reconstruct(
 
 # ----------------------------------------------------------------------------- run
 @app.command()
-def run() -> None:
-    """The whole flow: reconstruct or a cloud, then tile, segment, count and report."""
-    _fail("run is not built yet", 1)
+def run(
+    input: Annotated[Path | None, typer.Argument(help="Folder of images, or a .ply/.las/.laz cloud.")] = None,
+    workspace: Annotated[Path | None, typer.Option("--workspace", "-w", help="Workspace folder.")] = None,
+    pipeline: Annotated[Path | None, typer.Option(help="Pipeline YAML (pipelines/*.yaml).")] = None,
+    batch: Annotated[Path | None, typer.Option(help="Batch YAML: many blocks and dates, one report.")] = None,
+    rerun_from: Annotated[str | None, typer.Option(help="Rerun this stage and every later one.")] = None,
+    end_with: Annotated[str | None, typer.Option(help="Stop after this stage.")] = None,
+    dask: Annotated[
+        str | None, typer.Option(help="Dask scheduler ADDRESS, or local:N for N local worker processes.")
+    ] = None,
+    out: Annotated[Path | None, typer.Option(help="Report folder of a batch (default: from the batch file).")] = None,
+    dry_run: DryRun = False,
+) -> None:
+    """The whole flow: reconstruct (images) or a cloud, then tile, segment, count and report."""
+    from .pipeline import load_pipeline, run_batch, run_pipeline
+    from .progress import info
+
+    if batch is not None:
+        if input is not None or workspace is not None:
+            _fail("--batch takes its inputs and workspaces from the batch file; drop INPUT and -w", 2)
+        res = run_cli(run_batch, batch, rerun_from, end_with, dry_run, dask, out)
+        if res.report:
+            info(f"report: {res.report}")
+        return
+    if workspace is None:
+        _fail("missing option -w/--workspace (the workspace folder of this block)", 2)
+    spec = run_cli(load_pipeline, pipeline) if pipeline else None
+    res = run_cli(run_pipeline, input, workspace, spec, pipeline, rerun_from, end_with, dry_run, dask)
+    for o in res.outcomes:
+        info(f"  {o.stage:<12} {o.action:<11} {o.reason}")
+    if res.report:
+        info(f"[bold green]report:[/] {res.report}")
 
 
 def main() -> None:

@@ -125,7 +125,8 @@ def _read_labeled(path: Path, opts: CountOptions) -> _Points:
         missing = [f for f in ("semantic", "instance", "tree") if f not in c.fields]
         if missing:
             raise InputError(
-                f"{path} lacks the field(s) {', '.join(missing)}", "rerun `orchard-yield segment` to rewrite it"
+                f"{path} lacks the field(s) {', '.join(missing)}",
+                "rerun `orchard-yield segment` to rewrite it",
             )
         offset = c.offset if offset is None else offset
         ok = np.all(np.isfinite(c.xyz), axis=1)
@@ -225,7 +226,9 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
     for k, g in enumerate(f_groups):
         gi = a_idx[g]
         p = pts.xyz[gi]
-        fit = fit_sphere(p, opts.min_diameter, opts.max_diameter, opts.fit_tolerance, seed=opts.seed + int(f_ids[k]))
+        fit = fit_sphere(
+            p, opts.min_diameter, opts.max_diameter, opts.fit_tolerance, seed=opts.seed + int(f_ids[k])
+        )
         centre = fit.center if np.all(np.isfinite(fit.center)) else p.mean(axis=0)
         f_center[k], f_diam[k], f_ok[k] = centre, fit.diameter, fit.ok
         f_points[k] = len(gi)
@@ -247,7 +250,7 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
     all_trees = sorted(set(trunk_trees) | set(fruit_trees))
     for tid in fruit_trees:  # a tree seen only through its fruit: place it under them, flagged
         m = f_tree == tid
-        base[tid] = np.array([*f_center[m, :2].mean(axis=0), f_center[m, 2].min() - 1.0])
+        base[tid] = np.array([*f_center[m, :2].mean(axis=0), np.nan])
         trunk_n[tid] = 0
     nt = len(all_trees)
     bxyz = np.array([base[t] for t in all_trees]).reshape(-1, 3)
@@ -308,7 +311,9 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
         top = max(can_top[i], float(f_top[m].max()) if n_f else -np.inf)
         height = float(top - b[2]) if np.isfinite(top) else float("nan")
         dist_border = float(min(b[0] - pts.lo[0], pts.hi[0] - b[0], b[1] - pts.lo[1], pts.hi[1] - b[1]))
-        orphans_near = len(orphan_kd.query_ball_point(b[:2], opts.orphan_radius)) if orphan_kd is not None else 0
+        orphans_near = (
+            len(orphan_kd.query_ball_point(b[:2], opts.orphan_radius)) if orphan_kd is not None else 0
+        )
         conf = conf_sum[t] / conf_cnt[t] if conf_cnt[t] else float("nan")
         low_frac = float(f_low[m].mean()) if n_f else 0.0
         flags = {
@@ -352,7 +357,9 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
 
         hand = read_hand_counts(calibration_csv)
         xy_abs = per_tree[["x", "y"]].to_numpy(dtype=np.float64) if nt else np.zeros((0, 2))
-        idx, hc, unmatched = match_hand_counts(hand, per_tree["tree_id"].to_numpy(), xy_abs, opts.calibration_radius)
+        idx, hc, unmatched = match_hand_counts(
+            hand, per_tree["tree_id"].to_numpy(), xy_abs, opts.calibration_radius
+        )
         cal = fit_calibration(per_tree["n_fruits"].to_numpy()[idx], hc, seed=opts.seed,
                               source=str(calibration_csv), unmatched=unmatched)  # fmt: skip
         per_tree["hand_count"] = np.nan
@@ -446,7 +453,9 @@ def _summary(per_tree, fruits, pts: _Points, opts: CountOptions, cal, lines, off
         "flags": {c[5:]: int(per_tree[c].sum()) for c in flag_cols},
         "by_row": by_row,
         "calibration": cal.as_dict() if cal else None,
-        "calibration_statement": cal.statement() if cal else "Not calibrated: counts are detected (visible) fruit.",
+        "calibration_statement": cal.statement()
+        if cal
+        else "Not calibrated: counts are detected (visible) fruit.",
     }
     if cal:
         s["fruits_calibrated"] = _num(per_tree["n_fruits_calibrated"].sum())
@@ -469,7 +478,9 @@ def _segment_outputs(ws: Workspace) -> tuple[Path, Path]:
             found[p.name] = p
     for name in ("labeled.ply", "instances.parquet"):
         if name not in found or not found[name].is_file():
-            raise InputError(f"workspace {ws.root}: segment output {name} is missing", "rerun `orchard-yield segment`")
+            raise InputError(
+                f"workspace {ws.root}: segment output {name} is missing", "rerun `orchard-yield segment`"
+            )
     return found["labeled.ply"], found["instances.parquet"]
 
 
@@ -551,7 +562,9 @@ def load_count(workspace: str | Path) -> dict[str, Any]:
     ws = Workspace(workspace, create=False)
     m = ws.require("count", " (the report needs per-tree counts)")
     if "per_tree" not in m["outputs"]:
-        raise InputError(f"workspace {ws.root}: count ran without --per-tree", "rerun `orchard-yield count --per-tree`")
+        raise InputError(
+            f"workspace {ws.root}: count ran without --per-tree", "rerun `orchard-yield count --per-tree`"
+        )
     return {
         "per_tree": pd.read_parquet(ws.output("count", "per_tree")),
         "fruits": pd.read_parquet(ws.output("count", "fruits")),

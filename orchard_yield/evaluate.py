@@ -161,15 +161,16 @@ def results_table(report: EvaluationReport):
     """The paper's Table III layout: per sensor mIoU, PQ, PQ_T; then Average mIoU and mPQ (percent)."""
     from rich.table import Table
 
-    t = Table(title=f"{report.split} split — {Path(report.model).name}", title_justify="left")
-    t.add_column("")
-    row = ["model"]
+    t = Table(title=f"{report.split} split (Table III layout, percent)", title_justify="left")
+    t.add_column("\nApproach")
+    row = [Path(report.model).name]
     for s, m in report.per_sensor.items():
-        for k, v in (("mIoU", m.miou), ("PQ", m.pq), ("PQ_T", m.pq_tree)):
-            t.add_column(f"{s}\n{k}", justify="right")
+        for j, (k, v) in enumerate((("mIoU", m.miou), ("PQ", m.pq), ("PQ_T", m.pq_tree))):
+            t.add_column(f"{s if j == 0 else ''}\n{k}", justify="right")
             row.append(_pct(v))
-    for k in ("miou", "mpq"):
-        t.add_column(f"Average\n{'mIoU' if k == 'miou' else 'mPQ'}", justify="right", style="bold")
+    for j, k in enumerate(("miou", "mpq")):
+        t.add_column(f"{'Average' if j == 0 else ''}\n{'mIoU' if k == 'miou' else 'mPQ'}", justify="right",
+                     style="bold")
         row.append(_pct(report.average[k]))
     t.add_row(*row)
     return t

@@ -65,8 +65,10 @@ def min_cluster_sizes(semantic: np.ndarray, xyz: np.ndarray, cfg: PostprocessCon
         ("trunk", trunk, cfg.trunk_radius_m, cfg.min_trunk),
         ("tree", fruit | trunk, cfg.tree_radius_m, cfg.min_tree),
     ):
-        sizes[name] = fixed if fixed is not None else density_min_size(
-            xyz[mask], radius, cfg.density_fraction, cfg.min_size_floor
+        sizes[name] = (
+            fixed
+            if fixed is not None
+            else density_min_size(xyz[mask], radius, cfg.density_fraction, cfg.min_size_floor)
         )
     return sizes
 

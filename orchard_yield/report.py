@@ -91,11 +91,18 @@ def load_batch(path: str | Path) -> tuple[list[Entry], dict[str, Any]]:
     """Entries and settings (title, out) of a batch YAML; paths are relative to the YAML's folder."""
     import yaml
 
+    class _Loader(yaml.SafeLoader):
+        """SafeLoader that leaves dates as text, so a bad date is reported as one (not a crash)."""
+
+    _Loader.yaml_implicit_resolvers = {
+        k: [r for r in v if r[0] != "tag:yaml.org,2002:timestamp"]
+        for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()
+    }
     path = Path(path)
     if not path.is_file():
         raise InputError(f"batch file {path} does not exist", "pass a YAML like pipelines/batch_example.yaml")
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+        doc = yaml.load(path.read_text(encoding="utf-8"), Loader=_Loader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
@@ -103,12 +110,19 @@ def load_batch(path: str | Path) -> tuple[list[Entry], dict[str, Any]]:
     except UnicodeDecodeError:
         raise InputError(f"batch file {path} is not UTF-8 text") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("blocks"), list) or not doc["blocks"]:
-        raise InputError(f"batch file {path} needs a non-empty 'blocks:' list", "see pipelines/batch_example.yaml")
+        raise InputError(
+            f"batch file {path} needs a non-empty 'blocks:' list", "see pipelines/batch_example.yaml"
+        )
     base = path.parent
     entries: list[Entry] = []
     for bi, b in enumerate(doc["blocks"]):
         where = f"{path} blocks[{bi}]"
-        if not isinstance(b, dict) or "block" not in b or not isinstance(b.get("dates"), list) or not b["dates"]:
+        if (
+            not isinstance(b, dict)
+            or "block" not in b
+            or not isinstance(b.get("dates"), list)
+            or not b["dates"]
+        ):
             raise InputError(f"{where} needs 'block:' and a non-empty 'dates:' list")
         block = _check_block(b["block"], where)
         rows = _check_rows(b.get("rows"), where)
@@ -199,7 +213,9 @@ def _write_partition(root: Path, block: str, date: str, df) -> Path:
     tmp = part.with_name(f".{part.name}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    pq.write_table(pa.Table.from_pandas(df.reset_index(drop=True), preserve_index=False), tmp / "part-0.parquet")
+    pq.write_table(
+        pa.Table.from_pandas(df.reset_index(drop=True), preserve_index=False), tmp / "part-0.parquet"
+    )
     old = part.with_name(f".{part.name}.old")
     shutil.rmtree(old, ignore_errors=True)
     if part.exists():
@@ -279,7 +295,7 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
     for ax, b in zip(axes[0], blocks):
         pt = latest[b].data["trees"]
         if len(pt):
-            ox, oy = math.floor(pt["x"].min()), math.floor(pt["y"].min())
+            ox, oy = math.floor(pt["x"].min() / 10) * 10, math.floor(pt["y"].min() / 10) * 10
             sc = ax.scatter(pt["x"] - ox, pt["y"] - oy, c=pt["n_fruits"], cmap="YlOrRd", s=70, edgecolors="#333",
                             linewidths=0.5, vmin=0)  # fmt: skip
             flagged = pt[pt[[c for c in pt.columns if c.startswith("flag_")]].any(axis=1)]
@@ -321,9 +337,13 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
         a1.set_title("Fruits per block by date")
         a2.set_ylabel("mean diameter (mm)")
         a2.set_title("Fruit size by date")
+        import matplotlib.dates as mdates
+
         for a in (a1, a2):
             a.legend(fontsize=8)
-            a.tick_params(axis="x", labelrotation=30)
+            loc = mdates.AutoDateLocator(maxticks=6)
+            a.xaxis.set_major_locator(loc)
+            a.xaxis.set_major_formatter(mdates.ConciseDateFormatter(loc))
         out["dates"] = _png(fig)
     return out
 
@@ -346,7 +366,9 @@ def _table(header: list[str], rows: list[list[Any]], left: int = 1, tid: str = "
                   for i, h in enumerate(header))  # fmt: skip
     body = []
     for r in rows:
-        tds = "".join(f'<td class="l">{_fmt(v)}</td>' if i < left else f"<td>{_fmt(v)}</td>" for i, v in enumerate(r))
+        tds = "".join(
+            f'<td class="l">{_fmt(v)}</td>' if i < left else f"<td>{_fmt(v)}</td>" for i, v in enumerate(r)
+        )
         body.append(f"<tr>{tds}</tr>")
     idattr = f' id="{tid}"' if tid else ""
     return f"<table{idattr}><thead><tr>{ths}</tr></thead><tbody>{''.join(body)}</tbody></table>"
@@ -401,8 +423,10 @@ def render_html(entries: list[Entry], title: str) -> str:
     parts.append(_img("rows", plots["rows"], "fruits per row"))
     # map
     parts.append("<h2>Map of trees</h2>")
-    parts.append('<p class="note">Trunk positions coloured by detected fruit count; blue rings: trees with a quality '
-                 "flag. Axes in metres from the rounded block corner (absolute coordinates in the tables).</p>")
+    parts.append(
+        '<p class="note">Trunk positions coloured by detected fruit count; blue rings: trees with a quality '
+        "flag. Axes in metres from the rounded block corner (absolute coordinates in the tables).</p>"
+    )
     parts.append(_img("map", plots["map"], "map of trees coloured by fruit count"))
     # sizes
     parts.append("<h2>Fruit sizes</h2>")
@@ -436,14 +460,20 @@ def render_html(entries: list[Entry], title: str) -> str:
     for e in es:
         pt = e.data["trees"]
         for _, r in pt[pt["flags"].astype(str) != ""].head(60).iterrows():
-            qrows.append([e.block, e.date, int(r["tree_id"]), int(r["row"]), int(r["n_fruits"]), str(r["flags"])])
+            qrows.append(
+                [e.block, e.date, int(r["tree_id"]), int(r["row"]), int(r["n_fruits"]), str(r["flags"])]
+            )
     if qrows:
-        parts.append(_table(["block", "date", "tree", "row", "fruits", "flags"], qrows, left=2, tid="flag-table"))
+        parts.append(
+            _table(["block", "date", "tree", "row", "fruits", "flags"], qrows, left=2, tid="flag-table")
+        )
     else:
         parts.append("<p>No tree was flagged.</p>")
-    parts.append('<p class="note">border: trunk near the scan edge (tree may be cut); low_points: many fruit with few '
-                 "points (sizes unreliable); orphans_nearby: many fruit not assigned to a tree around it; "
-                 "low_confidence: low segmentation confidence; no_trunk: tree seen only through its fruit.</p>")
+    parts.append(
+        '<p class="note">border: trunk near the scan edge (tree may be cut); low_points: many fruit with few '
+        "points (sizes unreliable); orphans_nearby: many fruit not assigned to a tree around it; "
+        "low_confidence: low segmentation confidence; no_trunk: tree seen only through its fruit.</p>"
+    )
     # sources
     parts.append("<h2>Sources</h2>")
     srows = [[e.block, e.date, str(e.workspace), ", ".join(map(str, e.rows)) if e.rows else "all",
@@ -464,13 +494,17 @@ def _write_report(entries: list[Entry], out: Path, title: str) -> dict[str, Path
     seen: set[tuple[str, str]] = set()
     for e in entries:
         if (e.block, e.date) in seen:
-            raise InputError(f"block {e.block} on {e.date} is listed twice", "give each block one workspace per date")
+            raise InputError(
+                f"block {e.block} on {e.date} is listed twice", "give each block one workspace per date"
+            )
         seen.add((e.block, e.date))
         _load(e)
         e.data["totals"] = _totals(e)
     outs: dict[str, Path] = {}
     for e in entries:
-        outs[f"trees:{e.block}:{e.date}"] = _write_partition(out / "dataset" / "trees", e.block, e.date, e.data["trees"])
+        outs[f"trees:{e.block}:{e.date}"] = _write_partition(
+            out / "dataset" / "trees", e.block, e.date, e.data["trees"]
+        )
         outs[f"fruits:{e.block}:{e.date}"] = _write_partition(
             out / "dataset" / "fruits", e.block, e.date, e.data["fruit_rows"]
         )
@@ -491,7 +525,9 @@ def _write_report(entries: list[Entry], out: Path, title: str) -> dict[str, Path
                                         "rows": e.rows, "totals": e.data["totals"],
                                         "calibration": e.data["summary"].get("calibration")}
                                        for e in sorted(entries, key=lambda e: (e.block, e.date))]}  # fmt: skip
-    atomic_write_json(out / "report.json", json.loads(json.dumps(rep, default=_nan_none), parse_constant=lambda c: None))
+    atomic_write_json(
+        out / "report.json", json.loads(json.dumps(rep, default=_nan_none), parse_constant=lambda c: None)
+    )
     outs["summary"] = out / "report.json"
     atomic_write_text(out / "report.html", render_html(entries, title))
     outs["html"] = out / "report.html"
@@ -507,13 +543,14 @@ def _nan_none(o: Any) -> Any:
 
 
 def run_report(
-    workspaces: list[str | Path] | str | Path | None = None,
+    workspaces: list[str | Path | Entry | dict[str, Any]] | str | Path | None = None,
     out: str | Path | None = None,
     options: ReportOptions | None = None,
     batch: str | Path | None = None,
 ) -> Path:
     """Write the report of ``workspaces`` (or of a ``batch`` YAML, which may also be passed as the
-    first argument) to ``out``; returns the HTML path. One workspace and no ``out``: ``WS/report/``,
+    first argument) to ``out``; returns the HTML path. Each workspace is a path (block and date
+    from its folder name), an :class:`Entry` or a dict ``{block, date, workspace[, rows]}``. One workspace and no ``out``: ``WS/report/``,
     run as a stage (skipped when its count is unchanged)."""
     from .progress import info
 
@@ -535,7 +572,7 @@ def run_report(
             raise InputError(f"batch file {batch} sets no 'out:'", "pass --out DIR")
         title = opts.title or settings.get("title") or "Orchard yield report"
     else:
-        entries = [entry_for_workspace(w) for w in workspaces]
+        entries = [_as_entry(w) for w in workspaces]
         title = opts.title or (f"Orchard yield report — block {entries[0].block}" if len(entries) == 1
                                else "Orchard yield report")  # fmt: skip
     if out is None and len(entries) == 1:
@@ -551,12 +588,31 @@ def run_report(
     return outs["html"]
 
 
+def _as_entry(w: str | Path | Entry | dict[str, Any]) -> Entry:
+    """A workspace path (block/date from its name), an Entry, or {block, date, workspace[, rows]}."""
+    if isinstance(w, Entry):
+        return Entry(_check_block(w.block, str(w.workspace)), _check_date(w.date, str(w.workspace)),
+                     Path(w.workspace).expanduser().absolute(), _check_rows(w.rows, str(w.workspace)))  # fmt: skip
+    if isinstance(w, dict):
+        if "workspace" not in w:
+            raise InputError(f"report entry {w!r} has no 'workspace'")
+        e = entry_for_workspace(w["workspace"])
+        where = str(w["workspace"])
+        return Entry(_check_block(w.get("block", e.block), where), _check_date(w.get("date", e.date), where),
+                     e.workspace, _check_rows(w.get("rows"), where), e.data)  # fmt: skip
+    return entry_for_workspace(w)
+
+
 def _run_as_stage(e: Entry, title: str, opts: ReportOptions) -> Path:
     from .workspace import StageRun, Workspace, run_stage
 
     ws = Workspace(e.workspace, create=False)
     m = ws.require("count")
-    inputs = {name: ws.root / rec["path"] for name, rec in m["outputs"].items() if name in ("per_tree", "fruits", "summary")}
+    inputs = {
+        name: ws.root / rec["path"]
+        for name, rec in m["outputs"].items()
+        if name in ("per_tree", "fruits", "summary")
+    }
 
     def body(run: StageRun) -> dict[str, Path]:
         outs = _write_report([e], run.dir, title)

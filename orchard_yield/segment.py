@@ -2,8 +2,10 @@
 
 Per tile (one resumable unit under ``segment/.work/<key>/units/``): :func:`segment_tile` runs a
 predictor on the tile's points and keeps per-point semantic, confidence and tile-local instance
-and tree ids. Tiles run in this process or in ``--workers`` spawned processes; each tile's result
-depends only on the tile, so any number of workers gives the same bytes. Then
+and tree ids. Tiles run in this process or in ``--workers`` spawned processes, each with
+``threads`` torch threads per tile (CPU float sums depend on the thread count, so it is fixed,
+not derived from the worker count): a tile's result depends only on the tile, and any number of
+workers gives the same bytes. Then
 :func:`orchard_yield.stitch.stitch` streams over the units (one or two at a time) into per-point
 memmaps of N, and the outputs are written from those memmaps in chunks: memory stays bounded by a
 tile plus chunks, whatever the cloud size.
@@ -13,13 +15,14 @@ Outputs in ``WS/segment/`` (docs/workspace.md): ``labeled.ply``, ``labeled.laz``
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -28,7 +31,10 @@ from .errors import InputError
 from .fsutil import atomic_path, atomic_write_json, load_npz, save_npz
 from .labels import APPLE, CLASS_COLORS, LAS_CLASSIFICATION, TRUNK
 from .stitch import TilePos, compact_labels, stitch
-from .workspace import StageRun, Workspace, run_stage
+from .workspace import Plan, StageRun, Workspace, run_stage
+
+if TYPE_CHECKING:
+    from .tiling import TileOptions
 
 STAGE = "segment"
 CODE_VERSION = "1"
@@ -44,6 +50,7 @@ class SegmentOptions(BaseModel):
     model: str | None = Field(None, description="model file (.pt); default: the shipped model")
     device: Literal["auto", "cpu", "cuda"] = "auto"
     workers: int = Field(1, ge=1, le=256, description="tiles segmented in parallel processes")
+    threads: int = Field(1, ge=1, le=256, description="torch CPU threads per tile (part of the result key)")
     min_overlap: float = Field(
         0.5, gt=0, le=1, description="overlap coefficient that merges two tiles' instances"
     )
@@ -53,8 +60,8 @@ class SegmentOptions(BaseModel):
 
     def key_options(self, device: str) -> dict[str, Any]:
         """The options that decide the output bytes (the model file is an input, hashed)."""
-        return {"device": device, "min_overlap": self.min_overlap, "min_shared_points": self.min_shared_points,
-                "preview_points": self.preview_points}  # fmt: skip
+        return {"device": device, "threads": self.threads, "min_overlap": self.min_overlap,
+                "min_shared_points": self.min_shared_points, "preview_points": self.preview_points}  # fmt: skip
 
 
 # ============================================================================ predictors
@@ -178,6 +185,22 @@ def _run_unit(tile_file: str, unit_file: str, meta_file: str, predictor: Predict
             "write": time.perf_counter() - t1}}  # fmt: skip
     atomic_write_json(meta_file, meta)
     return meta
+
+
+@contextlib.contextmanager
+def _torch_threads(threads: int, uses_torch: bool) -> Iterator[None]:
+    """Run the in-process tiles with ``threads`` torch threads, restoring the caller's setting."""
+    if not uses_torch:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _init_worker(threads: int, uses_torch: bool) -> None:
@@ -343,9 +366,9 @@ def run_segment(
     cloud: str | os.PathLike | None = None,
     force: bool = False,
     dry_run: bool = False,
-    tile_options=None,
+    tile_options: TileOptions | None = None,
     predictor: Predictor | None = None,
-):
+) -> Plan | None:
     """Segment the workspace's tiles into ``WS/segment/`` (tiling ``cloud`` first when given).
 
     ``predictor`` replaces the network (anything called like ``predict_tile`` without model/cfg/
@@ -353,6 +376,27 @@ def run_segment(
     from .progress import bar, info
 
     opts = options or SegmentOptions()
+    if cloud is None:
+        _tiles_of(Workspace(workspace, create=False))  # no tiles: say so before looking at the model
+    model_path: Path | None = None
+    if predictor is None:  # check the model before any work: a bad file is one line, exit 2
+        model_path = Path(opts.model) if opts.model else default_model()
+        if not model_path.exists():
+            raise InputError(f"model file {model_path} does not exist",
+                             "pass --model PATH or train one with `orchard-yield train`")  # fmt: skip
+        if model_path.is_dir():
+            raise InputError(f"model {model_path} is a folder; expected a .pt file")
+        device = resolve_device(opts.device)
+        predictor = NetworkPredictor(model_path, device)
+        if not dry_run:
+            predictor.load()  # a foreign, truncated or wrong-class model raises InputError here
+        key_opts = {**opts.key_options(device), "predictor": "network"}
+    else:
+        device = "n/a"
+        key_opts = {
+            **opts.key_options(device),
+            "predictor": str(getattr(predictor, "key", type(predictor).__name__)),
+        }
     if cloud is not None:
         from .tiling import TileOptions, run_tile
 
@@ -364,27 +408,14 @@ def run_segment(
     tile_m, tiles, cloud_info = _tiles_of(ws)
     inputs: dict[str, Any] = {"tiles": [ws.root / tile_m["outputs"]["index"]["path"]]
                               + [ws.root / "tile" / r["file"] for r in tiles]}  # fmt: skip
-    if predictor is None:
-        model_path = Path(opts.model) if opts.model else default_model()
-        if not model_path.exists():
-            raise InputError(f"model file {model_path} does not exist",
-                             "pass --model PATH or train one with `orchard-yield train`")  # fmt: skip
-        if model_path.is_dir():
-            raise InputError(f"model {model_path} is a folder; expected a .pt file")
-        device = resolve_device(opts.device)
+    if model_path is not None:
         inputs["model"] = model_path
-        predictor = NetworkPredictor(model_path, device)
-        if not dry_run:
-            predictor.load()  # a foreign, truncated or wrong-class model fails here, before any work
-        key_opts = {**opts.key_options(device), "predictor": "network"}
-    else:
-        device = "n/a"
-        key_opts = {
-            **opts.key_options(device),
-            "predictor": str(getattr(predictor, "key", type(predictor).__name__)),
-        }
     n_points = int(cloud_info["points"])
     has_rgb = bool(cloud_info.get("has_rgb"))
+    if not has_rgb and isinstance(predictor, NetworkPredictor) and not dry_run:
+        from .progress import warn
+
+        warn("the cloud has no colours: the network sees uniform grey and will segment poorly")
 
     def body(run: StageRun) -> dict[str, Path]:
         t_start = time.perf_counter()
@@ -397,8 +428,9 @@ def run_segment(
             info(f"segment: resuming, {len(tiles) - len(todo)} of {len(tiles)} tiles already done")
         with run.timed("tiles"), bar("segment: tiles", len(tiles)) as b:
             b.advance(len(tiles) - len(todo))
+            todo_set = set(todo)
             for k in range(len(tiles)):
-                if k not in todo:
+                if k not in todo_set:
                     run.log("skip_unit", unit=tiles[k]["tile_id"])
 
             def done(k: int, meta: dict[str, Any]) -> None:
@@ -407,10 +439,11 @@ def run_segment(
 
             workers = min(opts.workers, max(1, len(todo)))
             if workers <= 1:
-                for k in todo:
-                    done(k, _run_unit(tile_files[k], str(units[k]), str(metas[k]), predictor))
+                with _torch_threads(opts.threads, isinstance(predictor, NetworkPredictor)):
+                    for k in todo:
+                        done(k, _run_unit(tile_files[k], str(units[k]), str(metas[k]), predictor))
             else:
-                _run_pool(workers, todo, tile_files, units, metas, predictor, done)
+                _run_pool(workers, opts.threads, todo, tile_files, units, metas, predictor, done)
         unit_points = 0
         for mf in metas:
             meta = json.loads(Path(mf).read_text())
@@ -465,11 +498,10 @@ def run_segment(
     return run_stage(ws, STAGE, inputs, key_opts, body, CODE_VERSION, force=force, dry_run=dry_run)
 
 
-def _run_pool(workers, todo, tile_files, units, metas, predictor, done) -> None:
+def _run_pool(workers, threads, todo, tile_files, units, metas, predictor, done) -> None:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    threads = max(1, (os.cpu_count() or 1) // workers)
     ctx = mp.get_context("spawn")  # fork after torch/OpenMP start-up can deadlock
     with ProcessPoolExecutor(
         workers,
@@ -500,10 +532,13 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
         lo = hi = np.zeros(3)
     n_fin = int(finite.sum())
     stride = max(1, math.ceil(n_fin / opts.preview_points))
-    fin_rank = np.cumsum(finite) - 1  # rank among finite points: preview keeps every stride-th
-    keep = finite & (fin_rank % stride == 0)
+    keep = np.zeros(n, dtype=bool)  # previews keep every stride-th point with coordinates
+    seen = 0
+    for s, e in _chunks(n, chunk):
+        rank = seen + np.cumsum(finite[s:e]) - 1
+        keep[s:e] = finite[s:e] & (rank % stride == 0)
+        seen += int(finite[s:e].sum())
     n_prev = int(keep.sum())
-    del fin_rank
     desc = [("x", "f8"), ("y", "f8"), ("z", "f8")] + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if rgb_mm
             is not None else []) + [("semantic", "i4"), ("instance", "i4"), ("tree", "i4"), ("confidence", "f4")]  # fmt: skip
     pdesc = [("x", "f8"), ("y", "f8"), ("z", "f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),

@@ -114,7 +114,11 @@ def fit_sphere(
     if len(p) == 0:
         return SphereFit(np.full(3, np.nan), float("nan"), False, 0, float("nan"), "empty")
     if len(p) < MIN_POINTS + 2:
-        ext = float(np.clip((p.max(axis=0) - p.min(axis=0)).max() / 2, rmin, rmax)) if len(p) > 1 else (rmin + rmax) / 2
+        ext = (
+            float(np.clip((p.max(axis=0) - p.min(axis=0)).max() / 2, rmin, rmax))
+            if len(p) > 1
+            else (rmin + rmax) / 2
+        )
         return SphereFit(p.mean(axis=0), ext, False, len(p), float("nan"), "too_few_points")
     mu = p.mean(axis=0)
     q = p - mu
@@ -124,7 +128,8 @@ def fit_sphere(
     # the all-points algebraic fit is a candidate too (often right for well-covered fruit)
     c0, r0 = fit_sphere_algebraic(q)
     # all 4-point samples solved at once (batched 3x3 systems)
-    idx = np.stack([rng.choice(len(q), 4, replace=False) for _ in range(iterations)])
+    # a repeated index gives a singular system, dropped below
+    idx = rng.integers(0, len(q), size=(iterations, 4))
     s = q[idx]  # (k, 4, 3)
     a = 2.0 * (s[:, 1:] - s[:, :1])
     b = (s[:, 1:] ** 2).sum(axis=2) - (s[:, :1] ** 2).sum(axis=2)
@@ -159,7 +164,9 @@ def fit_sphere(
             c_init = c0 if np.linalg.norm(c0) < 4 * rmax else c_init
     if len(sel) < MIN_POINTS:
         sel = q
-    c, r, res = _refine(sel, np.asarray(c_init, dtype=np.float64), float(r_init), rmin, rmax, tolerance, prior_weight)
+    c, r, res = _refine(
+        sel, np.asarray(c_init, dtype=np.float64), float(r_init), rmin, rmax, tolerance, prior_weight
+    )
     all_res = np.abs(np.linalg.norm(q - c, axis=1) - r)
     inl = all_res < tolerance
     rms = float(np.sqrt(np.mean(all_res[inl] ** 2))) if inl.any() else float("nan")

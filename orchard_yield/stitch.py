@@ -92,9 +92,10 @@ def match_labels(
     both = (la > 0) & (lb > 0)
     if not both.any():
         return np.zeros((0, 2), dtype=np.int64)
-    pairs, n_ab = np.unique(np.stack([la[both], lb[both]], axis=1), axis=0, return_counts=True)
+    width = int(lb.max()) + 1
+    keys, n_ab = np.unique(la[both] * width + lb[both], return_counts=True)  # 1-D keys: much faster than axis=0
     keep = []
-    for (a, b), n in zip(pairs.tolist(), n_ab.tolist()):
+    for (a, b), n in zip(zip((keys // width).tolist(), (keys % width).tolist()), n_ab.tolist()):
         if n >= min_points and n / min(na[a], nb[b]) >= min_overlap:
             keep.append((a, b))
     return np.array(keep, dtype=np.int64).reshape(-1, 2)

@@ -179,21 +179,14 @@ def load_tile(path: Path, max_points: int | None, seed: int) -> PointCloud:
 
 def class_weights(tiles: list[PointCloud]) -> np.ndarray:
     """``w_k = total / count_k`` over the labelled (non-void) training points; void and absent classes 1."""
+    from .nn.losses import class_weights_from_counts
+
     counts = np.zeros(NUM_CLASSES, dtype=np.int64)
     for c in tiles:
         counts += np.bincount(c.fields["semantic"], minlength=NUM_CLASSES)[:NUM_CLASSES]
-    total = counts[1:].sum()
-    if total == 0:
-        raise InputError("the training tiles hold no labelled (non-void) points")
-    w = np.ones(NUM_CLASSES)
-    present = counts > 0
-    present[0] = False
-    w[present] = total / counts[present]
-    return w
-
-
-def count_classes(paths: list[Path], max_points: int | None, seed: int) -> np.ndarray:
-    return class_weights([load_tile(p, max_points, seed) for p in paths])
+    if counts[1:].sum() == 0:
+        raise InputError("the training tiles hold no labelled (non-void) points", "check the semantic field")
+    return class_weights_from_counts(counts)
 
 
 # ----------------------------------------------------------------------------- checkpoints

@@ -75,7 +75,6 @@ class Workspace:
                 raise InputError(f"workspace {self.root} was written by a newer orchard-yield (format {fmt})")
         elif create:
             atomic_write_json(meta, {"format": WORKSPACE_FORMAT, "created": _now(), "created_by": __version__})
-        self._lock_depth = 0
         self._hash_cache: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ paths
@@ -152,12 +151,13 @@ class Workspace:
     @contextlib.contextmanager
     def lock(self, command: str = "") -> Iterator[None]:
         """Hold the workspace lock (re-entrant within a process; a dead holder's lock is taken over)."""
-        if self._lock_depth:
-            self._lock_depth += 1
+        key = str(self.root)
+        if _HELD.get(key):
+            _HELD[key] += 1
             try:
                 yield
             finally:
-                self._lock_depth -= 1
+                _HELD[key] -= 1
             return
         path = self.root / ".lock"
         me = {"pid": os.getpid(), "host": socket.gethostname(), "started": _now(),
@@ -171,9 +171,9 @@ class Workspace:
                     pid, host = int(other["pid"]), str(other["host"])
                 except (OSError, ValueError, KeyError, TypeError):
                     other, pid, host = {}, -1, socket.gethostname()
-                if host == socket.gethostname() and (pid <= 0 or not _pid_alive(pid)) or pid == os.getpid():
+                if host == socket.gethostname() and (pid <= 0 or pid == os.getpid() or not _pid_alive(pid)):
                     with contextlib.suppress(FileNotFoundError):
-                        path.unlink()  # stale lock of a dead process
+                        path.unlink()  # stale lock of a dead process (or of this process's earlier life)
                     continue
                 raise WorkspaceLockedError(
                     f"workspace {self.root} is in use by process {pid} on {host} "
@@ -185,13 +185,16 @@ class Workspace:
             break
         else:
             raise WorkspaceLockedError(f"could not take the lock of workspace {self.root}")
-        self._lock_depth = 1
+        _HELD[key] = 1
         try:
             yield
         finally:
-            self._lock_depth = 0
+            _HELD.pop(key, None)
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
+
+
+_HELD: dict[str, int] = {}  # workspace root → lock depth held by this process
 
 
 # ============================================================================ stage runtime

@@ -44,7 +44,9 @@ def make_scene(seed: int = 0):
         conf.append(np.clip(c + rng.normal(scale=0.03, size=len(p)), 0, 1))
 
     # ground
-    g = np.column_stack([rng.uniform(-1.5, 6.3, 6000), rng.uniform(-2.0, 5.5, 6000), rng.normal(0, 0.01, 6000)])
+    g = np.column_stack(
+        [rng.uniform(-1.5, 6.3, 6000), rng.uniform(-2.0, 5.5, 6000), rng.normal(0, 0.01, 6000)]
+    )
     add(g, GROUND)
     fid, tid = 1000, 0
     for r, y0 in enumerate(ROW_Y):
@@ -278,9 +280,9 @@ def test_count_with_calibration(tmp_path, counted, scene):
     sample = pt.iloc[[0, 2, 4, 6, 8]]
     hand = tmp_path / "hand.csv"
     # by position (absolute), hand counts 1.4× the detections
-    pd.DataFrame({"x": sample["x"] + 0.1, "y": sample["y"], "hand_count": (sample["n_fruits"] * 1.4).round()}).to_csv(
-        hand, index=False
-    )
+    pd.DataFrame(
+        {"x": sample["x"] + 0.1, "y": sample["y"], "hand_count": (sample["n_fruits"] * 1.4).round()}
+    ).to_csv(hand, index=False)
     ws = tmp_path / "ws"
     xyz, fields, *_ = scene
     write_segment(ws, xyz, fields)
@@ -325,7 +327,9 @@ def test_count_cli_end_to_end(tmp_path, scene):
     assert r.returncode == 0, r.stderr
     s = json.loads((ws / "count" / "summary.json").read_text())
     assert s["density_g_cm3"] == 0.85 and s["trees"] == 10
-    r = run_cli("count", "-w", ws, "--per-tree", "--density", "0.85", "--dry-run", env={"ORCHARD_YIELD_QUIET": "0"})
+    r = run_cli(
+        "count", "-w", ws, "--per-tree", "--density", "0.85", "--dry-run", env={"ORCHARD_YIELD_QUIET": "0"}
+    )
     assert r.returncode == 0 and "would skip" in r.stderr
 
 
@@ -362,9 +366,13 @@ def test_counts_on_synth_ground_truth(tmp_path):
     res = {"trees": len(m), "visible_apples": int(m["visible"].sum()), "counted": int(m["n_fruits"].sum()),
            "mae": mae, "mape_percent": mape}  # fmt: skip
     if "trunk_base_x" in m:
-        res["trunk_base_error_m"] = float(np.hypot(m["x"] - m["trunk_base_x"], m["y"] - m["trunk_base_y"]).max())
+        res["trunk_base_error_m"] = float(
+            np.hypot(m["x"] - m["trunk_base_x"], m["y"] - m["trunk_base_y"]).max()
+        )
     if "mean_apple_diameter_m" in m:
-        res["diameter_mean_error_mm"] = float((m["diameter_mean_mm"] - m["mean_apple_diameter_m"] * 1000).abs().max())
+        res["diameter_mean_error_mm"] = float(
+            (m["diameter_mean_mm"] - m["mean_apple_diameter_m"] * 1000).abs().max()
+        )
     sys.stderr.write(f"\nsynth TLS seed 0: {json.dumps(res)}\n")
     (Path(os.environ.get("COUNT_BENCH_OUT", tmp_path)) / "count_synth.json").write_text(json.dumps(res))
     assert len(m) >= 2 and mae <= 0.5 and mape <= 2.0

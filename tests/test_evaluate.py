@@ -129,3 +129,28 @@ def test_missing_model_is_a_clear_cli_error(root, tmp_path):
     res = CliRunner().invoke(app, ["evaluate", "--data", str(data), "--model", str(tmp_path / "none.pt")])
     assert res.exit_code == 2
     assert "none.pt" in res.output and "Traceback" not in res.output
+
+
+def test_cli_evaluates_a_saved_model_end_to_end(root, tmp_path):
+    torch = pytest.importorskip("torch")
+    from typer.testing import CliRunner
+
+    from orchard_yield.cli import app
+    from orchard_yield.nn.config import ModelConfig
+    from orchard_yield.nn.inference import save_model
+    from orchard_yield.nn.model import HAPT3D
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(width=0.125, stem_kernel=3, voxel_size=0.2)
+    save_model(tmp_path / "m.pt", HAPT3D(cfg), cfg)
+    data, _ = root
+    out = tmp_path / "ev"
+    res = CliRunner().invoke(app, ["evaluate", "--data", str(data), "--split", "test", "--model",
+                                   str(tmp_path / "m.pt"), "--out", str(out), "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    assert "Average" in res.output and "UAV" in res.output
+    js = json.loads((out / "evaluation.json").read_text())
+    assert set(js["per_sensor"]) == {"TLS", "UAV"}
+    for m in js["per_sensor"].values():
+        assert 0.0 <= m["miou"] <= 1.0 and 0.0 <= m["pq"] <= 1.0 and 0.0 <= m["pq_tree"] <= 1.0
+    assert js["all_tiles"]["n_tiles"] == 3

@@ -45,7 +45,9 @@ def test_lovasz_extension_matches_set_function_on_binary_vectors():
     for bits in itertools.product([0, 1], repeat=5):
         m = np.array(bits, float)
         ours = float(lovasz_binary(torch.tensor(m), torch.tensor(g)))
-        assert ours == pytest.approx(_jaccard_loss(set(np.flatnonzero(m).tolist()), set(np.flatnonzero(g).tolist())))
+        assert ours == pytest.approx(
+            _jaccard_loss(set(np.flatnonzero(m).tolist()), set(np.flatnonzero(g).tolist()))
+        )
 
 
 def _scene(seed: int = 0):
@@ -100,7 +102,11 @@ def test_cross_entropy_ignores_void_and_divides_by_weight_sum():
     logits = torch.randn(5, 6, dtype=torch.float64)
     sem = torch.tensor([0, 1, 3, 3, 4])
     w = torch.tensor([1.0, 2.0, 1.0, 5.0, 7.0, 1.0], dtype=torch.float64)
-    b = {"semantic": sem, "instance": torch.zeros(5, dtype=torch.long), "tree": torch.zeros(5, dtype=torch.long)}
+    b = {
+        "semantic": sem,
+        "instance": torch.zeros(5, dtype=torch.long),
+        "tree": torch.zeros(5, dtype=torch.long),
+    }
     out = {"semantic_logits": logits, "inst_embed": torch.zeros(5, 3), "tree_embed": torch.zeros(5, 3)}
     _, parts = hapt3d_loss(out, b, w)
     lp = torch.log_softmax(logits, 1)
@@ -129,7 +135,15 @@ def test_gradients_reach_every_decoder():
     total, parts = hapt3d_loss(out, b)
     assert torch.isfinite(total) and parts["instance"] > 0 and parts["tree"] > 0
     total.backward()
-    for name in ("encoder", "sem_decoder", "tree_decoder", "inst_decoder", "sem_head", "tree_head", "inst_head"):
+    for name in (
+        "encoder",
+        "sem_decoder",
+        "tree_decoder",
+        "inst_decoder",
+        "sem_head",
+        "tree_head",
+        "inst_head",
+    ):
         grads = [p.grad for p in getattr(model, name).parameters()]
         assert all(g is not None for g in grads), name
         assert sum(float(g.abs().sum()) for g in grads) > 0, name

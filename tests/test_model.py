@@ -134,7 +134,7 @@ def test_checkpoint_roundtrip_errors_and_predict(tmp_path):
     torch.manual_seed(1)
     model = HAPT3D(cfg)
     path = tmp_path / "m.pt"
-    save_model(path, model, cfg, {"epoch": 3, "note": "tiny"})
+    save_model(path, model, cfg, {"epoch": np.int64(3), "note": "tiny", "miou": [np.float32(0.5)]})
     m2, cfg2, meta = load_model(path)
     assert cfg2 == cfg and meta["extra"]["epoch"] == 3
     for k, v in model.state_dict().items():

@@ -70,7 +70,9 @@ def test_semantic_consistency_splits_mixed_cluster():
     ap = np.flatnonzero(sem == APPLE)[:5]
     sem2 = sem.copy()
     sem2[ap] = TRUNK  # predicted trunk, embedded with the apple
-    pi, _, _ = cluster_instances(sem2, ie, te, xyz, PostprocessConfig(min_fruit=20, min_trunk=40, min_tree=100))
+    pi, _, _ = cluster_instances(
+        sem2, ie, te, xyz, PostprocessConfig(min_fruit=20, min_trunk=40, min_tree=100)
+    )
     assert not set(pi[ap]) & set(pi[sem2 == APPLE])
 
 

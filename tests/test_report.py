@@ -61,15 +61,25 @@ def test_report_dataset_csv_html_idempotent(blocks, tmp_path):
     assert len(trees) == 30 and np.array_equal(got["n_fruits"].to_numpy(), pt["n_fruits"].to_numpy())
     assert np.allclose(got["x"], pt["x"], rtol=0, atol=0) and got["x"].dtype == np.float64
     csv = pd.read_csv(out / "csv" / "blockA.csv")
-    assert list(csv.columns[:2]) == ["block", "date"] and sorted(csv.date.unique()) == ["2026-07-15", "2026-08-20"]
+    assert list(csv.columns[:2]) == ["block", "date"] and sorted(csv.date.unique()) == [
+        "2026-07-15",
+        "2026-08-20",
+    ]
     yt = pd.read_csv(out / "yield_table.csv")
     assert yt.set_index(["block", "date"]).loc[("blockB", "2026-08-20"), "trees"] == 10
     assert yt.loc[yt.calibrated, "date"].tolist() == ["2026-08-20"]
     text = html_path.read_text()
     for pid in ("blocks", "rows", "map", "sizes", "dates"):
-        assert re.search(rf'<img class="plot" id="plot-{pid}"[^>]+src="data:image/png;base64,[A-Za-z0-9+/=]{{2000,}}"', text)
+        assert re.search(
+            rf'<img class="plot" id="plot-{pid}"[^>]+src="data:image/png;base64,[A-Za-z0-9+/=]{{2000,}}"',
+            text,
+        )
     assert "http://" not in text and "https://" not in text and "<script" not in text  # self-contained
-    assert "calibrated with 4 hand-counted trees" in text and 'id="yield-table"' in text and 'id="row-table"' in text
+    assert (
+        "calibrated with 4 hand-counted trees" in text
+        and 'id="yield-table"' in text
+        and 'id="row-table"' in text
+    )
     # rerun: same bytes, no duplicated rows
     before = _files(out)
     run_report([blocks["a1"], blocks["a2"], blocks["b"]], out)
@@ -93,12 +103,12 @@ blocks:
   - block: North
     rows: [2]
     dates:
-      - {{date: 2026-07-15, workspace: {blocks['a1'].name}}}
-      - {{date: 2026-08-20, workspace: {blocks['a2'].name}}}
+      - {{date: 2026-07-15, workspace: {blocks["a1"].name}}}
+      - {{date: 2026-08-20, workspace: {blocks["a2"].name}}}
   - block: South
     dates:
       - date: 2026-08-21
-        workspace: {blocks['b']}
+        workspace: {blocks["b"]}
 """)
     r = run_cli("report", "--batch", y)
     assert r.returncode == 0, r.stderr
@@ -109,8 +119,24 @@ blocks:
     text = (out / "report.html").read_text()
     assert "<title>Test farm 2026</title>" in text and 'id="date-table"' in text
     # --out overrides the file's out
-    r = run_cli("report", "--batch", y, "--out", tmp_path / "o2")
-    assert r.returncode == 0 and (tmp_path / "o2" / "report.html").exists()
+    from orchard_yield.report import run_report
+
+    assert run_report(y, tmp_path / "o2") == tmp_path / "o2" / "report.html"
+    assert (
+        _files(tmp_path / "o2")["dataset/trees/block=South/date=2026-08-21/part-0.parquet"]
+        == (out / "dataset/trees/block=South/date=2026-08-21/part-0.parquet").read_bytes()
+    )
+
+
+def test_report_entries_as_dicts(blocks, tmp_path):
+    from orchard_yield.report import Entry, read_dataset, run_report
+
+    run_report([{"block": "N", "date": "2026-09-01", "workspace": blocks["a1"], "rows": [1]},
+                Entry("S", "2026-09-02", blocks["b"])], tmp_path / "r")  # fmt: skip
+    t = read_dataset(tmp_path / "r", "trees")
+    assert sorted(map(tuple, t[["block", "date"]].drop_duplicates().astype(str).values)) == [
+        ("N", "2026-09-01"), ("S", "2026-09-02")]  # fmt: skip
+    assert set(t.loc[t.block == "N", "row"]) == {1}
 
 
 def test_report_single_workspace_is_a_stage(blocks):

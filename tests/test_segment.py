@@ -221,7 +221,16 @@ def test_bad_model_files_exit_2(tiled_ws, tmp_path) -> None:
     trunc = tmp_path / "trunc.pt"
     trunc.write_bytes(model.read_bytes()[: model.stat().st_size // 2])
     res = r.invoke(app, ["segment", "-w", str(tiled_ws), "--model", str(trunc), "--device", "cpu"])
-    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert res.exit_code == 2 and "truncated" in res.output and "Traceback" not in res.output
+    import torch
+
+    obj = torch.load(model, weights_only=True)
+    obj["classes"] = ["void", "ground", "leaf"]
+    other = tmp_path / "other.pt"
+    torch.save(obj, other)
+    res = r.invoke(app, ["segment", "-w", str(tiled_ws), "--model", str(other), "--device", "cpu"])
+    assert res.exit_code == 2 and "classes" in res.output and "Traceback" not in res.output
+    assert not (tiled_ws / "segment" / "manifest.json").exists()
 
 
 def _small_model(path: Path) -> Path:
@@ -238,8 +247,8 @@ def _small_model(path: Path) -> Path:
     return path
 
 
-@pytest.mark.skipif(not HAS_NN, reason="orchard_yield.nn.inference not built yet")
-def test_network_end_to_end_and_workers_identical(tmp_path) -> None:
+def _network_run(tmp_path: Path) -> tuple[Path, Path, Path, PointCloud]:
+    """Tile and segment a 6000-point scene with the small model through the CLI."""
     c = make_scene()
     keep = np.random.default_rng(0).permutation(len(c))[:6000]
     small = c.subset(np.sort(keep))
@@ -252,13 +261,29 @@ def test_network_end_to_end_and_workers_identical(tmp_path) -> None:
     assert res.exit_code == 0, res.output
     res = r.invoke(app, ["segment", "-w", str(ws), "--model", str(model), "--device", "cpu"])
     assert res.exit_code == 0, res.output
+    return path, model, ws, small
+
+
+@pytest.mark.skipif(not HAS_NN, reason="orchard_yield.nn.inference not built yet")
+def test_network_end_to_end(tmp_path) -> None:
+    _, _, ws, small = _network_run(tmp_path)
     assert json.loads((ws / "segment" / "manifest.json").read_text())["extra"]["points_per_s"] > 0
     out = read_cloud(ws / "segment" / "labeled.ply")
     assert len(out) == len(small)
     assert np.allclose(out.absolute, small.absolute, atol=1e-9)
     assert set(np.unique(out.fields["semantic"]).tolist()) <= {1, 2, 3, 4, 5}
     assert np.all((out.fields["confidence"] > 0) & (out.fields["confidence"] <= 1))
+    df = pd.read_parquet(ws / "segment" / "instances.parquet")
+    assert set(df["kind"]) <= {"apple", "trunk"}
+
+
+@pytest.mark.slow  # two spawned workers each import torch and JIT-compile the clustering (~30 s here)
+@pytest.mark.skipif(not HAS_NN, reason="orchard_yield.nn.inference not built yet")
+def test_network_workers_give_identical_bytes(tmp_path) -> None:
+    path, model, ws, _ = _network_run(tmp_path)
     ws2 = tmp_path / "ws2"
-    run_segment(ws2, SegmentOptions(model=str(model), device="cpu", workers=2), cloud=path, tile_options=TILES)
+    run_segment(
+        ws2, SegmentOptions(model=str(model), device="cpu", workers=2), cloud=path, tile_options=TILES
+    )
     for n in OUTPUTS:
         assert (ws2 / "segment" / n).read_bytes() == (ws / "segment" / n).read_bytes(), n

@@ -130,7 +130,12 @@ def test_strided_transposed_chain_matches_dense():
     ref = d[0, :, idx[:, 0], idx[:, 1], idx[:, 2]].t()
 
     xs = x.clone().requires_grad_(True)
-    mods = [SparseConv(3, 5, 2, stride=2), SparseConv(5, 5, 3), SparseConv(5, 4, 2), SparseConvTranspose(4, 2)]
+    mods = [
+        SparseConv(3, 5, 2, stride=2),
+        SparseConv(5, 5, 3),
+        SparseConv(5, 4, 2),
+        SparseConvTranspose(4, 2),
+    ]
     mods = [m.double() for m in mods]
     with torch.no_grad():
         mods[0].weight.copy_(_to_sparse_w(wdn))

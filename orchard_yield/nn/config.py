@@ -71,7 +71,9 @@ def load_model_config(path: str | os.PathLike) -> ModelConfig:
 
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"model config {p} does not exist", "pass a file such as configs/model/hapt3d_cpu.yaml")
+        raise InputError(
+            f"model config {p} does not exist", "pass a file such as configs/model/hapt3d_cpu.yaml"
+        )
     try:
         data = yaml.safe_load(p.read_text()) or {}
         return ModelConfig.model_validate(data)

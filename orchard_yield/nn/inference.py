@@ -29,6 +29,21 @@ def default_model_path() -> Path:
     return Path(__file__).resolve().parents[1] / "models" / "default.pt"
 
 
+def _plain(v: Any) -> Any:
+    """Numpy scalars/arrays and paths -> plain Python, so ``torch.load(weights_only=True)`` accepts them."""
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
 def save_model(path: str | os.PathLike, model: HAPT3D, cfg: ModelConfig, extra: dict | None = None) -> None:
     """Atomically write a checkpoint dict loadable with ``torch.load(weights_only=True)``. ``extra`` must hold
     plain Python values (numbers, strings, lists, dicts) or tensors."""
@@ -39,19 +54,23 @@ def save_model(path: str | os.PathLike, model: HAPT3D, cfg: ModelConfig, extra: 
         "config": cfg.model_dump(mode="json"),
         "state_dict": state,
         "classes": list(CLASS_NAMES),
-        "extra": dict(extra or {}),
+        "extra": _plain(dict(extra or {})),
     }
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save(obj, tmp)
 
 
-def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[HAPT3D, ModelConfig, dict]:
+def load_model(
+    path: str | os.PathLike, device: str | torch.device = "cpu"
+) -> tuple[HAPT3D, ModelConfig, dict]:
     """(model in eval mode on ``device``, its config, meta {"extra", "format_version", "path"}).
 
     Raises InputError (one line) for a missing, truncated, foreign or wrong-classes file."""
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"model file {p} does not exist", "train one with `orchard-yield train` or pass --model")
+        raise InputError(
+            f"model file {p} does not exist", "train one with `orchard-yield train` or pass --model"
+        )
     if str(device).startswith("cuda") and not torch.cuda.is_available():
         raise InputError(f"device {device} requested but CUDA is not available", "use --device cpu")
     try:
@@ -60,7 +79,9 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
         reason = str(e).splitlines()[0][:120] if str(e) else type(e).__name__
         raise InputError(f"model file {p} is truncated or not a torch checkpoint ({reason})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
-        raise InputError(f"{p} is not an orchard-yield HAPT3D model", "pass a file written by `orchard-yield train`")
+        raise InputError(
+            f"{p} is not an orchard-yield HAPT3D model", "pass a file written by `orchard-yield train`"
+        )
     if int(obj.get("format_version", 0)) > FORMAT_VERSION:
         raise InputError(
             f"{p} has model format version {obj.get('format_version')}, this program reads <= {FORMAT_VERSION}",
@@ -74,7 +95,9 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
         model = HAPT3D(cfg)
         model.load_state_dict(obj["state_dict"])
     except Exception as e:  # pydantic ValidationError, missing/unexpected/mis-shaped tensors
-        raise InputError(f"{p} has an inconsistent config or weights: {str(e).splitlines()[0][:160]}") from None
+        raise InputError(
+            f"{p} has an inconsistent config or weights: {str(e).splitlines()[0][:160]}"
+        ) from None
     model.to(device).eval()
     meta = {"extra": obj.get("extra", {}), "format_version": obj["format_version"], "path": str(p)}
     return model, cfg, meta

@@ -89,7 +89,9 @@ _FUSION = {
 class Decoder(nn.Module):
     """Four levels of [transposed conv k2 s2 + BN + ReLU = "up", concatenation, BasicBlock]."""
 
-    def __init__(self, cfg: ModelConfig, enc: Encoder, fusion: tuple[str, ...], sibling_ups: list[int]) -> None:
+    def __init__(
+        self, cfg: ModelConfig, enc: Encoder, fusion: tuple[str, ...], sibling_ups: list[int]
+    ) -> None:
         super().__init__()
         ch, m = cfg.channels, cfg.bn_momentum
         self.fusion = fusion
@@ -154,8 +156,14 @@ class HAPT3D(nn.Module):
         coords = torch.as_tensor(self._get(batch, "coords")).to(p.device)
         feats = torch.as_tensor(self._get(batch, "feats")).to(device=p.device, dtype=p.dtype)
         pos = torch.as_tensor(self._get(batch, "positions")).to(device=p.device, dtype=p.dtype)
-        cache = getattr(batch, "kernel_maps", None) if not isinstance(batch, dict) else batch.get("kernel_maps")
-        if not isinstance(cache, KernelMapCache) or cache.device != p.device or cache.sets[1].n != len(coords):
+        cache = (
+            getattr(batch, "kernel_maps", None) if not isinstance(batch, dict) else batch.get("kernel_maps")
+        )
+        if (
+            not isinstance(cache, KernelMapCache)
+            or cache.device != p.device
+            or cache.sets[1].n != len(coords)
+        ):
             cache = KernelMapCache(coords)
             if not isinstance(batch, dict) and hasattr(batch, "kernel_maps"):
                 batch.kernel_maps = cache

@@ -74,7 +74,9 @@ def normalisation(
     else:
         gz = robust_ground_z(z, cfg.ground_percentile) if ground_z is None else float(ground_z)
         band = z <= gz + GROUND_BAND_M
-        centre = np.array([*xyz[band, :2].mean(axis=0), gz]) if band.any() else np.array([*xyz[:, :2].mean(0), gz])
+        centre = (
+            np.array([*xyz[band, :2].mean(axis=0), gz]) if band.any() else np.array([*xyz[:, :2].mean(0), gz])
+        )
     scale = float(z.max() - z.min())
     if not scale > 1e-6:
         scale = 1.0

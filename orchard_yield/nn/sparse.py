@@ -49,7 +49,9 @@ def pack_keys(coords: torch.Tensor) -> torch.Tensor:
     if c.numel():
         lo, hi = int(c.min()), int(c.max())
         if lo < -_OFF + _MARGIN or hi >= _OFF - _MARGIN:
-            raise ValueError(f"voxel coordinates out of range [{-_OFF + _MARGIN}, {_OFF - _MARGIN}): {lo}..{hi}")
+            raise ValueError(
+                f"voxel coordinates out of range [{-_OFF + _MARGIN}, {_OFF - _MARGIN}): {lo}..{hi}"
+            )
     c = c + _OFF
     return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
 
@@ -59,6 +61,10 @@ def unpack_keys(keys: torch.Tensor) -> torch.Tensor:
     y = (keys >> _BITS) & _MASK
     z = keys & _MASK
     return torch.stack([x, y, z], 1) - _OFF
+
+
+def _index_dtype(n: int) -> torch.dtype:
+    return torch.int32 if n < (1 << 31) - 1 else torch.int64
 
 
 def kernel_offsets(kernel: int) -> list[tuple[int, int, int]]:
@@ -149,8 +155,8 @@ class KernelMapCache:
         coarse = CoordSet(unpack_keys(ukeys), ukeys, ukeys, None)
         bits = torch.div(fine.coords - pc, stride, rounding_mode="floor")
         off = bits[:, 0] * 4 + bits[:, 1] * 2 + bits[:, 2]
-        children = torch.full((coarse.n, 8), fine.n, dtype=torch.int64, device=self.device)
-        children[inv, off] = torch.arange(fine.n, device=self.device)
+        children = torch.full((coarse.n, 8), fine.n, dtype=_index_dtype(fine.n), device=self.device)
+        children[inv, off] = torch.arange(fine.n, dtype=children.dtype, device=self.device)
         self.sets[s2] = coarse
         pm = ParentMap(inv, off, children)
         self.parents[stride] = pm
@@ -163,42 +169,54 @@ class KernelMapCache:
             return self.tables[key]
         cs = self.coord_set(stride)
         offs = kernel_offsets(kernel)
-        cols: list[torch.Tensor] = []
-        if cs.order is None and cs.n:
-            # Sorted rows: one search per (dx, dy) column, then walk dz (keys unique, z fastest).
-            sk, n = cs.sorted_keys, cs.n
-            for i in range(0, len(offs), kernel):
-                q = sk + _offset_delta(offs[i], stride)
-                pos = torch.searchsorted(sk, q)
+        n, kk = cs.n, len(offs)
+        # int32 rows halve the table's memory and the gathers' index traffic (index_select takes int32).
+        cols = torch.empty((kk, n), dtype=_index_dtype(n), device=self.device)  # column-major while building
+        if cs.order is None and n:
+            # Sorted rows: one search per (dx, dy) column, then walk dz: keys are unique integers sorted with z
+            # fastest and no key lies between q and q + stride, so the next position is pos + [found].
+            # Odd kernels are symmetric: offset -d is the inverse map of +d, so only half is searched.
+            skp = torch.cat([cs.sorted_keys, cs.sorted_keys.new_tensor([torch.iinfo(torch.int64).max])])
+            sentinel = torch.full((n,), n, dtype=cols.dtype, device=self.device)
+            n_cols = kernel * kernel
+            last_col = n_cols // 2 if kernel % 2 else n_cols - 1
+            for c in range(last_col + 1):
+                q = skp[:n] + _offset_delta(offs[c * kernel], stride)
+                pos = torch.searchsorted(skp[:n], q, out_int32=cols.dtype == torch.int32)
                 for j in range(kernel):
                     if j:
-                        hit = sk[pos.clamp(max=n - 1)] == q
-                        pos = pos + (hit & (pos < n)).to(pos.dtype)
+                        pos = pos + found  # noqa: F821 - set in the previous step
                         q = q + stride
-                    p = pos.clamp(max=n - 1)
-                    found = (sk[p] == q) & (pos < n)
-                    cols.append(torch.where(found, p, torch.full_like(p, n)))
+                    found = skp[pos] == q
+                    torch.where(found, pos, sentinel, out=cols[c * kernel + j])
+            if kernel % 2:
+                rows = torch.arange(n, dtype=cols.dtype, device=self.device)
+                inv = torch.empty(n + 1, dtype=cols.dtype, device=self.device)
+                for o in range((last_col + 1) * kernel, kk):
+                    inv.fill_(n)
+                    inv.scatter_(0, cols[kk - 1 - o].long(), rows)  # invalid sources land in the dummy slot n
+                    cols[o].copy_(inv[:n])
         else:
-            for off in offs:
-                cols.append(cs.lookup(cs.keys + _offset_delta(off, stride)))
-        t = torch.stack(cols, 1) if cols else torch.empty((cs.n, len(offs)), dtype=torch.int64)
+            for o, off in enumerate(offs):
+                cols[o] = cs.lookup(cs.keys + _offset_delta(off, stride))
+        t = cols.t().contiguous()
         self.tables[key] = t
         return t
 
-    def reverse_table(self, stride: int, kernel: int) -> torch.Tensor:
-        """Table of the transposed map (input row -> output row per offset). Odd kernels: mirrored columns."""
+    def reverse_table(self, stride: int, kernel: int) -> torch.Tensor | None:
+        """Table of the transposed map (input row -> output row per offset) for even kernels; ``None`` for
+        odd kernels, whose transposed map is the table itself with mirrored offsets (flip the weights)."""
+        if kernel % 2 == 1:
+            return None
         key = (stride, kernel)
         if key not in self.rev_tables:
             t = self.table(stride, kernel)
-            if kernel % 2 == 1:
-                r = t.flip(1)
-            else:
-                n = t.shape[0]
-                r = torch.full_like(t, n)
-                rows = torch.arange(n, device=t.device)
-                for k in range(t.shape[1]):
-                    valid = t[:, k] < n
-                    r[t[valid, k], k] = rows[valid]
+            n = t.shape[0]
+            r = torch.full((n + 1, t.shape[1]), n, dtype=t.dtype, device=t.device)
+            rows = torch.arange(n, dtype=t.dtype, device=t.device)
+            for k in range(t.shape[1]):
+                r[:, k].scatter_(0, t[:, k].long(), rows)  # sentinel sources land in the dummy row n
+            r = r[:n].contiguous()
             self.rev_tables[key] = r
         return self.rev_tables[key]
 
@@ -238,9 +256,10 @@ def gather_t_mm(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> torch.
     """``sum_i gather(x, table)[i]^T g[i]`` -> ``(K*C_in, C_out)``: the weight gradient of ``gather_mm``."""
     n_out, k = table.shape
     c_in = x.shape[1]
-    acc = x.new_zeros((k * c_in, g.shape[1]))
+    # Accumulated as g^T @ gathered (C_out, K*C_in): measured ~1.6x faster than gathered^T @ g with MKL.
+    acc = x.new_zeros((g.shape[1], k * c_in))
     if n_out == 0:
-        return acc
+        return acc.t().contiguous()
     xp = _pad(x)
     rows = _chunk_rows(k, c_in)
     buf = x.new_empty((min(rows, n_out) * k, c_in))
@@ -249,8 +268,8 @@ def gather_t_mm(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> torch.
         idx = table[s:e].reshape(-1)
         b = buf[: idx.numel()]
         torch.index_select(xp, 0, idx, out=b)
-        acc.addmm_(b.view(e - s, k * c_in).t(), g[s:e])
-    return acc
+        acc.addmm_(g[s:e].t(), b.view(e - s, k * c_in))
+    return acc.t().contiguous()
 
 
 def pick_mm(x: torch.Tensor, w: torch.Tensor, src: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
@@ -277,7 +296,10 @@ class _SubmConv(torch.autograd.Function):
         g = g.contiguous()
         gx = gw = None
         if ctx.needs_input_grad[0]:
-            gx = gather_mm(g, ctx.rev_table, w.transpose(1, 2).reshape(k * c_out, c_in))
+            if ctx.rev_table is None:  # odd kernel: mirrored offsets = flipped weights on the same table
+                gx = gather_mm(g, ctx.table, w.flip(0).transpose(1, 2).reshape(k * c_out, c_in))
+            else:
+                gx = gather_mm(g, ctx.rev_table, w.transpose(1, 2).reshape(k * c_out, c_in))
         if ctx.needs_input_grad[1]:
             gw = gather_t_mm(x, ctx.table, g).view(k, c_in, c_out)
         return gx, gw, None, None
@@ -448,8 +470,9 @@ class SparseBatchNorm(nn.BatchNorm1d):
             # One voxel at a coarse level gives no batch statistics: normalise with the running ones.
             f = x.feats
             return x.replace(
-                torch.nn.functional.batch_norm(f, self.running_mean, self.running_var, self.weight, self.bias,
-                                               False, 0.0, self.eps)
+                torch.nn.functional.batch_norm(
+                    f, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps
+                )
             )
         return x.replace(super().forward(x.feats))
 

@@ -12,6 +12,7 @@ import json
 import math
 import os
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -120,10 +121,13 @@ def _pair_depth(rec, i: int, j: int, imgs: dict[int, np.ndarray], sparse_depth: 
     v = np.round(uvz[good, 1] / z[good]).astype(np.int64)
     z = z[good]
     inb = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (z >= zmin * 0.7) & (z <= zmax * 1.4)
-    depth = np.full((h, w), np.inf, np.float32)
-    np.minimum.at(depth, (v[inb], u[inb]), z[inb].astype(np.float32))
-    depth[~np.isfinite(depth)] = np.nan
-    return depth
+    u, v, z, X = u[inb], v[inb], z[inb], Xc[good][inb]
+    order = np.argsort(-z, kind="stable")  # nearest last: it wins the pixel
+    depth = np.full((h, w), np.nan, np.float32)
+    xyz = np.full((h, w, 3), np.nan, np.float64)
+    depth[v[order], u[order]] = z[order]
+    xyz[v[order], u[order]] = X[order]  # exact back-projected points, not pixel centres
+    return depth, xyz
 
 
 def _image_points(rec, i: int, nbrs: list[int], imgs: dict[int, np.ndarray], tol: float) -> dict[str, np.ndarray]:
@@ -139,18 +143,20 @@ def _image_points(rec, i: int, nbrs: list[int], imgs: dict[int, np.ndarray], tol
     if not depths:
         return {"xyz": np.zeros((0, 3)), "rgb": np.zeros((0, 3), np.uint8)}
     if len(depths) == 1:
-        D = depths[0]
+        D, P = depths[0]
     else:
-        stack = np.stack(depths)
+        stack = np.stack([d for d, _ in depths])
+        pts3 = np.stack([p for _, p in depths])
         n_ok = np.sum(np.isfinite(stack), axis=0)
-        med = np.nanmedian(np.where(n_ok >= 2, stack, np.nan), axis=0)
-        agree = np.sum(np.abs(stack - med) <= tol * med, axis=0)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels are expected
+            med = np.nanmedian(np.where(n_ok >= 2, stack, np.nan), axis=0)
+            ok = np.abs(stack - med) <= tol * med
+        agree = ok.sum(axis=0)
         D = np.where(agree >= 2, med, np.nan)
+        P = np.nansum(np.where(ok[..., None], pts3, 0.0), axis=0) / np.maximum(agree, 1)[..., None]
     v, u = np.nonzero(np.isfinite(D))
-    z = D[v, u]
-    K = _K(img.camera)
-    Xc = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-    Xw = (Xc - t) @ R
+    Xw = (P[v, u] - t) @ R
     return {"xyz": Xw, "rgb": imgs[i][v, u].astype(np.uint8)}
 
 

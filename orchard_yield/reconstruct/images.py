@@ -13,6 +13,7 @@ from ..errors import InputError
 from ..fsutil import hash_file
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"}
+GPS_SIDECAR = "gps.csv"  # optional name,lat,lon,alt per image (for photos without EXIF GPS)
 MIN_SIDE = 64
 
 
@@ -74,6 +75,22 @@ def read_gps(img) -> tuple[float, float, float] | None:
     return (lat, lon, alt)
 
 
+def read_gps_sidecar(path: Path) -> dict[str, tuple[float, float, float]]:
+    """``name,lat,lon,alt`` rows (header required) of a GPS sidecar CSV; {} when absent."""
+    import csv
+
+    if not path.exists():
+        return {}
+    out = {}
+    with open(path, newline="") as fh:
+        for k, row in enumerate(csv.DictReader(fh)):
+            try:
+                out[row["name"].strip()] = (float(row["lat"]), float(row["lon"]), float(row.get("alt") or 0.0))
+            except (KeyError, TypeError, ValueError):
+                raise InputError(f"{path} row {k + 2} is not name,lat,lon,alt", "fix or remove the GPS file") from None
+    return out
+
+
 def check_photo(path: Path) -> tuple[int, int, tuple[float, float, float] | None]:
     """Decode the whole image (a truncated or corrupt file raises ``ValueError`` with the reason)."""
     from PIL import Image, UnidentifiedImageError
@@ -100,7 +117,7 @@ def scan_photos(folder: str | os.PathLike, min_images: int = 3, hasher=None) -> 
         raise InputError(f"images folder {folder} does not exist", "check the path")
     if not folder.is_dir():
         raise InputError(f"{folder} is not a folder", "pass the folder that holds the photos")
-    entries = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    entries = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".") and p.name != GPS_SIDECAR)
     if not entries:
         raise InputError(f"images folder {folder} is empty", "copy the flight's photos into it")
     hasher = hasher or hash_file
@@ -124,6 +141,10 @@ def scan_photos(folder: str | os.PathLike, min_images: int = 3, hasher=None) -> 
             continue
         seen[h_] = p.name
         out.photos.append(Photo(p.name, p, h_, w, h, gps))
+    sidecar = read_gps_sidecar(folder / GPS_SIDECAR)
+    for ph in out.photos:
+        if ph.gps is None and ph.name in sidecar:
+            ph.gps = sidecar[ph.name]
     if len(out.photos) < min_images:
         why = "; ".join(f"{r['name']}: {r['reason']}" for r in out.left_out[:5])
         raise InputError(

@@ -1,6 +1,6 @@
 """pycolmap Structure-from-Motion steps, each with explicit input/output paths, skipping finished work.
 
-Every pycolmap call runs in a spawned child process (:func:`run_step`): some pycolmap failures abort
+Every pycolmap call runs in a child process (:func:`run_step`): some pycolmap failures abort
 the interpreter, which would otherwise kill the CLI without a message. The child's stdout/stderr
 (glog) go to a log file whose last lines become the error message.
 
@@ -13,12 +13,12 @@ skips pairs already in the database (pycolmap does this itself)."""
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import shutil
 import sqlite3
+import subprocess
+import sys
 import time
-import traceback
 from pathlib import Path
 from typing import Any
 
@@ -28,50 +28,38 @@ MAX_IMAGE_ID = 2147483647  # COLMAP pair_id = id1 * MAX_IMAGE_ID + id2
 
 
 # ============================================================================ child process
-def _child(step: str, kwargs: dict[str, Any], result_path: str, log_path: str) -> None:
-    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-    os.dup2(fd, 1)
-    os.dup2(fd, 2)
-    try:
-        res = STEPS[step](**kwargs)
-        Path(result_path).write_text(json.dumps(res or {}))
-    except BaseException:  # noqa: BLE001 - reported to the parent through the log and exit code
-        traceback.print_exc()
-        os._exit(3)
-
-
 def _last_lines(log: Path, n: int = 3) -> str:
     try:
         lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
     except OSError:
         return ""
-    useful = [ln for ln in lines if not ln.startswith("I2")] or lines
+    useful = [ln for ln in lines if not ln.startswith(("I2", "====", "W2"))] or lines
     return " | ".join(useful[-n:])[-400:]
 
 
 def run_step(step: str, log_path: Path, timeout: float | None = None, **kwargs: Any) -> dict[str, Any]:
-    """Run ``STEPS[step](**kwargs)`` in a spawned child; any failure becomes a one-line ProcessingError."""
+    """Run ``STEPS[step](**kwargs)`` in a child Python; any failure becomes a one-line ProcessingError.
+
+    A subprocess (not multiprocessing's spawn, which re-runs an unguarded ``__main__`` script) running
+    ``python -m orchard_yield.reconstruct.sfm STEP ARGS.json RESULT.json``."""
     log_path = Path(log_path)
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    result = log_path.parent / f".{log_path.stem}.{step}.result.json"
+    tmp = log_path.parent / ".steps"
+    tmp.mkdir(exist_ok=True)
+    args, result = tmp / f"{step}.args.json", tmp / f"{step}.result.json"
+    args.write_text(json.dumps(kwargs))
     result.unlink(missing_ok=True)
     with open(log_path, "a") as fh:
         fh.write(f"==== {step} {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
-    ctx = mp.get_context("spawn")
-    proc = ctx.Process(target=_child, args=(step, kwargs, str(result), str(log_path)), daemon=True)
-    proc.start()
-    try:
-        proc.join(timeout)
-    except KeyboardInterrupt:
-        proc.terminate()
-        proc.join(5)
-        raise
-    if proc.is_alive():
-        proc.terminate()
-        proc.join(5)
-        raise ProcessingError(f"pycolmap {step} did not finish within {timeout:.0f} s", f"see {log_path}")
-    if proc.exitcode != 0 or not result.exists():
-        how = f"was killed by signal {-proc.exitcode}" if proc.exitcode and proc.exitcode < 0 else "failed"
+        fh.flush()
+        try:
+            proc = subprocess.run([sys.executable, "-m", "orchard_yield.reconstruct.sfm", step, str(args), str(result)],
+                                  stdin=subprocess.DEVNULL, stdout=fh, stderr=fh, timeout=timeout)  # fmt: skip
+        except subprocess.TimeoutExpired:
+            raise ProcessingError(f"pycolmap {step} did not finish within {timeout:.0f} s", f"see {log_path}") from None
+    if proc.returncode != 0 or not result.exists():
+        rc = proc.returncode
+        how = f"was killed by signal {-rc}" if rc < 0 else ("aborted" if rc == 134 else "failed")
         raise ProcessingError(f"pycolmap {step} {how}: {_last_lines(log_path) or 'no message'}", f"full log: {log_path}")
     return json.loads(result.read_text())
 
@@ -322,3 +310,14 @@ STEPS = {
     "undistort": step_undistort,
     "patch_match": step_patch_match,
 }
+
+
+def _main(argv: list[str]) -> int:
+    step, args, result = argv
+    res = STEPS[step](**json.loads(Path(args).read_text()))
+    Path(result).write_text(json.dumps(res or {}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main(sys.argv[1:]))

@@ -51,6 +51,8 @@ def _scene(rng: np.random.Generator):
         r = rng.uniform(0.15, 0.3)
         meshes.append(o3d.geometry.TriangleMesh.create_sphere(r, 12).translate(c))
         apples.append([*c, r])
+    for x in np.arange(-5.0, 5.5, 1.25):  # a "tree row" of posts along x (what a UGV drives past)
+        meshes.append(o3d.geometry.TriangleMesh.create_box(0.45, 0.45, 1.8).translate((x, -0.2, 0)))
     rc = o3d.t.geometry.RaycastingScene(nthreads=1)
     for m in meshes:
         rc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
@@ -72,9 +74,9 @@ def cameras(sensor: str, n: int, rng: np.random.Generator) -> list[tuple[np.ndar
             out.append((_look_at(c, target, up=(0, 1, 0)), c))
     else:
         for k in range(n):
-            x = -4.0 + 8.0 * k / max(n - 1, 1)
-            c = np.array([x, -6.0, 1.2]) + rng.normal(0, 0.03, 3)
-            out.append((_look_at(c, np.array([x + 0.5, 0.0, 0.6])), c))
+            x = -0.3 * n + 0.6 * k  # a frame every 0.6 m
+            c = np.array([x, -4.0, 1.1]) + rng.normal(0, 0.03, 3)
+            out.append((_look_at(c, np.array([x + 0.3, 0.0, 0.5])), c))
     return out
 
 
@@ -94,7 +96,8 @@ def render_views(
     truth.mkdir(parents=True, exist_ok=True)
     f = 0.9 * width
     cx, cy = width / 2, height / 2
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    ss = 2  # supersampling against texture aliasing (it breaks feature matching)
+    u, v = np.meshgrid((np.arange(width * ss) + 0.5) / ss, (np.arange(height * ss) + 0.5) / ss)
     dirs_cam = np.stack([(u - cx) / f, (v - cy) / f, np.ones_like(u)], axis=-1).reshape(-1, 3)
     lines, centres = [], {}
     light = np.array([0.3, -0.4, 0.85])
@@ -109,7 +112,9 @@ def render_views(
         p = c + d * np.where(ok, t, 0)[:, None]
         col = _texture(p, seed) * (0.55 + 0.45 * np.abs(nrm @ light))[:, None]
         col[~ok] = (0.55, 0.7, 0.9)
-        img = (col.reshape(height, width, 3) * 255).astype(np.uint8)
+        img = cv2.resize((col.reshape(height * ss, width * ss, 3) * 255).astype(np.float32), (width, height),
+                         interpolation=cv2.INTER_AREA)
+        img = np.clip(np.round(img), 0, 255).astype(np.uint8)
         name = f"{sensor}_{k:03d}.jpg"
         cv2.imwrite(str(img_dir / name), img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92])
         q = _quat(R)

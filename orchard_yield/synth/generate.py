@@ -14,7 +14,7 @@ from ..cloud import PointCloud
 from ..errors import InputError
 from ..fsutil import atomic_write_text
 from ..hops import SPLITS, write_tile
-from ..labels import APPLE, TRUNK
+from ..labels import APPLE
 from .scene import Scene, build_scene
 from .sensors import SENSOR_NAMES, simulate
 
@@ -117,7 +117,7 @@ def generate(out: str | os.PathLike, sensor: str = "TLS", tiles: int = 1, seed: 
     if images:
         from .images import render_views
 
-        scene = tile_scene(seed, split, 0, "UAV", context_rows=1, ground_margin=10.0)
+        scene = tile_scene(seed, split, 0, "UAV", context_rows=2, ground_margin=30.0)
         w, h = image_size
         for kind in ("uav", "ugv"):
             render_views(scene, kind=kind, n_images=n_images, width=w, height=h, seed=seed,

@@ -49,12 +49,11 @@ class Intrinsics:
         return f"1 PINHOLE {self.width} {self.height} {self.fx:.6f} {self.fy:.6f} {self.cx:.6f} {self.cy:.6f}"
 
 
-def look_at(center: np.ndarray, target: np.ndarray, name: str) -> View:
+def look_at(center: np.ndarray, target: np.ndarray, name: str, up: tuple = (0.0, 0.0, 1.0)) -> View:
+    """Camera at ``center`` looking at ``target``; image up towards ``up`` (use +y for nadir views)."""
     f = np.asarray(target, float) - center
     f /= np.linalg.norm(f)
-    r = np.cross(f, [0.0, 0.0, 1.0])
-    if np.linalg.norm(r) < 1e-6:  # looking straight down: image x along world +x
-        r = np.array([1.0, 0.0, 0.0]) - f * f[0]
+    r = np.cross(f, up)
     r /= np.linalg.norm(r)
     d = np.cross(f, r)
     return View(name, np.stack([r, d, f]), np.asarray(center, float))
@@ -104,8 +103,9 @@ def plan_views(scene: Scene, kind: str, n_images: int, rng: np.random.Generator,
             n = per if li < 2 else n_images - 2 * per
             for x in np.linspace(x0 - 3, x1 + 3, max(n, 1))[:n]:
                 c = np.array([x, yoff, altitude]) + rng.normal(0, 0.3, 3)
-                tgt = np.array([x + rng.normal(0, 0.3), 0.0 + (0.01 if yoff == 0 else 0.0), 1.0])
-                views.append(look_at(c, tgt, f"uav_{k:04d}"))
+                tgt = np.array([x + rng.normal(0, 0.3), 0.0, 1.0])
+                up = (0.0, 1.0, 0.0) if yoff == 0 else (0.0, 0.0, 1.0)
+                views.append(look_at(c, tgt, f"uav_{k:04d}", up))
                 k += 1
     elif kind == "ugv":
         side = -1.0

@@ -16,7 +16,8 @@ import numpy as np
 from ..labels import APPLE, CANOPY, GROUND, POLE, TRUNK
 from .texture import fbm
 
-ROW_HALF_WIDTH = 1.6  # tile extent across the row (m), alley half-width for 3.2 m row spacing
+ROW_SPACING = 3.2  # m between rows
+ROW_HALF_WIDTH = ROW_SPACING / 2  # tile extent across the row (m)
 
 
 @dataclass
@@ -168,11 +169,16 @@ def ground_height(g: dict, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     for amp, kx, ky, ph in g["modes"]:
         z = z + amp * np.sin(kx * x + ky * y + ph)
     # the tree strip is slightly raised (a ridge), as in many planted rows
-    return z + g["ridge"] * np.exp(-((y / 0.5) ** 2))
+    return z + g["ridge"] * np.exp(-((row_distance(y) / 0.5) ** 2))
+
+
+def row_distance(y: np.ndarray) -> np.ndarray:
+    """Distance across to the nearest tree row (rows at y = 0, +-3.2 m, ...)."""
+    return np.abs(np.mod(np.asarray(y) + ROW_SPACING / 2, ROW_SPACING) - ROW_SPACING / 2)
 
 
 def _ground(mb: _MeshBuilder, rng: np.random.Generator, g: dict, x0, x1, y0, y1, tex_seed: int) -> None:
-    step = 0.08
+    step = 0.08 if max(x1 - x0, y1 - y0) < 20 else 0.16
     xs = np.arange(x0, x1 + step / 2, step)
     ys = np.arange(y0, y1 + step / 2, step)
     gx, gy = np.meshgrid(xs, ys, indexing="xy")
@@ -184,7 +190,7 @@ def _ground(mb: _MeshBuilder, rng: np.random.Generator, g: dict, x0, x1, y0, y1,
     tris = np.concatenate([np.stack([a, a + 1, a + nx_ + 1], -1), np.stack([a, a + nx_ + 1, a + nx_], -1)])
     # soil strip under the trees, grass in the alley, mixed by a noise field
     n = fbm(verts * np.array([1.0, 1.0, 0.0]), 0.6, tex_seed + 11, octaves=3)
-    grassiness = np.clip((np.abs(verts[:, 1]) - g["strip"]) / 0.35 + (n - 0.5) * 1.6 + g["grass_bias"], 0, 1)
+    grassiness = np.clip((row_distance(verts[:, 1]) - g["strip"]) / 0.35 + (n - 0.5) * 1.6 + g["grass_bias"], 0, 1)
     col = (1 - grassiness)[:, None] * g["soil"] + grassiness[:, None] * g["grass"]
     mb.add(verts, tris, col, GROUND, material=MAT_GROUND)
 
@@ -195,7 +201,7 @@ def _grass_tufts(mb: _MeshBuilder, rng: np.random.Generator, g: dict, x0, x1, y0
         return
     x = rng.uniform(x0, x1, n)
     y = rng.uniform(y0, y1, n)
-    keep = np.abs(y) > g["strip"] + rng.uniform(-0.2, 0.2, n)
+    keep = row_distance(y) > g["strip"] + rng.uniform(-0.2, 0.2, n)
     x, y = x[keep], y[keep]
     n = len(x)
     base = np.stack([x, y, ground_height(g, x, y)], -1)
@@ -335,7 +341,7 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, tree: Tree, cult: dict, in
 
 
 def _leaves(mb: _MeshBuilder, rng: np.random.Generator, centres: np.ndarray, cult: dict, density: float) -> None:
-    per = np.maximum(3, rng.poisson(30 * density, len(centres)))
+    per = np.maximum(3, rng.poisson(40 * density, len(centres)))
     c = np.repeat(centres, per, axis=0)
     n = len(c)
     pos = c + rng.normal(0, 0.075, (n, 3)) * [1, 1, 0.8]
@@ -441,15 +447,19 @@ def build_scene(seed: int | np.random.SeedSequence, n_trees: int | None = None, 
     _trellis(mb, rng, g, pole_xs, wx0, wx1, wire_zs)
     ymax = ROW_HALF_WIDTH + ground_margin + (3.2 * context_rows if context_rows else 0.0)
     _ground(mb, rng, g, wx0, wx1, -ymax, ymax, tex_seed)
-    _grass_tufts(mb, rng, g, wx0, wx1, -ymax, ymax)
+    reach = min(ground_margin, 8.0)  # context trees and grass tufts only this far beyond the tile
+    ty = ROW_HALF_WIDTH + 1.0 + ROW_SPACING * context_rows
+    _grass_tufts(mb, rng, g, x0 - reach, x1 + reach, -ty, ty)
 
     if context_rows:
         crng = np.random.default_rng(s_ctx)
-        for k in range(1, context_rows + 1):
-            for sgn in (-1, 1):
-                yo = sgn * 3.2 * k
-                for i in range(int(np.ceil((wx1 - wx0) / spacing))):
-                    bx = wx0 + spacing * (i + 0.5) + crng.normal(0, 0.05)
+        for k in range(0, context_rows + 1):
+            for sgn in (-1, 1) if k else (0,):
+                yo = sgn * ROW_SPACING * k
+                for i in range(int(np.ceil((x1 - x0 + 2 * reach) / spacing))):
+                    bx = x0 - reach + spacing * (i + 0.5) + crng.normal(0, 0.05)
+                    if k == 0 and x0 - 1.2 < bx < x1 + 1.2:
+                        continue  # the row itself continues beyond the tile, clear of its box
                     bz = float(ground_height(g, np.array([bx]), np.array([yo]))[0])
                     tr = Tree(0, 0, np.array([bx, yo, bz]), float(crng.uniform(1.8, 3.2)))
                     sub = _MeshBuilder()

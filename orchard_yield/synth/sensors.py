@@ -18,7 +18,7 @@ import numpy as np
 
 from ..cloud import PointCloud
 from ..errors import InputError
-from ..labels import APPLE, VOID
+from ..labels import APPLE, GROUND, VOID
 from .scene import MATERIALS, Scene
 from .texture import fbm, value_noise
 
@@ -35,6 +35,7 @@ class Hits:
     t: np.ndarray  # (N,) range (m)
     ray: np.ndarray  # (N,) index of the ray that produced the hit
     dirs: np.ndarray  # (N, 3) unit ray directions
+    n_rays: int = 0  # rays cast to get these hits
 
 
 def cast(scene: Scene, origins: np.ndarray, dirs: np.ndarray, in_box: bool = True) -> Hits:
@@ -60,7 +61,7 @@ def cast(scene: Scene, origins: np.ndarray, dirs: np.ndarray, in_box: bool = Tru
     n *= np.where(np.sum(n * d, axis=1) > 0, -1.0, 1.0)[:, None]
     tri = ans["primitive_ids"].numpy()[ok].astype(np.int64)
     uv = ans["primitive_uvs"].numpy()[ok].astype(np.float64)
-    hits = Hits(xyz, n, tri, uv, t, idx, d)
+    hits = Hits(xyz, n, tri, uv, t, idx, d, len(dirs))
     _snap_apples(scene, hits)
     return hits
 
@@ -81,13 +82,17 @@ def _snap_apples(scene: Scene, h: Hits) -> None:
 
 
 def occluded(scene: Scene, points: np.ndarray, normals: np.ndarray, targets: np.ndarray | None = None,
-             direction: np.ndarray | None = None) -> np.ndarray:
-    """True where the segment from each point (lifted 5 mm along its normal) to ``targets`` (or
-    along ``direction``, to infinity) hits the scene (any-hit test, cheaper than first hits)."""
+             direction: np.ndarray | None = None, tolerance: float = 0.0) -> np.ndarray:
+    """True where the segment from each point (lifted 5 mm along its normal, and ``tolerance`` m
+    towards the target) to ``targets`` (or along ``direction``, to infinity) hits the scene
+    (an any-hit test, cheaper than first hits)."""
     import open3d as o3d
 
     start = points + 0.005 * normals
     if targets is not None:
+        if tolerance > 0:
+            u = targets - start
+            start = start + tolerance * u / np.linalg.norm(u, axis=1, keepdims=True)
         d = targets - start  # un-normalised: t = 1 at the target
         tfar = 0.995
     else:
@@ -177,33 +182,39 @@ def _merge(hs: list[Hits]) -> Hits:
         np.concatenate([h.xyz for h in hs]), np.concatenate([h.normal for h in hs]),
         np.concatenate([h.tri for h in hs]), np.concatenate([h.uv for h in hs]),
         np.concatenate([h.t for h in hs]), np.concatenate([h.ray + o for h, o in zip(hs, off)]),
-        np.concatenate([h.dirs for h in hs]),
+        np.concatenate([h.dirs for h in hs]), sum(h.n_rays for h in hs),
     )  # fmt: skip
 
 
 def _multiview(scene: Scene, rng: np.random.Generator, hits: list[Hits], cams: np.ndarray, need: float,
-               near: int | None = None) -> Hits:
-    """Keep hits that a second, randomly chosen camera (within ``near`` places in the flight order,
-    when given) also sees (photogrammetry needs two views); points in shadow (little texture)
-    survive with probability ``need`` only."""
+               near: int | None = None, views: int = 2, tolerance: float = 0.0) -> Hits:
+    """Keep hits that ``views - 1`` more randomly chosen cameras (within ``near`` places in the flight
+    order, when given) also see (photogrammetry needs several views); points in shadow (little
+    texture) survive with probability ``need`` only. Another view counts when nothing blocks it
+    farther than ``tolerance`` from the point (patch matching works at that scale)."""
     h = _merge(hits)
     own = np.concatenate([np.full(len(x.t), i) for i, x in enumerate(hits)])
-    if near:
-        step = rng.integers(1, near + 1, len(own)) * rng.choice([-1, 1], len(own))
-        other = np.clip(own + step, 0, len(cams) - 1)
-        other = np.where(other == own, own - step, other)
-    else:
-        other = (own + rng.integers(1, len(cams), len(own))) % len(cams)
-    target = cams[other]
-    facing = np.sum((target - h.xyz) * h.normal, axis=1) > 0
-    vis = facing & ~occluded(scene, h.xyz, h.normal, targets=target)
-    dark = occluded(scene, h.xyz, h.normal, direction=SUN)
+    vis = np.ones(len(own), bool)
+    for _ in range(views - 1):
+        if near:
+            step = rng.integers(1, near + 1, len(own)) * rng.choice([-1, 1], len(own))
+            other = np.clip(own + step, 0, len(cams) - 1)
+            other = np.where(other == own, own - step, other)
+        else:
+            other = (own + rng.integers(1, len(cams), len(own))) % len(cams)
+        target = cams[other]
+        facing = np.sum((target - h.xyz) * h.normal, axis=1) > 0
+        vis &= facing
+        vis[vis] &= ~occluded(scene, h.xyz[vis], h.normal[vis], targets=target[vis], tolerance=tolerance)
+    dark = np.zeros(len(own), bool)  # shadowed plant parts (ground keeps its texture in shadow)
+    sel = vis & (scene.tri_sem[h.tri] != GROUND)
+    dark[sel] = occluded(scene, h.xyz[sel], h.normal[sel], direction=SUN)
     keep = vis & (~dark | (rng.uniform(size=len(vis)) < need))
     return _subset(h, keep)
 
 
 def _subset(h: Hits, sel: np.ndarray) -> Hits:
-    return Hits(h.xyz[sel], h.normal[sel], h.tri[sel], h.uv[sel], h.t[sel], h.ray[sel], h.dirs[sel])
+    return Hits(h.xyz[sel], h.normal[sel], h.tri[sel], h.uv[sel], h.t[sel], h.ray[sel], h.dirs[sel], h.n_rays)
 
 
 def _uav(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
@@ -227,7 +238,8 @@ def _uav(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
     for c, tg in zip(cams, targets):
         d = _look_rays(c, tg, half_len, 2.5, per, rng)
         hits.append(cast(scene, c, d))
-    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.1, 0.7, 0.3))
+    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.05, 0.5, 0.15), views=3,
+                   tolerance=0.04)
     noise = _rand(rng, randomize, 0.4, 3.0, 1.0)
     return h, {"range_sigma": 0.02 * noise, "xyz_sigma": 0.008 * noise,
                "color_sigma": _rand(rng, randomize, 0.02, 0.10, 0.05), "gain": rng.uniform(0.85, 1.15, len(h.t))}  # fmt: skip
@@ -238,7 +250,7 @@ def _ugv(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
     side = float(rng.choice([-1.0, 1.0]))
     dist = rng.uniform(0.9, 1.4)
     height = rng.uniform(0.6, 1.2)
-    pitch = np.radians(rng.uniform(0, 18))
+    pitch = np.radians(rng.uniform(-12, 10))
     step = rng.uniform(0.15, 0.35)
     fxs = np.arange(b[0] - 0.6, b[1] + 0.6, step)
     hfov, vfov = np.radians(87) / 2, np.radians(58) / 2
@@ -289,7 +301,8 @@ def _sfm(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
     cams[:, 2] += scene.ground_z(cams[:, 0], cams[:, 1])
     per = n_rays // len(cams)
     hits = [cast(scene, c, _look_rays(c, np.array(tg), 1.4, 1.2, per, rng)) for c, tg in zip(cams, targets)]
-    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.2, 0.8, 0.5), near=4)
+    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.2, 0.8, 0.5), near=4,
+                   tolerance=0.015)
     # clumpy density: keep with a probability from a smooth noise field
     clump = fbm(h.xyz, _rand(rng, randomize, 0.1, 0.5, 0.25), scene.texture_seed + 71, octaves=2)
     strength = _rand(rng, randomize, 1.5, 8.0, 3.5)
@@ -317,13 +330,13 @@ def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator,
     state = rng.bit_generator.state
     # pilot run at a tenth of the rays to measure the yield (points per ray), then the real run
     rays = max(2000, int(n_points / _HIT_RATE[sensor] * 0.1))
-    for _ in range(3):
+    for _ in range(4):
         rng.bit_generator.state = state
         h, par = _PROFILES[sensor](scene, rng, rays, randomize)
         got = len(h.t)
         if got >= n_points:
             break
-        rays = int(rays * min(n_points * 1.08 / max(got, 1), 50.0))
+        rays = int(max(rays, h.n_rays) * min(n_points * 1.08 / max(got, 1), 50.0))
     inside = _in_box(scene, h.xyz)
     h = _subset(h, inside)
     for k in ("gain", "range_sigma"):

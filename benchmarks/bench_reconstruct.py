@@ -1,0 +1,207 @@
+"""Benchmark `reconstruct`: time per step for N rendered UAV views, incremental vs global mapper,
+the wrapper's overhead against calling pycolmap directly, and the CPU densifier against the sparse cloud.
+
+    .venv/bin/python benchmarks/bench_reconstruct.py --sizes 20 40 --width 400 --threads 2
+
+Views come from orchard_yield.reconstruct.testscene (ray-cast textured scene, exact cameras), so
+accuracy is the camera-centre error after a similarity fit, relative to the 16 m scene extent."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _centre_error(rec, truth: dict) -> tuple[float, float]:
+    from orchard_yield.reconstruct.testscene import umeyama
+
+    est = {rec.images[i].name: np.asarray(rec.images[i].projection_center()) for i in rec.reg_image_ids()}
+    names = [n for n in truth["centres"] if n in est]
+    if len(names) < 3:
+        return len(names) / len(truth["centres"]), float("nan")
+    src, dst = np.array([est[n] for n in names]), np.array([truth["centres"][n] for n in names])
+    s, R, t = umeyama(src, dst)
+    err = np.linalg.norm(s * src @ R.T + t - dst, axis=1)
+    return len(names) / len(truth["centres"]), float(err.max() / truth["extent"])
+
+
+def direct(images: Path, work: Path, threads: int, max_features: int, truth: dict) -> dict:
+    """Plain pycolmap calls in this process, no wrapper."""
+    import pycolmap
+
+    db = work / "direct.db"
+    out: dict = {}
+    t = time.perf_counter()
+    eo = pycolmap.FeatureExtractionOptions()
+    eo.num_threads = threads
+    eo.sift.max_num_features = max_features
+    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, extraction_options=eo,
+                              device=pycolmap.Device.cpu)  # fmt: skip
+    out["extract"] = time.perf_counter() - t
+    t = time.perf_counter()
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = threads
+    pycolmap.match_exhaustive(db, matching_options=mo, device=pycolmap.Device.cpu)
+    out["match"] = time.perf_counter() - t
+    for mapper in ("incremental", "global"):
+        d = work / f"direct_{mapper}"
+        d.mkdir()
+        t = time.perf_counter()
+        if mapper == "incremental":
+            o = pycolmap.IncrementalPipelineOptions()
+            o.num_threads = threads
+            recs = pycolmap.incremental_mapping(db, images, d, o)
+        else:
+            o = pycolmap.GlobalPipelineOptions()
+            o.num_threads = threads
+            recs = pycolmap.global_mapping(db, images, d, o)
+        out[f"map_{mapper}"] = time.perf_counter() - t
+        best = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
+        out[f"acc_{mapper}"] = _centre_error(best, truth) if best else (0.0, float("nan"))
+        out[f"err_px_{mapper}"] = float(best.compute_mean_reprojection_error()) if best else float("nan")
+    return out
+
+
+def wrapped(images: Path, ws: Path, threads: int, max_features: int, dense: bool, dense_size: int) -> tuple[dict, float]:
+    from orchard_yield.reconstruct import ReconstructOptions, run_reconstruct
+
+    opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, dense=dense,
+                                          dense_max_image_size=dense_size)  # fmt: skip
+    t = time.perf_counter()
+    run_reconstruct(images, ws, opts)
+    total = time.perf_counter() - t
+    return json.loads((ws / "reconstruct" / "report.json").read_text()), total
+
+
+def orchard(root: Path, kind: str, n: int, width: int, trees: int, threads: int, max_features: int,
+            dense_size: int, seed: int = 0) -> dict:
+    """Dense vs sparse on a rendered orchard (orchard_yield.synth): points, error to the mesh, apples covered."""
+    import open3d as o3d
+    import pycolmap
+
+    from orchard_yield.io import read_cloud
+    from orchard_yield.reconstruct import ReconstructOptions, run_reconstruct
+    from orchard_yield.reconstruct.testscene import umeyama
+    from orchard_yield.synth.images import render_views as synth_views
+    from orchard_yield.synth.scene import build_scene
+
+    scene = build_scene(seed, n_trees=trees)
+    out = root / f"orchard_{kind}"
+    t = time.perf_counter()
+    K, views = synth_views(scene, kind, n, width, width * 3 // 4, seed=seed, out=out)
+    t_render = time.perf_counter() - t
+    params = [K.fx, K.fy, K.cx, K.cy]
+    opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, sensor=kind,
+                                          dense_max_image_size=dense_size,
+                                          camera_params=params if kind == "ugv" else None)  # fmt: skip
+    t = time.perf_counter()
+    run_reconstruct(out, root / f"ws_{kind}", opts)
+    total = time.perf_counter() - t
+    st = root / f"ws_{kind}" / "reconstruct"
+    rep = json.loads((st / "report.json").read_text())
+    rec = pycolmap.Reconstruction(str(st / "sparse"))
+    truth = {v.name + ".jpg": v.center for v in views}
+    est = {rec.images[i].name: np.asarray(rec.images[i].projection_center()) for i in rec.reg_image_ids()}
+    names = [k for k in truth if k in est]
+    s, R, tr = umeyama(np.array([est[k] for k in names]), np.array([truth[k] for k in names]))
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(scene.vertices.astype(np.float32), scene.triangles.astype(np.uint32))
+    res = {"kind": kind, "images": n, "registered": len(names), "render_s": t_render, "total_s": total,
+           "scale_vs_truth": s, "georef": rep["georef"]["method"], "timings": rep["timings_s"]}  # fmt: skip
+    apples = np.asarray(scene.apples)  # (instance, tree, cx, cy, cz, radius)
+    xyz_sparse = np.array([p.xyz for p in rec.points3D.values()])
+    dense = read_cloud(st / "cloud.ply").absolute - np.asarray(rep["offset"])
+    for label, xyz in (("sparse", xyz_sparse), ("dense", dense)):
+        p = s * xyz @ R.T + tr
+        d = rc.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(p)
+        covered = sum(len(tree.query_ball_point(a[2:5], a[5] + 0.01)) >= 3 for a in apples)
+        res[label] = {"points": len(p), "median_err_m": float(np.median(d)), "apples_covered": int(covered),
+                      "apples": len(apples)}  # fmt: skip
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[20, 40])
+    ap.add_argument("--width", type=int, default=400)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--max-features", type=int, default=4000)
+    ap.add_argument("--dense-size", type=int, default=400)
+    ap.add_argument("--no-dense", action="store_true")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--orchard", type=int, default=0, help="also N views of a rendered orchard (uav and ugv)")
+    ap.add_argument("--trees", type=int, default=4)
+    ap.add_argument("--orchard-width", type=int, default=480)
+    a = ap.parse_args()
+
+    import os
+
+    os.environ.setdefault("ORCHARD_YIELD_QUIET", "1")
+    from orchard_yield.reconstruct.testscene import evaluate, render_views
+
+    root = a.out or Path(tempfile.mkdtemp(prefix="bench_rc_"))
+    if a.orchard:
+        print("| orchard | images | registered | dense s | total s | sparse pts / median err m / apples | "
+              "dense pts / median err m / apples |")
+        print("|---|---|---|---|---|---|---|")
+        for kind in ("uav", "ugv"):
+            r = orchard(root, kind, a.orchard, a.orchard_width, a.trees, a.threads, a.max_features, a.dense_size)
+            sp, de = r["sparse"], r["dense"]
+            print(f"| {kind} | {r['images']} | {r['registered']} | {r['timings'].get('dense', 0):.1f} | "
+                  f"{r['total_s']:.1f} | {sp['points']:,} / {sp['median_err_m']:.4f} / {sp['apples_covered']} "
+                  f"| {de['points']:,} / {de['median_err_m']:.4f} / {de['apples_covered']} of {de['apples']} |",
+                  flush=True)  # fmt: skip
+        if not a.sizes or a.sizes == [0]:
+            return
+    rows = []
+    for n in a.sizes:
+        base = root / f"n{n}"
+        shutil.rmtree(base, ignore_errors=True)
+        truth = render_views(base, "uav", n, a.width, a.width * 3 // 4, seed=0)
+        images = base / "images" / "uav"
+        d = direct(images, base, a.threads, a.max_features, truth)
+        rep, total = wrapped(images, base / "ws", a.threads, a.max_features, dense=False, dense_size=a.dense_size)
+        tw = rep["timings_s"]
+        wrapper_steps = tw["extract"] + tw["match"] + tw["map"]
+        direct_steps = d["extract"] + d["match"] + d["map_incremental"]
+        rows.append((n, d, tw, total, wrapper_steps - direct_steps, rep))
+        if not a.no_dense:
+            drep, dtotal = wrapped(images, base / "ws", a.threads, a.max_features, dense=True, dense_size=a.dense_size)
+            ev = evaluate(base / "ws" / "reconstruct", base / "truth" / "uav")
+            rows[-1] = (*rows[-1], drep, ev)
+
+    print(f"\nreconstruct benchmark: {a.width}×{a.width * 3 // 4} px UAV views, {a.threads} threads, "
+          f"{a.max_features} SIFT features (machine shared with other jobs: times are inflated and noisy)\n")  # fmt: skip
+    print("| images | extract s | match s | map incremental s | map global s | reg. inc/glob | centre err inc/glob "
+          "(% extent) | reproj px inc/glob | wrapper extract+match+map s | wrapper overhead s | wrapper total s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for n, d, tw, total, over, _rep, *_rest in rows:
+        ai, ag = d["acc_incremental"], d["acc_global"]
+        print(f"| {n} | {d['extract']:.1f} | {d['match']:.1f} | {d['map_incremental']:.1f} | {d['map_global']:.1f} "
+              f"| {ai[0]:.2f}/{ag[0]:.2f} | {100 * ai[1]:.3f}/{100 * ag[1]:.3f} "
+              f"| {d['err_px_incremental']:.2f}/{d['err_px_global']:.2f} "
+              f"| {tw['extract'] + tw['match'] + tw['map']:.1f} | {over:+.1f} | {total:.1f} |")  # fmt: skip
+    if not a.no_dense:
+        print("\n| images | dense s (undistort/stereo/filter) | dense points | sparse points | median err m | "
+              "p90 err m | apples covered dense/sparse |")
+        print("|---|---|---|---|---|---|---|")
+        for n, _d, _tw, _t, _o, _rep, drep, ev in rows:
+            dt = drep["dense"]["timings"]
+            print(f"| {n} | {drep['timings_s']['dense']:.1f} ({dt['undistort']:.1f}/{dt['stereo']:.1f}/"
+                  f"{dt['filter']:.1f}) | {ev['cloud_points']:,} | {ev['sparse_points']:,} | "
+                  f"{ev['cloud_median_error_m']:.4f} | {ev['cloud_p90_error_m']:.4f} | "
+                  f"{ev['apples_covered']}/{ev['sparse_apples_covered']} of {ev['apples']} |")  # fmt: skip
+    print(f"\ndata in {root}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,16 @@
+# A registered terrestrial laser scan (or any cloud) of a block: PLY, LAS or LAZ.
+# orchard-yield run scan.laz -w runs/blockA --pipeline pipelines/tls_scan.yaml
+name: tls-scan
+description: A registered TLS cloud to per-tree counts
+input: cloud
+stages:
+  tile:
+    tile_size: 8.0
+    overlap: 1.5
+    voxel_size: 0.02
+  segment:
+    workers: 2
+  count:
+    density: 0.808
+  report:
+    title: TLS scan

@@ -1,0 +1,22 @@
+# A UAV flight: nadir and oblique photos with GPS in EXIF → georeferenced cloud → per-tree counts.
+# orchard-yield run FLIGHT_IMAGES/ -w runs/blockA_2026-08-20 --pipeline pipelines/uav_flight.yaml
+name: uav-flight
+description: UAV photos (nadir + 45°/135° obliques at ~20 m) to per-tree counts
+input: images
+stages:
+  reconstruct:
+    sensor: uav
+    matcher: auto          # spatial when the photos carry GPS, else exhaustive
+    mapper: incremental
+    max_image_size: 1600
+    dense: true
+  tile:
+    tile_size: 8.0         # metres
+    overlap: 1.5
+    voxel_size: 0.02
+  segment:
+    workers: 1
+  count:
+    density: 0.808         # g/cm³
+  report:
+    title: UAV flight

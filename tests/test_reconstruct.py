@@ -1,0 +1,223 @@
+"""`reconstruct`: SfM on rendered views with known cameras, resume, georeferencing and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from orchard_yield.cli import app
+from orchard_yield.reconstruct import ReconstructOptions, run_reconstruct
+from orchard_yield.reconstruct.testscene import evaluate, render_views
+
+pycolmap = pytest.importorskip("pycolmap")
+
+W, H = 320, 240
+FAST = {"threads": 2, "max_num_features": 2000, "dense_max_image_size": 320, "max_image_size": 320}
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "photos"
+
+
+@pytest.fixture(scope="module")
+def uav(tmp_path_factory):
+    root = tmp_path_factory.mktemp("uav")
+    truth = render_views(root, "uav", 10, W, H, seed=0)
+    c = truth["centres"]
+    dist = float(np.linalg.norm(np.subtract(c["uav_000.jpg"], c["uav_009.jpg"])))
+    ws = root / "ws"
+    opts = ReconstructOptions.from_config(**FAST, scale_from=f"distance:uav_000.jpg,uav_009.jpg,{dist}")
+    run_reconstruct(root / "images" / "uav", ws, opts)
+    return root, ws, opts
+
+
+def _report(ws: Path) -> dict:
+    return json.loads((ws / "reconstruct" / "report.json").read_text())
+
+
+def test_uav_registers_and_matches_truth(uav):
+    root, ws, _ = uav
+    st = ws / "reconstruct"
+    ev = evaluate(st, root / "truth" / "uav")
+    assert ev["registered_fraction"] >= 0.9
+    assert ev["centre_error_max_rel"] <= 0.01  # within 1 % of the scene extent after a similarity fit
+    rep = _report(ws)
+    assert rep["sparse"]["mean_reprojection_error_px"] < 1.5
+    assert rep["sparse"]["mean_track_length"] > 2
+    assert rep["matching"]["method"] == "exhaustive" and rep["matching"]["cameras"] == 1
+    assert set(rep["timings_s"]) >= {"extract", "match", "map", "georef", "dense"}
+    # the dense cloud beats the sparse one and lies on the true surfaces
+    assert rep["dense"]["used"] and ev["cloud_points"] > 10 * ev["sparse_points"]
+    assert ev["cloud_median_error_m"] < 0.08  # 0.5 % of the 16 m scene; the pixel footprint is ~2.5 cm
+    assert ev["apples_covered"] >= ev["sparse_apples_covered"]
+    # outputs: a COLMAP model, coloured PLY and LAZ, a manifest written last
+    rec = pycolmap.Reconstruction(str(st / "sparse"))
+    assert rec.num_reg_images() == rep["sparse"]["registered_images"]
+    from orchard_yield.io import read_cloud
+
+    ply, laz = read_cloud(st / "cloud.ply"), read_cloud(st / "cloud.laz")
+    assert len(ply) == len(laz) == rep["cloud_points"] and ply.rgb is not None and ply.rgb.std() > 10
+    assert json.loads((st / "manifest.json").read_text())["counts"]["registered"] >= 9
+
+
+def test_scale_from_distance_is_metric(uav):
+    root, ws, _ = uav
+    from orchard_yield.reconstruct.testscene import umeyama
+
+    truth = json.loads((root / "truth" / "uav" / "centres.json").read_text())["centres"]
+    rec = pycolmap.Reconstruction(str(ws / "reconstruct" / "sparse"))
+    est = {rec.images[i].name: rec.images[i].projection_center() for i in rec.reg_image_ids()}
+    names = sorted(set(est) & set(truth))
+    s, _, _ = umeyama(np.array([est[n] for n in names]), np.array([truth[n] for n in names]))
+    assert abs(s - 1) < 0.01
+    assert _report(ws)["georef"]["metric"] is True
+
+
+def test_gps_alignment_to_enu(uav):
+    """EXIF-like GPS (from the true centres) → model aligned to local ENU metres."""
+    root, ws, _ = uav
+    from orchard_yield.reconstruct.georef import align_to_gps
+    from orchard_yield.reconstruct.images import Photo
+
+    truth = json.loads((root / "truth" / "uav" / "centres.json").read_text())["centres"]
+    lat0, lon0, alt0 = 44.5, 11.3, 40.0
+    names = sorted(truth)
+    enu = np.array([truth[n] for n in names])
+    lla = pycolmap.GPSTransform().enu_to_ellipsoid(enu, lat0, lon0, alt0)
+    photos = [Photo(n, Path(n), "", W, H, tuple(lla[k])) for k, n in enumerate(names)]
+    rec = pycolmap.Reconstruction(str(ws / "reconstruct" / "sparse"))
+    info = align_to_gps(rec, photos, "enu")
+    assert info["roll_fixed"] is True and info["origin"]["lat"] == pytest.approx(lat0)
+    ref = np.asarray(truth[names[0]])
+    for i in rec.reg_image_ids():
+        c = np.asarray(rec.images[i].projection_center())
+        assert np.linalg.norm(c - (np.asarray(truth[rec.images[i].name]) - ref)) < 0.16  # 1 % of 16 m
+
+
+def test_exif_gps_and_sidecar(tmp_path, uav):
+    from fractions import Fraction
+
+    from PIL import Image
+
+    from orchard_yield.reconstruct.images import scan_photos
+
+    src = uav[0] / "images" / "uav"
+    for k in range(3):
+        shutil.copy(src / f"uav_00{k}.jpg", tmp_path / f"p{k}.jpg")
+    with Image.open(tmp_path / "p0.jpg") as im:
+        ex = im.getexif()
+        ex.get_ifd(0x8825).update({1: "S", 2: (Fraction(44), Fraction(30), Fraction(36, 10)), 3: "W",
+                                   4: (11.0, 18.0, 0.5), 6: Fraction(405, 10)})  # fmt: skip
+        im.save(tmp_path / "p0.jpg", exif=ex)
+    (tmp_path / "gps.csv").write_text("name,lat,lon,alt\np1.jpg,50.1,6.9,160\np0.jpg,1,1,1\n")
+    ps = scan_photos(tmp_path)
+    g = {p.name: p.gps for p in ps.photos}
+    assert g["p0.jpg"] == pytest.approx((-44.501, -(11 + 18 / 60 + 0.5 / 3600), 40.5))  # EXIF wins
+    assert g["p1.jpg"] == (50.1, 6.9, 160.0) and g["p2.jpg"] is None
+    assert ps.left_out == []  # the sidecar is not reported as a non-image
+
+
+def test_resume_reuses_features_camera_and_rehashes(uav, tmp_path):
+    root, ws, opts = uav
+    images = tmp_path / "images"
+    shutil.copytree(root / "images" / "uav", images)
+    ws2 = tmp_path / "ws"
+    shutil.copytree(ws, ws2)
+    # same name, new bytes: must be re-extracted (pycolmap keys images by name only)
+    from PIL import Image
+
+    with Image.open(images / "uav_003.jpg") as im:
+        im.save(images / "uav_003.jpg", quality=80)
+    o2 = opts.model_copy(update={"dense": False})
+    plan = run_reconstruct(images, ws2, o2)
+    assert plan.run
+    rep = _report(ws2)
+    assert rep["extraction"]["extracted"] == 1 and rep["extraction"]["reused"] == 9
+    assert rep["extraction"]["re_extracted"] == ["uav_003.jpg"]
+    assert rep["matching"]["cameras"] == 1  # the shared camera was reused, not duplicated
+    assert rep["matching"]["pairs_reused"] == 36 and 1 <= rep["matching"]["pairs_new"] <= 9  # 36 = pairs of the 9 kept
+    assert rep["sparse"]["registered_images"] >= 9
+    assert not run_reconstruct(images, ws2, o2).run  # up to date
+
+
+def test_bad_inputs_exit_codes(tmp_path, uav):
+    root = uav[0]
+    src = root / "images" / "uav"
+    r = CliRunner()
+    (tmp_path / "empty").mkdir()
+    res = r.invoke(app, ["reconstruct", str(tmp_path / "empty"), "-w", str(tmp_path / "w")])
+    assert res.exit_code == 2 and "is empty" in res.output
+    res = r.invoke(app, ["reconstruct", str(tmp_path / "nope"), "-w", str(tmp_path / "w")])
+    assert res.exit_code == 2 and "does not exist" in res.output
+    few = tmp_path / "few"
+    few.mkdir()
+    shutil.copy(src / "uav_000.jpg", few / "a.jpg")
+    shutil.copy(src / "uav_000.jpg", few / "b.jpg")  # byte-identical duplicate
+    shutil.copy(src / "uav_001.jpg", few / "c.jpg")
+    (few / "d.jpg").write_bytes((src / "uav_002.jpg").read_bytes()[:2000])  # truncated
+    (few / "notes.txt").write_text("hello")
+    res = r.invoke(app, ["reconstruct", str(few), "-w", str(tmp_path / "w")])
+    assert res.exit_code == 2
+    out = " ".join(res.output.split())
+    assert "2 usable" in out and "b.jpg: byte-identical copy of a.jpg" in out and "d.jpg: corrupt or truncated" in out
+    assert "notes.txt" in out and "Traceback" not in out
+    res = r.invoke(app, ["reconstruct", str(src), "-w", str(tmp_path / "w"), "--camera-params", "1,2,3,4,5,6"])
+    assert res.exit_code == 2 and "camera" in res.output
+    res = r.invoke(app, ["reconstruct", str(src), "-w", str(tmp_path / "w"), "--camera-params", "360,360,900,150"])
+    assert res.exit_code == 2 and "do not fit" in " ".join(res.output.split())
+    res = r.invoke(app, ["reconstruct", str(src), "-w", str(tmp_path / "w"), "--scale-from", "banana"])
+    assert res.exit_code == 2 and "scale-from" in res.output
+
+
+def test_images_that_do_not_connect(tmp_path):
+    import cv2
+
+    d = tmp_path / "noise"
+    d.mkdir()
+    rng = np.random.default_rng(1)
+    for k in range(3):
+        img = cv2.resize(rng.integers(0, 255, (40, 50, 3), dtype=np.uint8), (200, 160), interpolation=cv2.INTER_NEAREST)
+        cv2.imwrite(str(d / f"n{k}.jpg"), img)
+    res = CliRunner().invoke(app, ["reconstruct", str(d), "-w", str(tmp_path / "w"), "--threads", "2", "--no-dense"])
+    assert res.exit_code == 1, res.output
+    assert "could be matched" in res.output or "do not connect" in res.output
+
+
+def test_ugv_sequence_with_fixed_intrinsics(tmp_path):
+    truth = render_views(tmp_path, "ugv", 8, W, H, seed=3)
+    f, _, cx, cy = truth["camera"]
+    opts = ReconstructOptions.from_config(**FAST, sensor="ugv", camera_params=[f, f, cx, cy], dense=False)
+    run_reconstruct(tmp_path / "images" / "ugv", tmp_path / "ws", opts)
+    rep = _report(tmp_path / "ws")
+    assert rep["matching"]["method"] == "sequential" and rep["intrinsics_fixed"]
+    assert rep["cameras"][0]["params"] == pytest.approx([f, f, cx, cy])
+    ev = evaluate(tmp_path / "ws" / "reconstruct", tmp_path / "truth" / "ugv", seed=3)
+    assert ev["registered_fraction"] >= 0.9 and ev["centre_error_max_rel"] <= 0.01
+    # GPS along a straight row cannot fix the roll: it must be levelled by the ground and said so
+    from orchard_yield.reconstruct.georef import align_to_gps
+    from orchard_yield.reconstruct.images import Photo
+
+    c = json.loads((tmp_path / "truth" / "ugv" / "centres.json").read_text())["centres"]
+    names = sorted(c)
+    lla = pycolmap.GPSTransform().enu_to_ellipsoid(np.array([c[n] for n in names]), 50.0, 7.0, 100.0)
+    rec = pycolmap.Reconstruction(str(tmp_path / "ws" / "reconstruct" / "sparse"))
+    info = align_to_gps(rec, [Photo(n, Path(n), "", W, H, tuple(lla[k])) for k, n in enumerate(names)])
+    assert info["roll_fixed"] == "ground plane" and "roll" in info["warning"]
+    ref = np.asarray(c[names[0]])
+    for i in rec.reg_image_ids():
+        err = np.asarray(rec.images[i].projection_center()) - (np.asarray(c[rec.images[i].name]) - ref)
+        assert np.linalg.norm(err) < 0.1
+    # the ground (z = 0 in the truth) is level after the roll fix
+    z = np.array([p.xyz[2] for p in rec.points3D.values()]) + ref[2]
+    assert abs(np.median(z[z < np.percentile(z, 30)])) < 0.1
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (SHARED / "sceaux_castle" / "images").exists(), reason="../shared/data/photos absent")
+def test_real_photos_sceaux(tmp_path):
+    opts = ReconstructOptions.from_config(threads=2, max_image_size=640, dense=False)
+    run_reconstruct(SHARED / "sceaux_castle" / "images", tmp_path / "ws", opts)
+    rep = _report(tmp_path / "ws")
+    assert rep["sparse"]["registered_images"] >= 10 and rep["matching"]["cameras"] == 1
