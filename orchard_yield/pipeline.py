@@ -351,7 +351,13 @@ def run_pipeline(
                 continue
             plan = _run_one(stage, ws, spec, spec_path, input_path, kind, force, dry_run, dclient, result)
             if plan is None:
+                if stage == "report":
+                    action = ("would run" if upstream_runs else "would skip") if dry_run else "ran"
+                    why = "after an earlier stage reruns" if upstream_runs else "rebuilt only when counts change"
+                    result.outcomes.append(StageOutcome(stage, action, why if dry_run else str(result.report)))
                 continue
+            if force and plan.run:
+                plan.reason = f"rerun requested (--rerun-from {rerun_from})"
             if dry_run:
                 result.outcomes.append(StageOutcome(stage, "would run" if plan.run else "would skip", plan.reason))
                 upstream_runs |= plan.run

@@ -24,8 +24,21 @@ def _sim(rec, scale: float, R: np.ndarray, t: np.ndarray) -> None:
     rec.transform(pycolmap.Sim3d(float(scale), pycolmap.Rotation3d(np.asarray(R, float)), np.asarray(t, float)))
 
 
-def ground_plane(rec, seed: int = 0) -> tuple[np.ndarray, float] | None:
-    """(unit normal pointing to the cameras, d) of the dominant plane n·x + d = 0 of the sparse points."""
+def up_hint(rec, sensor: str) -> np.ndarray:
+    """Rough world 'up' from the cameras: UAV cameras look down; UGV cameras are upright (image y = down)."""
+    axes = []
+    for i in rec.reg_image_ids():
+        R = np.asarray(rec.images[i].cam_from_world().rotation.matrix())
+        axes.append(-R[2] if sensor == "uav" else -R[1])  # rows of R: camera axes in world coordinates
+    u = np.mean(axes, axis=0)
+    return u / (np.linalg.norm(u) + 1e-12)
+
+
+def ground_plane(rec, seed: int = 0, up: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
+    """(unit normal pointing to the cameras, d) of the ground plane n·x + d = 0 in the sparse points.
+
+    With ``up``, the largest of the first few RANSAC planes whose normal is within 35° of it (a row of
+    trunks or a canopy wall can be a larger plane than the ground seen by a UGV)."""
     xyz = np.array([p.xyz for p in rec.points3D.values()])
     if len(xyz) < 50:
         return None
@@ -33,17 +46,24 @@ def ground_plane(rec, seed: int = 0) -> tuple[np.ndarray, float] | None:
 
     ext = float(np.linalg.norm(np.percentile(xyz, 95, axis=0) - np.percentile(xyz, 5, axis=0)))
     o3d.utility.random.seed(seed)
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
-    (a, b, c, d), inl = pc.segment_plane(max(ext * 0.01, 1e-6), 3, 500)
-    if len(inl) < 0.1 * len(xyz):
-        return None
-    n = np.array([a, b, c])
-    s = np.linalg.norm(n)
-    n, d = n / s, d / s
     cams = np.array(list(_centres(rec).values()))
-    if np.median(cams @ n + d) < 0:
-        n, d = -n, -d
-    return n, float(d)
+    rest = xyz
+    for _ in range(4 if up is not None else 1):
+        if len(rest) < max(30, 0.05 * len(xyz)):
+            break
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rest))
+        (a, b, c, d), inl = pc.segment_plane(max(ext * 0.01, 1e-6), 3, 500)
+        if len(inl) < 0.05 * len(xyz):
+            break
+        n = np.array([a, b, c])
+        s = np.linalg.norm(n)
+        n, d = n / s, d / s
+        if np.median(cams @ n + d) < 0:
+            n, d = -n, -d
+        if up is None or n @ up > math.cos(math.radians(35)):
+            return n, float(d)
+        rest = np.delete(rest, inl, axis=0)
+    return None
 
 
 def _rot_a_to_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -64,9 +84,9 @@ def _any_perp(a: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def level_with_ground(rec, seed: int = 0) -> dict[str, Any]:
+def level_with_ground(rec, seed: int = 0, sensor: str = "uav") -> dict[str, Any]:
     """Without GPS: rotate so the ground plane is z = 0 with +Z up and the camera path runs along +X."""
-    gp = ground_plane(rec, seed)
+    gp = ground_plane(rec, seed, up_hint(rec, sensor))
     if gp is None:
         raise ProcessingError("could not find a ground plane in the sparse points to level the model",
                               "photograph more ground, or use images with GPS")  # fmt: skip
@@ -148,7 +168,9 @@ def gps_local(photos, crs: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     return {n: local[i] for i, (n, _) in enumerate(named)}, origin
 
 
-def align_to_gps(rec, photos, crs: str = "enu", max_error: float = 5.0, seed: int = 0) -> dict[str, Any]:
+def align_to_gps(
+    rec, photos, crs: str = "enu", max_error: float = 5.0, seed: int = 0, sensor: str = "ugv"
+) -> dict[str, Any]:
     """Similarity alignment of the model to GPS positions (RANSAC); fixes roll with the ground on a line."""
     import pycolmap
 
@@ -175,12 +197,10 @@ def align_to_gps(rec, photos, crs: str = "enu", max_error: float = 5.0, seed: in
     sv = np.linalg.svd(c[:, :2] if len(c) > 1 else c, compute_uv=False)
     if len(sv) < 2 or sv[1] < 0.05 * max(sv[0], 1e-9):
         axis = np.linalg.svd(c, full_matrices=False)[2][0]
-        gp = ground_plane(rec, seed)
-        if gp is None:
-            out["roll_fixed"] = False
-            out["warning"] = "GPS positions lie on a line: the roll about the driving direction is NOT fixed"
-        else:
-            n = gp[0]
+        up = up_hint(rec, sensor)
+        gp = ground_plane(rec, seed, up)
+        if gp is not None or sensor == "ugv":
+            n = gp[0] if gp is not None else up
             z = np.array([0, 0, 1.0])
             npp, zp = n - (n @ axis) * axis, z - (z @ axis) * axis
             ang = math.atan2(np.cross(npp, zp) @ axis, npp @ zp)
@@ -189,9 +209,13 @@ def align_to_gps(rec, photos, crs: str = "enu", max_error: float = 5.0, seed: in
             R = Rotation.from_rotvec(axis * ang).as_matrix()
             ctr = tgt.mean(axis=0)
             _sim(rec, 1.0, R, ctr - R @ ctr)
-            out["roll_fixed"] = "ground plane"
-            out["warning"] = ("GPS positions lie on a line: the roll about the driving direction was set by "
-                              "levelling the ground plane (no IMU gravity or markers)")  # fmt: skip
+            how = "ground plane" if gp is not None else "camera up axis (assumes a level-mounted camera)"
+            out["roll_fixed"] = how
+            out["warning"] = ("GPS positions lie on a line: the roll about the driving direction was set from "
+                              f"the {how}, not measured (no IMU gravity or markers)")  # fmt: skip
+        else:
+            out["roll_fixed"] = False
+            out["warning"] = "GPS positions lie on a line: the roll about the driving direction is NOT fixed"
     else:
         out["roll_fixed"] = True
     return out

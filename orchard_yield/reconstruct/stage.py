@@ -321,12 +321,12 @@ def run_reconstruct(
             offset = np.zeros(3)
             scale_spec = georef.parse_scale_from(opts.scale_from)
             if gps_ok:
-                gr = georef.align_to_gps(rec, photos.photos, opts.crs, opts.gps_max_error, opts.seed)
+                gr = georef.align_to_gps(rec, photos.photos, opts.crs, opts.gps_max_error, opts.seed, opts.sensor)
                 offset = np.asarray(gr["origin"]["offset"], float)
                 if opts.scale_from:
                     report["warnings"].append("--scale-from ignored: the images carry GPS")
             else:
-                gr = georef.level_with_ground(rec, opts.seed)
+                gr = georef.level_with_ground(rec, opts.seed, opts.sensor)
                 if scale_spec:
                     gr.update(georef.apply_scale(rec, scale_spec))
                 else:

@@ -341,10 +341,10 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, tree: Tree, cult: dict, in
 
 
 def _leaves(mb: _MeshBuilder, rng: np.random.Generator, centres: np.ndarray, cult: dict, density: float) -> None:
-    per = np.maximum(3, rng.poisson(40 * density, len(centres)))
+    per = np.maximum(3, rng.poisson(60 * density, len(centres)))
     c = np.repeat(centres, per, axis=0)
     n = len(c)
-    pos = c + rng.normal(0, 0.075, (n, 3)) * [1, 1, 0.8]
+    pos = c + rng.normal(0, 0.085, (n, 3)) * [1, 1, 0.8]
     length = rng.uniform(0.05, 0.10, n)
     width = length * rng.uniform(0.35, 0.55, n)
     d = rng.normal(0, 1, (n, 3))

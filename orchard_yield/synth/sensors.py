@@ -97,6 +97,7 @@ def occluded(scene: Scene, points: np.ndarray, normals: np.ndarray, targets: np.
         tfar = 0.995
     else:
         d = np.broadcast_to(direction, start.shape)
+        start = start + tolerance * d / np.linalg.norm(direction)
         tfar = np.inf
     rays = np.concatenate([start, d], axis=1).astype(np.float32)
     return scene.raycaster().test_occlusions(o3d.core.Tensor(rays), tfar=tfar, nthreads=1).numpy().astype(bool)
@@ -189,8 +190,8 @@ def _merge(hs: list[Hits]) -> Hits:
 def _multiview(scene: Scene, rng: np.random.Generator, hits: list[Hits], cams: np.ndarray, need: float,
                near: int | None = None, views: int = 2, tolerance: float = 0.0) -> Hits:
     """Keep hits that ``views - 1`` more randomly chosen cameras (within ``near`` places in the flight
-    order, when given) also see (photogrammetry needs several views); points in shadow (little
-    texture) survive with probability ``need`` only. Another view counts when nothing blocks it
+    order, when given) also see (photogrammetry needs several views); plant points in shadow or
+    under cover survive with probability 0.5 and ``need``. Another view counts when nothing blocks it
     farther than ``tolerance`` from the point (patch matching works at that scale)."""
     h = _merge(hits)
     own = np.concatenate([np.full(len(x.t), i) for i, x in enumerate(hits)])
@@ -206,10 +207,14 @@ def _multiview(scene: Scene, rng: np.random.Generator, hits: list[Hits], cams: n
         facing = np.sum((target - h.xyz) * h.normal, axis=1) > 0
         vis &= facing
         vis[vis] &= ~occluded(scene, h.xyz[vis], h.normal[vis], targets=target[vis], tolerance=tolerance)
-    dark = np.zeros(len(own), bool)  # shadowed plant parts (ground keeps its texture in shadow)
+    # plant parts in sun shadow or under cover (low light and contrast) often fail to match;
+    # the ground keeps its texture in shadow
+    p_keep = np.ones(len(own))
     sel = vis & (scene.tri_sem[h.tri] != GROUND)
-    dark[sel] = occluded(scene, h.xyz[sel], h.normal[sel], direction=SUN)
-    keep = vis & (~dark | (rng.uniform(size=len(vis)) < need))
+    shadow = occluded(scene, h.xyz[sel], h.normal[sel], direction=SUN)
+    covered = occluded(scene, h.xyz[sel], h.normal[sel], direction=np.array([0.0, 0.0, 1.0]), tolerance=0.25)
+    p_keep[sel] = np.where(covered, need, np.where(shadow, 0.5, 1.0))
+    keep = vis & (rng.uniform(size=len(vis)) < p_keep)
     return _subset(h, keep)
 
 
@@ -238,8 +243,8 @@ def _uav(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
     for c, tg in zip(cams, targets):
         d = _look_rays(c, tg, half_len, 2.5, per, rng)
         hits.append(cast(scene, c, d))
-    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.05, 0.5, 0.15), views=3,
-                   tolerance=0.04)
+    h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.02, 0.3, 0.04), views=2,
+                   tolerance=0.05)
     noise = _rand(rng, randomize, 0.4, 3.0, 1.0)
     return h, {"range_sigma": 0.02 * noise, "xyz_sigma": 0.008 * noise,
                "color_sigma": _rand(rng, randomize, 0.02, 0.10, 0.05), "gain": rng.uniform(0.85, 1.15, len(h.t))}  # fmt: skip

@@ -1,0 +1,139 @@
+"""`orchard-yield run`: the whole flow from a cloud, resume, --rerun-from / --end-with / --dry-run,
+pipeline validation, batches with a failing unit, and Dask."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import run_cli
+
+from orchard_yield.nn.config import ModelConfig
+from orchard_yield.nn.inference import save_model
+from orchard_yield.nn.model import HAPT3D
+from orchard_yield.synth import generate_tile
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pipe")
+    torch.manual_seed(0)
+    cfg = ModelConfig(width=0.125, stem_kernel=3, voxel_size=0.04)
+    save_model(d / "tiny.pt", HAPT3D(cfg), cfg, {})
+    from orchard_yield.io import write_cloud
+
+    for k in range(2):
+        cloud, _ = generate_tile(seed=11 + k, sensor="TLS", n_points=25_000)
+        write_cloud(d / f"block{k}.ply", cloud)
+    (d / "p.yaml").write_text(
+        "name: test\nstages:\n  tile: {tile_size: 4.0, overlap: 1.0, voxel_size: 0.04}\n"
+        f"  segment: {{model: {d / 'tiny.pt'}}}\n  count: {{density: 0.808}}\n"
+    )
+    return d
+
+
+def _bytes(ws: Path, stages=("tile", "segment", "count")) -> dict[str, bytes]:
+    out = {}
+    for st in stages:
+        for p in sorted((ws / st).rglob("*")):
+            if p.is_file() and p.name != "manifest.json" and ".work" not in p.parts:
+                out[str(p.relative_to(ws))] = p.read_bytes()
+    return out
+
+
+def _outcomes(stderr: str) -> dict[str, str]:
+    got = {}
+    for line in stderr.splitlines():
+        parts = line.split()
+        if len(parts) >= 2 and parts[0] in ("reconstruct", "tile", "segment", "count", "report"):
+            if parts[1] in ("ran", "skipped", "would", "not"):
+                got[parts[0]] = " ".join(parts[1:3]) if parts[1] in ("would", "not") else parts[1]
+    return got
+
+
+def test_whole_flow_resume_and_rerun_from(setup):
+    d = setup
+    ws = d / "ws"
+    env = {"ORCHARD_YIELD_QUIET": "0"}
+    r = run_cli("run", d / "block0.ply", "-w", ws, "--pipeline", d / "p.yaml", env=env)
+    assert r.returncode == 0, r.stderr
+    assert _outcomes(r.stderr) == {"reconstruct": "not needed", "tile": "ran", "segment": "ran", "count": "ran",
+                                   "report": "ran"}  # fmt: skip
+    for f in ("segment/labeled.ply", "segment/instances.parquet", "count/per_tree.csv", "report/report.html"):
+        assert (ws / f).exists(), f
+    first = _bytes(ws)
+    r = run_cli("run", d / "block0.ply", "-w", ws, "--pipeline", d / "p.yaml", env=env)
+    assert r.returncode == 0 and _outcomes(r.stderr)["segment"] == "skipped"
+    assert _bytes(ws) == first
+    r = run_cli("run", d / "block0.ply", "-w", ws, "--pipeline", d / "p.yaml", "--rerun-from", "count",
+                "--dry-run", env=env)  # fmt: skip
+    got = _outcomes(r.stderr)
+    assert got["tile"] == "would skip" and got["segment"] == "would skip" and got["count"] == "would run"
+    r = run_cli("run", d / "block0.ply", "-w", ws, "--pipeline", d / "p.yaml", "--rerun-from", "count", env=env)
+    got = _outcomes(r.stderr)
+    assert got["segment"] == "skipped" and got["count"] == "ran"
+    assert _bytes(ws) == first  # deterministic: the rerun gives the same bytes
+
+
+def test_end_with_and_option_change_dry_run(setup, tmp_path):
+    d = setup
+    ws = tmp_path / "ws"
+    env = {"ORCHARD_YIELD_QUIET": "0"}
+    r = run_cli("run", d / "block1.ply", "-w", ws, "--pipeline", d / "p.yaml", "--end-with", "tile", env=env)
+    assert r.returncode == 0, r.stderr
+    assert (ws / "tile" / "manifest.json").exists() and not (ws / "segment").exists()
+    p2 = tmp_path / "p2.yaml"
+    p2.write_text((d / "p.yaml").read_text().replace("overlap: 1.0", "overlap: 1.5"))
+    before = (ws / "tile" / "manifest.json").read_bytes()
+    r = run_cli("run", d / "block1.ply", "-w", ws, "--pipeline", p2, "--dry-run", env=env)
+    assert r.returncode == 0 and "overlap 1.0 → 1.5" in r.stderr
+    got = _outcomes(r.stderr)
+    assert got["tile"] == "would run" and got["segment"] == "would run"
+    assert (ws / "tile" / "manifest.json").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("name: x\nstages:\n  tile:\n    tile_size: 8\n    voxel: 3\n", "line 5: 'stages.tile.voxel': unknown key"),
+        ("name: x\nstagez:\n  tile: {}\n", "line 2: 'stagez': unknown key"),
+        ("name: x\nstages:\n  segment:\n    workers: many\n", "line 4: 'stages.segment.workers'"),
+        ("name: x\nstages:\n  tile: {voxel_size: -1}\n", "--voxel-size must be a positive"),
+        ("name: [unclosed\n", "not valid YAML"),
+    ],
+)
+def test_bad_pipeline_names_key_and_line(setup, tmp_path, text, needle):
+    p = tmp_path / "bad.yaml"
+    p.write_text(text)
+    r = run_cli("run", setup / "block0.ply", "-w", tmp_path / "ws", "--pipeline", p)
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "ws" / "tile").exists()
+
+
+def test_batch_failing_unit_fails_alone_and_is_retried(setup, tmp_path):
+    d = setup
+    (tmp_path / "p.yaml").write_text((d / "p.yaml").read_text())
+    batch = tmp_path / "batch.yaml"
+    batch.write_text(
+        "name: season\npipeline: p.yaml\ntitle: Test farm\nout: reports\nunits:\n"
+        f"  - {{block: A, date: 2026-07-15, input: {d / 'block0.ply'}, workspace: ws/A1}}\n"
+        f"  - {{block: B, date: 2026-07-15, input: {tmp_path / 'missing.ply'}, workspace: ws/B1}}\n"
+    )
+    r = run_cli("run", "--batch", batch)
+    assert r.returncode != 0
+    assert "1 of 2 batch units failed" in r.stderr and "missing.ply" in r.stderr
+    assert (tmp_path / "ws/A1/count/manifest.json").exists()
+    assert (tmp_path / "reports" / "report.html").exists()
+    a_bytes = _bytes(tmp_path / "ws/A1")
+    from orchard_yield.io import read_cloud, write_cloud
+
+    write_cloud(tmp_path / "missing.ply", read_cloud(d / "block1.ply"))
+    r = run_cli("run", "--batch", batch, env={"ORCHARD_YIELD_QUIET": "0"})
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "ws/B1/count/manifest.json").exists()
+    assert _bytes(tmp_path / "ws/A1") == a_bytes
+    logs = (tmp_path / "ws/A1/logs/segment.jsonl").read_text().splitlines()
+    assert json.loads(logs[-1])["event"] == "skip"
