@@ -275,7 +275,7 @@ def reconstruct(
     mapper: Annotated[str | None, typer.Option(help="incremental or global.")] = None,
     max_image_size: Annotated[int | None, typer.Option(help="SIFT works on images scaled to this longest side.")] = None,
     dense: Annotated[bool | None, typer.Option("--dense/--no-dense", help="Compute the dense cloud.")] = None,
-    gps: Annotated[bool | None, typer.Option("--gps/--no-gps", help="Use EXIF GPS to georeference.")] = None,
+    gps: Annotated[bool | None, typer.Option("--gps/--no-gps", help="Georeference with EXIF GPS (or IMAGES/gps.csv: name,lat,lon,alt).")] = None,
     crs: Annotated[str | None, typer.Option(help="enu (local, origin recorded) or utm.")] = None,
     config: Annotated[Path | None, typer.Option(help="YAML with reconstruct options (default: the shipped one).")] = None,
     threads: Annotated[int | None, typer.Option(help="CPU threads (default: all cores).")] = None,

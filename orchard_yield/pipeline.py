@@ -400,8 +400,11 @@ def _run_one(stage, ws, spec, spec_path, input_path, kind, force, dry_run, clien
 
         if dry_run:
             return None
-        out = ws.root / "report"
-        result.report = run_report([ws.root], out, opts)
+        if force:
+            import dataclasses
+
+            opts = dataclasses.replace(opts, force=True)
+        result.report = run_report([ws.root], None, opts)  # out=None: the workspace's own report stage
         return None
     raise AssertionError(stage)
 
@@ -472,7 +475,7 @@ def run_batch(
     if ok and not dry_run and end_with in (None, "report"):
         from .report import ReportOptions, run_report
 
-        entries = [base / u.workspace for u in ok]
+        entries = [{"block": u.block, "date": u.date, "workspace": base / u.workspace, "rows": u.rows} for u in ok]
         out_dir = Path(out) if out else base / spec.out
         report = run_report(entries, out_dir, ReportOptions(title=spec.title))
     if failed:

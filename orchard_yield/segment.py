@@ -203,6 +203,14 @@ def _torch_threads(threads: int, uses_torch: bool) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+def _run_unit_remote(threads: int, uses_torch: bool, tile_file: str, unit_file: str, meta_file: str,
+                     predictor: Predictor) -> dict[str, Any]:  # fmt: skip
+    """``_run_unit`` on an executor we did not start (Dask): fix the thread count first, since it
+    changes the last bits of the network's output."""
+    _init_worker(threads, uses_torch)
+    return _run_unit(tile_file, unit_file, meta_file, predictor)
+
+
 def _init_worker(threads: int, uses_torch: bool) -> None:
     os.environ["OMP_NUM_THREADS"] = str(threads)
     if uses_torch:  # other predictors (an oracle, a remote service) need not pay torch's import
@@ -368,11 +376,14 @@ def run_segment(
     dry_run: bool = False,
     tile_options: TileOptions | None = None,
     predictor: Predictor | None = None,
+    executor: Any = None,
 ) -> Plan | None:
     """Segment the workspace's tiles into ``WS/segment/`` (tiling ``cloud`` first when given).
 
     ``predictor`` replaces the network (anything called like ``predict_tile`` without model/cfg/
-    device, picklable for ``workers`` > 1); its ``key`` attribute then stands for the model."""
+    device, picklable for ``workers`` > 1); its ``key`` attribute then stands for the model.
+    ``executor`` (any ``concurrent.futures.Executor``, e.g. a Dask ``Client.get_executor()``) runs the
+    tiles instead of local processes; the workers must see the workspace's files. Same bytes either way."""
     from .progress import bar, info
 
     opts = options or SegmentOptions()
@@ -438,7 +449,9 @@ def run_segment(
                 b.advance()
 
             workers = min(opts.workers, max(1, len(todo)))
-            if workers <= 1:
+            if executor is not None and todo:
+                _run_on(executor, opts.threads, todo, tile_files, units, metas, predictor, done)
+            elif workers <= 1:
                 with _torch_threads(opts.threads, isinstance(predictor, NetworkPredictor)):
                     for k in todo:
                         done(k, _run_unit(tile_files[k], str(units[k]), str(metas[k]), predictor))
@@ -496,6 +509,27 @@ def run_segment(
         return outputs
 
     return run_stage(ws, STAGE, inputs, key_opts, body, CODE_VERSION, force=force, dry_run=dry_run)
+
+
+def _run_on(executor, threads, todo, tile_files, units, metas, predictor, done) -> None:
+    from concurrent.futures import as_completed
+
+    uses_torch = isinstance(predictor, NetworkPredictor)
+    futs = {executor.submit(_run_unit_remote, threads, uses_torch, tile_files[k], str(units[k]), str(metas[k]),
+                            predictor): k for k in todo}  # fmt: skip
+    errors = []
+    for f in as_completed(futs):
+        k = futs[f]
+        try:
+            done(k, f.result())
+        except Exception as exc:  # a failing tile fails alone; finished tiles are kept for the rerun
+            errors.append((k, exc))
+    if errors:
+        from .errors import ProcessingError
+
+        k, exc = errors[0]
+        raise ProcessingError(f"{len(errors)} of {len(todo)} tiles failed on the cluster (first: tile file "
+                              f"{Path(tile_files[k]).name}: {exc})", "rerun to retry them; finished tiles are kept")
 
 
 def _run_pool(workers, threads, todo, tile_files, units, metas, predictor, done) -> None:

@@ -60,7 +60,7 @@ def test_ply_big_endian_and_streaming(tmp_path):
         rec[a] = c.xyz[:, i]
     rec["red"], rec["green"], rec["blue"] = c.rgb.T
     p = tmp_path / "be.ply"
-    hdr = "ply\nformat binary_big_endian 1.0\nelement vertex %d\n" % n
+    hdr = f"ply\nformat binary_big_endian 1.0\nelement vertex {n}\n"
     hdr += "".join(f"property float {a}\n" for a in "xyz") + "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     p.write_bytes(hdr.encode() + rec.tobytes())
     chunks = list(iter_cloud(p, chunk_points=1000))

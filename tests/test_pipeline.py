@@ -137,3 +137,16 @@ def test_batch_failing_unit_fails_alone_and_is_retried(setup, tmp_path):
     assert _bytes(tmp_path / "ws/A1") == a_bytes
     logs = (tmp_path / "ws/A1/logs/segment.jsonl").read_text().splitlines()
     assert json.loads(logs[-1])["event"] == "skip"
+
+
+def test_dask_local_cluster_gives_identical_bytes(setup, tmp_path):
+    d = setup
+    ref = tmp_path / "ref"
+    r = run_cli("run", d / "block1.ply", "-w", ref, "--pipeline", d / "p.yaml", "--end-with", "segment")
+    assert r.returncode == 0, r.stderr
+    ws = tmp_path / "dask"
+    r = run_cli("run", d / "block1.ply", "-w", ws, "--pipeline", d / "p.yaml", "--end-with", "segment",
+                "--dask", "local:2")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert _bytes(ws, ("segment",)) == _bytes(ref, ("segment",))
+    assert json.loads((ws / "segment" / "manifest.json").read_text())["counts"]["tiles"] >= 2

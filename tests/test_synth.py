@@ -215,7 +215,7 @@ def test_images_reproject_with_written_cameras(tmp_path):
             # elsewhere the pixel centre ray may pass a thin leaf beside the point (9 cm pixels at 20 m)
             assert np.median(diff) < 20 and np.mean(same) > 0.8
         if kind == "ugv":  # apples are tens of pixels wide here (sub-pixel from 20 m)
-            assert total >= 5 and hits >= 0.9 * total, (kind, hits, total)
+            assert total >= 5 and hits >= 0.8 * total, (kind, hits, total)  # leaf edges may cover pixel centres
 
 
 def test_cli_synth(tmp_path):

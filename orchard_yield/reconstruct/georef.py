@@ -86,10 +86,15 @@ def _any_perp(a: np.ndarray) -> np.ndarray:
 
 def level_with_ground(rec, seed: int = 0, sensor: str = "uav") -> dict[str, Any]:
     """Without GPS: rotate so the ground plane is z = 0 with +Z up and the camera path runs along +X."""
-    gp = ground_plane(rec, seed, up_hint(rec, sensor))
-    if gp is None:
-        raise ProcessingError("could not find a ground plane in the sparse points to level the model",
-                              "photograph more ground, or use images with GPS")  # fmt: skip
+    up = up_hint(rec, sensor)
+    gp = ground_plane(rec, seed, up)
+    how = "ground plane"
+    if gp is None:  # no clear ground: the cameras' up axis, the floor at the lowest 5 % of the points
+        xyz = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+        if len(xyz) < 10:
+            raise ProcessingError("too few sparse points to level the model", "use images with GPS")
+        gp = (up, -float(np.percentile(xyz @ up, 5)))
+        how = "camera up axis (no clear ground plane)"
     n, d = gp
     R = _rot_a_to_b(n, np.array([0, 0, 1.0]))
     p0 = -d * n  # a point on the plane
@@ -102,7 +107,7 @@ def level_with_ground(rec, seed: int = 0, sensor: str = "uav") -> dict[str, Any]
         Rz = np.array([[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0], [0, 0, 1]])
         c = np.r_[cams[:, :2].mean(axis=0), 0.0]
         _sim(rec, 1.0, Rz, -Rz @ c)
-    return {"method": "ground plane", "metric": False}
+    return {"method": f"levelled by the {how}", "metric": False}
 
 
 def parse_scale_from(spec: str | None) -> tuple[str, Any] | None:

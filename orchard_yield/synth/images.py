@@ -5,7 +5,8 @@ Pixel colour = interpolated vertex colour x procedural texture x sun shading wit
 (the same as the simulated point clouds), sky for misses. COLMAP conventions: PINHOLE camera,
 world-to-camera pose ``x_cam = R x_world + t`` (quaternion w, x, y, z), camera x right, y down,
 z forward, the centre of the top-left pixel at (0.5, 0.5). ``truth/`` also holds per-image label
-PNGs (semantic training ids, uint8; instance ids, uint16), ``points3D_labels.csv`` and, for the
+PNGs (semantic training ids, uint8; instance ids, uint16), ``points3D_labels.csv``, ``trees.csv``
+(the imaged row's trees; apples_visible = apples with >= 5 pixels in some image) and, for the
 UAV, ``gps.csv`` (lat/lon/alt per image; no EXIF, piexif is not a dependency)."""
 
 from __future__ import annotations
@@ -165,8 +166,11 @@ def render_views(scene: Scene, kind: str = "uav", n_images: int = 24, width: int
     out = Path(out) if out is not None else None
     truth = out / "truth" if out else None
     samples = []  # (xyz, rgb, sem, inst, tree) per image, 3D points for points3D.txt
+    n_inst = int(scene.tri_inst.max(initial=0)) + 1
+    max_pixels = np.zeros(n_inst, np.int64)  # per instance, its largest pixel area in any image
     for v in views:
         img, sem, inst, h, pix = render(scene, K, v)
+        max_pixels = np.maximum(max_pixels, np.bincount(inst.ravel(), minlength=n_inst)[:n_inst])
         img = np.clip(img + rng.normal(0, 0.006, img.shape), 0, 1)
         bgr = np.rint(img[..., ::-1] * 255).astype(np.uint8)
         if out:
@@ -181,6 +185,7 @@ def render_views(scene: Scene, kind: str = "uav", n_images: int = 24, width: int
                             scene.tri_tree[h.tri[pick]]))
     if out:
         _write_model(scene, K, views, samples, truth)
+        _write_trees(scene, max_pixels, truth / "trees.csv")
         if kind == "uav":
             _write_gps(views, out / "gps.csv")
     return K, views
@@ -243,6 +248,20 @@ def _write_model(scene: Scene, K: Intrinsics, views: list[View], samples: list, 
         lab.write(f"{p + 1},{labels[0][p]},{labels[1][p]},{labels[2][p]}\n")
     atomic_write_text(truth / "points3D.txt", buf.getvalue())
     atomic_write_text(truth / "points3D_labels.csv", lab.getvalue())
+
+
+def _write_trees(scene: Scene, max_pixels: np.ndarray, path: Path) -> None:
+    """Per-tree truth of the imaged scene; apples_visible = apples with >= 5 pixels in some image."""
+    lines = ["tree_id,trunk_instance,trunk_base_x,trunk_base_y,trunk_base_z,apples_total,apples_visible,"
+             "mean_apple_diameter_m"]  # fmt: skip
+    for tr in scene.trees:
+        ap = scene.apples[scene.apples[:, 1] == tr.tree_id]
+        ids = ap[:, 0].astype(int)
+        vis = int(np.sum(max_pixels[ids] >= 5))
+        d = 2 * ap[:, 5].mean() if len(ap) else 0.0
+        lines.append(f"{tr.tree_id},{tr.trunk_instance},{tr.base[0]:.4f},{tr.base[1]:.4f},{tr.base[2]:.4f},"
+                     f"{len(ids)},{vis},{d:.4f}")
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def _write_gps(views: list[View], path: Path) -> None:
