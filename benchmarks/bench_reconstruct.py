@@ -99,7 +99,8 @@ def orchard(root: Path, kind: str, n: int, width: int, trees: int, threads: int,
     params = [K.fx, K.fy, K.cx, K.cy]
     opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, sensor=kind,
                                           dense_max_image_size=dense_size,
-                                          camera_params=params if kind == "ugv" else None)  # fmt: skip
+                                          camera_params=params,
+                                          min_registered_fraction=0.2)  # fmt: skip
     t = time.perf_counter()
     run_reconstruct(out, root / f"ws_{kind}", opts)
     total = time.perf_counter() - t
@@ -109,11 +110,23 @@ def orchard(root: Path, kind: str, n: int, width: int, trees: int, threads: int,
     truth = {v.name + ".jpg": v.center for v in views}
     est = {rec.images[i].name: np.asarray(rec.images[i].projection_center()) for i in rec.reg_image_ids()}
     names = [k for k in truth if k in est]
-    s, R, tr = umeyama(np.array([est[k] for k in names]), np.array([truth[k] for k in names]))
+    geo = rep["georef"]
+    if geo["method"] == "gps":  # use our own georeferencing: ENU origin → the synth frame (its flat-earth GPS)
+        from orchard_yield.synth.images import GPS_ORIGIN
+
+        lat0, lon0, alt0 = GPS_ORIGIN
+        o = geo["origin"]
+        r_e = 6378137.0
+        org = np.array([np.radians(o["lon"] - lon0) * r_e * np.cos(np.radians(lat0)),
+                        np.radians(o["lat"] - lat0) * r_e, o["alt"] - alt0])  # fmt: skip
+        s, R, tr = 1.0, np.eye(3), org
+    else:
+        s, R, tr = umeyama(np.array([est[k] for k in names]), np.array([truth[k] for k in names]))
+    cam_err = [np.linalg.norm(s * R @ est[k] + tr - truth[k]) for k in names]
     rc = o3d.t.geometry.RaycastingScene()
     rc.add_triangles(scene.vertices.astype(np.float32), scene.triangles.astype(np.uint32))
     res = {"kind": kind, "images": n, "registered": len(names), "render_s": t_render, "total_s": total,
-           "scale_vs_truth": s, "georef": rep["georef"]["method"], "timings": rep["timings_s"]}  # fmt: skip
+           "georef": geo["method"], "camera_err_max_m": float(max(cam_err)), "timings": rep["timings_s"]}  # fmt: skip
     apples = np.asarray(scene.apples)  # (instance, tree, cx, cy, cz, radius)
     xyz_sparse = np.array([p.xyz for p in rec.points3D.values()])
     dense = read_cloud(st / "cloud.ply").absolute - np.asarray(rep["offset"])
@@ -140,6 +153,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--orchard", type=int, default=0, help="also N views of a rendered orchard (uav and ugv)")
     ap.add_argument("--trees", type=int, default=4)
+    ap.add_argument("--orchard-kinds", nargs="+", default=["uav", "ugv"])
     ap.add_argument("--orchard-width", type=int, default=480)
     a = ap.parse_args()
 
@@ -150,13 +164,20 @@ def main() -> None:
 
     root = a.out or Path(tempfile.mkdtemp(prefix="bench_rc_"))
     if a.orchard:
-        print("| orchard | images | registered | dense s | total s | sparse pts / median err m / apples | "
-              "dense pts / median err m / apples |")
-        print("|---|---|---|---|---|---|---|")
-        for kind in ("uav", "ugv"):
-            r = orchard(root, kind, a.orchard, a.orchard_width, a.trees, a.threads, a.max_features, a.dense_size)
+        print("| orchard | images | registered | georef | camera err max m | dense s | total s | "
+              "sparse pts / median err m / apples | dense pts / median err m / apples |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for kind in a.orchard_kinds:
+            from orchard_yield.errors import OrchardError
+
+            try:
+                r = orchard(root, kind, a.orchard, a.orchard_width, a.trees, a.threads, a.max_features, a.dense_size)
+            except OrchardError as exc:
+                print(f"| {kind} | {a.orchard} | failed: {exc} |", flush=True)
+                continue
             sp, de = r["sparse"], r["dense"]
-            print(f"| {kind} | {r['images']} | {r['registered']} | {r['timings'].get('dense', 0):.1f} | "
+            print(f"| {kind} | {r['images']} | {r['registered']} | {r['georef']} | {r['camera_err_max_m']:.3f} | "
+                  f"{r['timings'].get('dense', 0):.1f} | "
                   f"{r['total_s']:.1f} | {sp['points']:,} / {sp['median_err_m']:.4f} / {sp['apples_covered']} "
                   f"| {de['points']:,} / {de['median_err_m']:.4f} / {de['apples_covered']} of {de['apples']} |",
                   flush=True)  # fmt: skip

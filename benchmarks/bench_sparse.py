@@ -22,7 +22,13 @@ import torch  # noqa: E402
 
 from orchard_yield.nn.config import ModelConfig  # noqa: E402
 from orchard_yield.nn.model import HAPT3D, count_parameters  # noqa: E402
-from orchard_yield.nn.sparse import KernelMapCache, SparseConv, SparseConvTranspose, SparseTensor  # noqa: E402
+from orchard_yield.nn.sparse import (  # noqa: E402
+    KernelMapCache,
+    SparseConv,
+    SparseConvTranspose,
+    SparseTensor,
+    compute_dtype,
+)
 
 
 def _scene(r: int, rng: np.random.Generator) -> np.ndarray:
@@ -172,6 +178,18 @@ def bench_network(
             model(batch_c)
 
     f = timeit(fwd, reps)
+    with torch.no_grad():
+        ref = model(batch_c)
+
+    def fwd_bf16():
+        with torch.no_grad(), compute_dtype(torch.bfloat16):
+            return model(batch_c)
+
+    t = time.perf_counter()
+    out_bf = fwd_bf16()
+    f_bf = time.perf_counter() - t
+    err = float((out_bf["semantic_logits"] - ref["semantic_logits"]).norm() / ref["semantic_logits"].norm())
+    agree = float((out_bf["semantic_logits"].argmax(1) == ref["semantic_logits"].argmax(1)).float().mean())
     model.train()
 
     def fb():
@@ -181,6 +199,8 @@ def bench_network(
     fbt = timeit(fb, reps)
     name = f"HAPT3D w={cfg.width} stem k={cfg.stem_kernel} ({count_parameters(model) / 1e6:.2f} M), {label}"
     rows.append((name, "ours (maps cached)", f, fbt))
+    rows.append((f"  same, convs in bfloat16 (logit rel. err {err:.1e}, argmax agree {100 * agree:.2f} %)",
+                 "ours, compute_dtype(bfloat16)", f_bf, None))  # fmt: skip
     rows.append((f"  all kernel maps, {label}", "ours", t_maps, None))
     rows.append((
         f"  forward FLOPs {label}: {useful / 1e9:.0f} G useful / {executed / 1e9:.0f} G executed",

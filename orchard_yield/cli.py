@@ -55,8 +55,11 @@ def run_cli(fn, *args, **kwargs):
         if _STATE["debug"]:
             raise
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
-        hint = "free disk space and rerun" if exc.errno == 28 else "check the path and permissions"
-        _fail(f"{exc.strerror or exc}{where} — {hint}", 1)
+        # numpy's tofile reports a short write ("N requested and M written") without an errno: a full disk
+        full = exc.errno == 28 or (exc.errno is None and "requested and" in str(exc) and "written" in str(exc))
+        hint = "free disk space and rerun" if full else "check the path and permissions"
+        text = "No space left on device" if full and exc.errno is None else (exc.strerror or exc)
+        _fail(f"{text}{where} — {hint}", 1)
 
 
 @app.callback()

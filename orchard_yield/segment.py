@@ -16,6 +16,7 @@ Outputs in ``WS/segment/`` (docs/workspace.md): ``labeled.ply``, ``labeled.laz``
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
@@ -346,6 +347,8 @@ def _tiles_of(ws: Workspace) -> tuple[dict[str, Any], list[dict[str, Any]], dict
     import pandas as pd
 
     m = ws.manifest("tile")
+    if m is None and ws.manifest_path("tile").exists():
+        ws.require("tile")  # damaged or hand-edited manifest: says so and what to do
     if m is None:
         raise InputError(f"workspace {ws.root} has no tiles (no finished 'tile' stage)",
                          "run `orchard-yield tile CLOUD -w WS` or `orchard-yield segment CLOUD -w WS`")  # fmt: skip
@@ -469,7 +472,9 @@ def run_segment(
         mm_dir.mkdir(exist_ok=True)
 
         def mm(name: str, dtype, shape) -> np.ndarray:
-            return np.lib.format.open_memmap(mm_dir / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+            a = np.lib.format.open_memmap(mm_dir / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+            _reserve(mm_dir / f"{name}.npy")
+            return a
 
         out = {"semantic": mm("semantic", np.int32, (n_points,)), "confidence": mm("confidence", np.float32, (n_points,)),
                "instance": mm("instance", np.int32, (n_points,)), "tree": mm("tree", np.int32, (n_points,)),
@@ -509,6 +514,21 @@ def run_segment(
         return outputs
 
     return run_stage(ws, STAGE, inputs, key_opts, body, CODE_VERSION, force=force, dry_run=dry_run)
+
+
+def _reserve(path: Path) -> None:
+    """Allocate a (sparse) memmap file's blocks now: on a full disk this is an OSError (one line, exit 1);
+    otherwise the first write to an unbacked page kills the process with SIGBUS."""
+    fd = os.open(path, os.O_RDWR)
+    try:
+        size = os.fstat(fd).st_size
+        if size:
+            os.posix_fallocate(fd, 0, size)
+    except OSError as exc:
+        if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):  # filesystems without fallocate
+            raise
+    finally:
+        os.close(fd)
 
 
 def _run_on(executor, threads, todo, tile_files, units, metas, predictor, done) -> None:

@@ -34,7 +34,7 @@ from typing import Any
 
 from . import __version__
 from .errors import InputError, OrchardError, WorkspaceLockedError
-from .fsutil import atomic_write_json, hash_file, hash_json
+from .fsutil import _json_default, atomic_write_json, hash_file, hash_json
 
 WORKSPACE_FORMAT = 1
 
@@ -97,16 +97,23 @@ class Workspace:
             return None
         try:
             m = json.loads(p.read_text())
-        except ValueError:
+        except (OSError, ValueError):
             return None  # a hand-edited or damaged manifest means: not done
         if not isinstance(m, dict) or m.get("stage") != stage or not isinstance(m.get("outputs"), dict):
             return None
+        if m.get("checksum") != manifest_checksum(m):
+            return None  # edited by hand (or by another tool): never trust it, redo the stage
         return m
 
     def require(self, stage: str, what: str = "") -> dict[str, Any]:
         """The manifest of a completed earlier stage, or a clear error."""
         m = self.manifest(stage)
         if m is None:
+            if self.manifest_path(stage).exists():
+                raise InputError(
+                    f"the '{stage}' manifest in {self.root} is damaged or was edited by hand{what}",
+                    f"rerun `orchard-yield {stage}` to redo that stage",
+                )
             raise InputError(
                 f"workspace {self.root} has no finished '{stage}' stage{what}",
                 f"run `orchard-yield {stage}` first",
@@ -271,6 +278,19 @@ def _hash_inputs(ws: Workspace, inputs: dict[str, list[Path]]) -> dict[str, list
     return out
 
 
+def manifest_checksum(m: dict[str, Any]) -> str:
+    """Hash of a manifest's content without its ``checksum`` field: a hand edit makes the stage rerun."""
+    rest = {k: v for k, v in m.items() if k != "checksum"}
+    return hash_json(json.loads(json.dumps(rest, default=_json_default)))  # as read back from the file
+
+
+def _outputs_intact(ws: Workspace, m: dict[str, Any]) -> bool:
+    try:
+        return all(hash_file(ws.root / r["path"]) == r["hash"] for r in m["outputs"].values())
+    except (OSError, KeyError, TypeError):
+        return False
+
+
 def stage_key(stage: str, code_version: str, input_hashes: dict[str, Any], options: dict[str, Any]) -> str:
     ins = {k: [r["hash"] for r in v] for k, v in input_hashes.items()}
     return hash_json({"stage": stage, "code": code_version, "inputs": ins, "options": options})
@@ -368,17 +388,22 @@ def run_stage(
                     shutil.rmtree(d, ignore_errors=True)
         _remove_stray_temporaries(ws.stage_dir(stage))
         old = ws.manifest_path(stage)
+        previous = ws.manifest(stage)
         if old.exists():
             old.unlink()  # outputs are about to change: never leave a manifest describing other bytes
-        ws.log(stage, "start", key=plan.key[:16], reason=plan.reason, options=options)
         t0 = time.perf_counter()
         try:
+            ws.log(stage, "start", key=plan.key[:16], reason=plan.reason, options=options)
             outputs = body(run)
-        except OrchardError as exc:
-            ws.log(stage, "error", error=str(exc), kind=type(exc).__name__)
-            raise
         except Exception as exc:
-            ws.log(stage, "error", error=repr(exc), kind=type(exc).__name__)
+            # a failed run (bad input, full disk) leaves the workspace as it was: the previous
+            # manifest comes back if, and only if, every output it lists still has its bytes
+            if previous is not None and _outputs_intact(ws, previous):
+                with contextlib.suppress(OSError):
+                    atomic_write_json(old, previous)
+            with contextlib.suppress(OSError):
+                err = str(exc) if isinstance(exc, OrchardError) else repr(exc)
+                ws.log(stage, "error", error=err, kind=type(exc).__name__)
             raise
         total = time.perf_counter() - t0
         run.timings["total"] = total
@@ -399,9 +424,11 @@ def run_stage(
             "extra": run.extra,
             "finished": _now(),
         }
+        manifest["checksum"] = manifest_checksum(manifest)
         atomic_write_json(ws.manifest_path(stage), manifest)
         shutil.rmtree(wroot, ignore_errors=True)
-        ws.log(stage, "done", seconds=round(total, 3), counts=run.counts, timings=run.timings)
+        with contextlib.suppress(OSError):  # the stage is complete even if its log line cannot be written
+            ws.log(stage, "done", seconds=round(total, 3), counts=run.counts, timings=run.timings)
         if not quiet:
             info(f"[green]{stage}[/]: done in {total:.1f} s")
         return plan

@@ -151,6 +151,10 @@ def test_checkpoint_roundtrip_errors_and_predict(tmp_path):
     assert {"voxelize", "network", "clustering", "n_voxels"} <= set(timings)
     res2 = predict_tile(m2, cfg2, xyz, rgb)
     assert all(np.array_equal(res[k], res2[k]) for k in res)  # deterministic
+    t_bf: dict = {}
+    res_bf = predict_tile(m2, cfg2, xyz, rgb, timings=t_bf, precision="bfloat16")
+    assert t_bf["precision"] == "bfloat16"
+    assert np.abs(res_bf["inst_embed"] - res["inst_embed"]).max() < 0.05
 
     with pytest.raises(InputError, match="does not exist"):
         load_model(tmp_path / "missing.pt")

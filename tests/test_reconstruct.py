@@ -140,6 +140,11 @@ def test_resume_reuses_features_camera_and_rehashes(uav, tmp_path):
     assert rep["matching"]["pairs_reused"] == 36 and 1 <= rep["matching"]["pairs_new"] <= 9  # 36 = pairs of the 9 kept
     assert rep["sparse"]["registered_images"] >= 9
     assert not run_reconstruct(images, ws2, o2).run  # up to date
+    # an option that only changes the placement reuses features, matches and the mapping
+    run_reconstruct(images, ws2, o2.model_copy(update={"scale_from": "height:5"}))
+    rep = _report(ws2)
+    assert rep["mapping_reused"] and rep["extraction"]["extracted"] == 0 and rep["matching"]["pairs_new"] == 0
+    assert rep["georef"]["scale"] > 0 and rep["sparse"]["registered_images"] >= 9
 
 
 def test_bad_inputs_exit_codes(tmp_path, uav):

@@ -14,6 +14,7 @@ from orchard_yield.nn.sparse import (
     _DownConv,
     _SubmConv,
     _UpConv,
+    compute_dtype,
     kernel_offsets,
     pack_keys,
     unpack_keys,
@@ -161,6 +162,17 @@ def test_coarse_sets_and_cache_shared():
     assert torch.equal(cs2.coords, expect)
     assert cache.table(1, 3) is cache.table(1, 3)
     assert cache.coord_set(16).n >= 1
+
+
+def test_bfloat16_compute_close_to_float32():
+    idx, x = _random_grid(12, c=8)
+    torch.manual_seed(0)
+    conv = SparseConv(8, 8, 3)
+    s = SparseTensor.from_coords(idx, x.float())
+    ref = conv(s).feats
+    with compute_dtype(torch.bfloat16):
+        out = conv(s).feats
+    assert out.dtype == torch.float32 and 0 < _rel(out, ref) < 2e-2
 
 
 def test_float32_matches_float64():

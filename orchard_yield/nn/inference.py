@@ -19,6 +19,45 @@ from ..postprocess import cluster_instances
 from .config import ModelConfig
 from .model import HAPT3D
 from .preprocess import prepare_tile
+from .sparse import compute_dtype
+
+_PROBE: dict[str, torch.dtype | None] = {}
+
+
+def _compute_dtype(precision: str, device: str | torch.device) -> torch.dtype | None:
+    """None (float32) or bfloat16; "auto" times one gather-GEMM in both on this device (cached)."""
+    if precision == "float32":
+        return None
+    if precision == "bfloat16":
+        return torch.bfloat16
+    if precision != "auto":
+        raise InputError(f"unknown precision {precision!r}", "use float32, bfloat16 or auto")
+    key = str(device)
+    if key not in _PROBE:
+        _PROBE[key] = _probe_bfloat16(device)
+    return _PROBE[key]
+
+
+def _probe_bfloat16(device: str | torch.device) -> torch.dtype | None:
+    from .sparse import gather_mm
+
+    g = torch.Generator().manual_seed(0)
+    n, k, c = 8_000, 27, 96
+    table = torch.randint(0, n + 1, (n, k), generator=g, dtype=torch.int32).to(device)
+    x = torch.randn(n, c, generator=g).to(device)
+    w = torch.randn(k * c, c, generator=g).to(device)
+    best = {}
+    for dt in (torch.float32, torch.bfloat16):
+        xs, ws = x.to(dt), w.to(dt)
+        gather_mm(xs, table, ws)
+        t = time.perf_counter()
+        for _ in range(2):
+            gather_mm(xs, table, ws)
+        if str(device).startswith("cuda"):
+            torch.cuda.synchronize()
+        best[dt] = time.perf_counter() - t
+    return torch.bfloat16 if best[torch.bfloat16] < 0.8 * best[torch.float32] else None
+
 
 FORMAT = "orchard-yield-hapt3d"
 FORMAT_VERSION = 1
@@ -111,16 +150,20 @@ def predict_tile(
     device: str | torch.device = "cpu",
     ground_z: float | None = None,
     timings: dict[str, Any] | None = None,
+    precision: str = "float32",
 ) -> dict[str, np.ndarray]:
     """Per ORIGINAL point: ``semantic`` int32 (1..5), ``confidence`` float32 (softmax max), ``instance``
     int32 (fruit/trunk id, 0 none), ``tree`` int32 (tree id, 0 none), ``tree_embed``/``inst_embed`` float32
     (N, 3) in normalised units. If given, ``timings`` receives seconds per phase (voxelize, network,
-    clustering) and n_voxels, min_sizes, centre, scale."""
+    clustering) and n_voxels, min_sizes, centre, scale, precision. ``precision``: "float32" (default),
+    "bfloat16" (convolutions in bfloat16: 2-5x faster on AMX CPUs; check the metrics first) or "auto"
+    (whichever a quick probe on this machine finds faster)."""
     t0 = time.perf_counter()
     batch = prepare_tile(xyz_local, rgb, cfg, ground_z=ground_z)
     t1 = time.perf_counter()
     model.eval()
-    with torch.inference_mode():
+    dt = _compute_dtype(precision, device)
+    with torch.inference_mode(), compute_dtype(dt):
         out = model(batch.to(device))
         prob = torch.softmax(out["semantic_logits"].float(), 1)
         conf, cls = prob[:, 1:].max(1)  # void is not a prediction
@@ -139,6 +182,7 @@ def predict_tile(
         timings.update(
             voxelize=t1 - t0, network=t2 - t1, clustering=t3 - t2, n_voxels=batch.n_voxels,
             min_sizes=info["min_sizes"], centre=batch.centre.tolist(), scale=batch.scale,
+            precision="bfloat16" if dt == torch.bfloat16 else "float32",
         )  # fmt: skip
     return {
         "semantic": sem_v[inv],

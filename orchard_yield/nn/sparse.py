@@ -28,7 +28,10 @@ single ops 7-70x slower when cores are contended).
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -357,6 +360,28 @@ class _UpConv(torch.autograd.Function):
 # Sparse tensor and modules.
 
 
+_COMPUTE = contextvars.ContextVar("sparse_compute_dtype", default=None)
+
+
+@contextlib.contextmanager
+def compute_dtype(dtype: torch.dtype | None) -> Iterator[None]:
+    """Run the convolutions' gathers and GEMMs in ``dtype`` (e.g. ``torch.bfloat16``; None = the features'
+    dtype); inputs and outputs keep their dtype. Meant for inference on CPUs with AMX (or GPUs), where
+    bfloat16 was measured 2-5x faster than float32 per layer at ~3e-3 relative error."""
+    token = _COMPUTE.set(dtype)
+    try:
+        yield
+    finally:
+        _COMPUTE.reset(token)
+
+
+def _operands(x: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    dt = _COMPUTE.get()
+    if dt is None or dt == x.dtype:
+        return x, w
+    return x.to(dt), w.to(dt)
+
+
 class SparseTensor:
     """Features ``(N, C)`` on the coordinate set of ``stride`` in ``cache``."""
 
@@ -417,17 +442,17 @@ class SparseConv(nn.Module):
         _init_kaiming(self.weight, c_out, k3)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        w = self.weight
+        f, w = _operands(x.feats, self.weight)
         if self.stride == 2:
             pm = x.cache.parent_map(x.stride)
-            out = _DownConv.apply(x.feats, w, pm)
-            res = SparseTensor(out, 2 * x.stride, x.cache)
+            out = _DownConv.apply(f, w, pm)
+            res = SparseTensor(out.to(x.feats.dtype), 2 * x.stride, x.cache)
         elif self.kernel == 1:
-            res = x.replace(x.feats @ w[0])
+            res = x.replace((f @ w[0]).to(x.feats.dtype))
         else:
             t = x.cache.table(x.stride, self.kernel)
             rt = x.cache.reverse_table(x.stride, self.kernel)
-            res = x.replace(_SubmConv.apply(x.feats, w, t, rt))
+            res = x.replace(_SubmConv.apply(f, w, t, rt).to(x.feats.dtype))
         if self.bias is not None:
             res = res.replace(res.feats + self.bias)
         return res
@@ -453,7 +478,8 @@ class SparseConvTranspose(nn.Module):
             raise ValueError("cannot up-sample a stride-1 sparse tensor")
         fine = x.stride // 2
         pm = x.cache.parent_map(fine)
-        out = _UpConv.apply(x.feats, self.weight, pm)
+        f, w = _operands(x.feats, self.weight)
+        out = _UpConv.apply(f, w, pm).to(x.feats.dtype)
         if self.bias is not None:
             out = out + self.bias
         return SparseTensor(out, fine, x.cache)

@@ -198,9 +198,10 @@ def align_to_gps(
     out: dict[str, Any] = {"method": "gps", "metric": True, "scale": float(sim.scale), "origin": origin,
                            "gps_images": len(names), "gps_residual_median_m": float(np.median(res))}  # fmt: skip
     # collinear positions (a straight UGV row) leave the roll about the line free
+    # (near-)collinear: the RMS distance from the best line is under 1 m (GPS noise) or 5 % of its length
     c = tgt - tgt.mean(axis=0)
-    sv = np.linalg.svd(c[:, :2] if len(c) > 1 else c, compute_uv=False)
-    if len(sv) < 2 or sv[1] < 0.05 * max(sv[0], 1e-9):
+    sv = np.linalg.svd(c, compute_uv=False) / math.sqrt(len(c))
+    if sv[1] < max(1.0, 0.05 * sv[0]):
         axis = np.linalg.svd(c, full_matrices=False)[2][0]
         up = up_hint(rec, sensor)
         gp = ground_plane(rec, seed, up)

@@ -41,7 +41,7 @@ def run_step(step: str, log_path: Path, timeout: float | None = None, **kwargs: 
     """Run ``STEPS[step](**kwargs)`` in a child Python; any failure becomes a one-line ProcessingError.
 
     A subprocess (not multiprocessing's spawn, which re-runs an unguarded ``__main__`` script) running
-    ``python -m orchard_yield.reconstruct.sfm STEP ARGS.json RESULT.json``."""
+    ``python -m orchard_yield.reconstruct.worker STEP ARGS.json RESULT.json``."""
     log_path = Path(log_path)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = log_path.parent / ".steps"
@@ -53,7 +53,7 @@ def run_step(step: str, log_path: Path, timeout: float | None = None, **kwargs: 
         fh.write(f"==== {step} {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
         fh.flush()
         try:
-            proc = subprocess.run([sys.executable, "-m", "orchard_yield.reconstruct.sfm", step, str(args), str(result)],
+            proc = subprocess.run([sys.executable, "-m", "orchard_yield.reconstruct.worker", step, str(args), str(result)],
                                   stdin=subprocess.DEVNULL, stdout=fh, stderr=fh, timeout=timeout)  # fmt: skip
         except subprocess.TimeoutExpired:
             raise ProcessingError(f"pycolmap {step} did not finish within {timeout:.0f} s", f"see {log_path}") from None
@@ -312,12 +312,9 @@ STEPS = {
 }
 
 
-def _main(argv: list[str]) -> int:
+def main(argv: list[str]) -> int:
+    """Run one step from its JSON arguments and write its JSON result (used by the worker module)."""
     step, args, result = argv
     res = STEPS[step](**json.loads(Path(args).read_text()))
     Path(result).write_text(json.dumps(res or {}))
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(_main(sys.argv[1:]))

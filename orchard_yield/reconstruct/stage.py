@@ -288,16 +288,25 @@ def run_reconstruct(
                                   "the photos must overlap (60-80 % between neighbours)")  # fmt: skip
         fix = opts.refine_intrinsics is False or (opts.refine_intrinsics is None and opts.camera_params is not None)
         with run.timed("map"):
-            done = run.work / "mapped.json"
-            if done.exists():
+            # kept beside the database (not in .work) so that changing only dense/georef options reuses it
+            map_key = hash_json({"images": {p.name: p.hash for p in photos.photos}, "mapper": opts.mapper,
+                                 "fix": fix, "seed": opts.seed, "matcher": method, "ratio": opts.max_ratio,
+                                 "overlap": opts.sequential_overlap})[:12]  # fmt: skip
+            mdir = db_dir / "models" / map_key
+            done = mdir / "mapped.json"
+            if done.exists() and all(Path(m["path"]).exists() for m in json.loads(done.read_text())["models"]):
                 res = json.loads(done.read_text())
-                info("reconstruct: mapping already done (resuming)")
+                info("reconstruct: mapping of these images already done; reusing it")
+                report["mapping_reused"] = True
             else:
                 info(f"reconstruct: {opts.mapper} mapping of {len(photos.photos)} images")
                 res = sfm.run_step("map", log, opts.step_timeout_s, database=str(db), image_dir=str(photos.folder),
-                                   output=str(run.work / "mapping"), mapper=opts.mapper, names=photos.names,
+                                   output=str(mdir / "out"), mapper=opts.mapper, names=photos.names,
                                    fix_intrinsics=fix, threads=opts.threads, seed=opts.seed)  # fmt: skip
                 atomic_write_json(done, res)
+                for old in (db_dir / "models").iterdir():  # keep the latest few mappings only
+                    if old != mdir and old.stat().st_mtime < mdir.stat().st_mtime - 3600:
+                        shutil.rmtree(old, ignore_errors=True)
         models = res["models"]
         if not models or models[0]["registered"] == 0:
             raise ProcessingError(f"mapping found no reconstruction: the {len(photos.photos)} images do not connect "
@@ -336,6 +345,13 @@ def run_reconstruct(
                 warn(gr["warning"])
                 report["warnings"].append(gr["warning"])
         report["georef"] = gr
+        cams = np.array([rec.images[i].projection_center() for i in rec.reg_image_ids()])
+        sv = np.linalg.svd(cams - cams.mean(axis=0), compute_uv=False)
+        if not fix and sv[1] < 0.05 * sv[0]:
+            w = ("the registered cameras lie on one line: focal length and depth are ambiguous and the refined "
+                 "focal can be far off with a perfect-looking error; give calibrated --camera-params")  # fmt: skip
+            warn(w)
+            report["warnings"].append(w)
         report["sparse"] = _stats(rec)
         report["cameras"] = [{"id": int(cid), "model": c.model.name, "width": c.width, "height": c.height,
                               "params": [float(x) for x in c.params]} for cid, c in rec.cameras.items()]  # fmt: skip
@@ -363,7 +379,10 @@ def run_reconstruct(
         atomic_write_json(run.dir / "report.json", report)
         run.counts.update(images=len(photos.photos), registered=len(registered), sparse_points=rec.num_points3D(),
                           cloud_points=len(cloud), left_out=len(report["left_out"]))  # fmt: skip
-        run.extra.update(georef=gr.get("method"), matcher=method, mapper=opts.mapper, offset=offset.tolist())
+        run.extra.update(georef=gr.get("method"), matcher=method, mapper=opts.mapper, offset=offset.tolist(),
+                         extraction=report["extraction"], matching=report["matching"],
+                         mapping_reused=bool(report.get("mapping_reused")),
+                         left_out=[r["name"] for r in report["left_out"]])  # fmt: skip
         info(f"reconstruct: {len(registered)}/{len(photos.photos)} images registered, {rec.num_points3D():,} sparse "
              f"points, cloud {len(cloud):,} points, reprojection error {report['sparse']['mean_reprojection_error_px']:.2f} px")  # fmt: skip
         outs = {"cloud_ply": run.dir / "cloud.ply", "cloud_laz": run.dir / "cloud.laz", "report": run.dir / "report.json"}

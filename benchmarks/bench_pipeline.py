@@ -1,0 +1,109 @@
+"""Whole pipeline from a cloud (tile → segment → count → report): time per stage and peak memory,
+optionally with Dask workers; and from images (reconstruct first).
+
+    python benchmarks/bench_pipeline.py --sizes 1000000 5000000 20000000 [--model PATH] [--dask local:2]
+    python benchmarks/bench_pipeline.py --images 20 40
+
+Clouds are synthetic orchard rows (``orchard_yield.synth``) laid side by side until the size is
+reached. Each stage runs as `orchard-yield run` runs it; peak memory is the child's max RSS."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine, table  # noqa: E402
+
+STAGES = ("tile", "segment", "count", "report")
+
+
+def make_block(n: int, out: Path, seed: int = 0) -> Path:
+    """Synthetic rows of trees until ``n`` points (row segments shifted along x and y)."""
+    from orchard_yield.cloud import PointCloud
+    from orchard_yield.io import write_cloud
+    from orchard_yield.synth import generate_tile
+
+    parts, total, k = [], 0, 0
+    per = min(n, 400_000)
+    while total < n:
+        c, _ = generate_tile(seed=seed + k, sensor="TLS", n_points=per)
+        span = c.xyz[:, 0].max() - c.xyz[:, 0].min() + 0.5
+        c.xyz[:, 0] += (k % 10) * span
+        c.xyz[:, 1] += (k // 10) * 4.0
+        for f in ("instance", "tree"):
+            c.fields[f] = np.where(c.fields[f] > 0, c.fields[f] + k * 100_000, 0).astype(np.int32)
+        parts.append(c)
+        total += len(c)
+        k += 1
+    block = PointCloud.concatenate(parts).subset(np.arange(n))
+    block = PointCloud.from_absolute(block.absolute + [361000.0, 5621000.0, 100.0], block.rgb, block.fields)
+    path = out / f"block_{n}.laz"
+    write_cloud(path, block)
+    return path
+
+
+def run_stage_timed(args: list[str]) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    r = subprocess.run([sys.executable, "-m", "orchard_yield.cli", *args], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"{' '.join(args)} failed: {r.stderr.strip()[-400:]}")
+    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return time.perf_counter() - t0, max(before, after) / 1024.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="*", default=[1_000_000])
+    ap.add_argument("--images", type=int, nargs="*", default=[])
+    ap.add_argument("--model", type=str, default=None)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--dask", type=str, default=None)
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_pipe_"))
+    rows = []
+    try:
+        for n in args.sizes:
+            src = make_block(n, tmp)
+            ws = tmp / f"ws{n}"
+            seg = ["segment", "-w", str(ws), "--workers", str(args.workers)]
+            if args.model:
+                seg += ["--model", args.model]
+            cmds = {"tile": ["tile", str(src), "-w", str(ws)], "segment": seg,
+                    "count": ["count", "-w", str(ws), "--per-tree"], "report": ["report", str(ws)]}  # fmt: skip
+            times, mems = {}, {}
+            for st in STAGES:
+                times[st], mems[st] = run_stage_timed(cmds[st])
+            m = json.loads((ws / "segment" / "manifest.json").read_text())
+            rows.append([f"{n:,}"] + [f"{times[s]:.1f}" for s in STAGES] + [f"{sum(times.values()):.1f}",
+                        f"{max(mems.values()):.0f}", m["counts"].get("trees", "?"), m["counts"].get("apples", "?")])  # fmt: skip
+            shutil.rmtree(ws)
+            src.unlink()
+        for k in args.images:
+            out = tmp / f"img{k}"
+            t_syn, _ = run_stage_timed(["synth", str(out), "--tiles", "1", "--seed", "5", "--points", "60000",
+                                        "--images", "--n-images", str(k), "--image-width", "640",
+                                        "--image-height", "480"])  # fmt: skip
+            ws = tmp / f"wsimg{k}"
+            t, mem = run_stage_timed(["reconstruct", str(out / "images" / "uav"), "-w", str(ws)])
+            rep = json.loads((ws / "reconstruct" / "report.json").read_text())
+            rows.append([f"{k} images → {rep.get('cloud_points', '?'):,} pts", f"reconstruct {t:.1f}", "", "", "",
+                         f"{t:.1f}", f"{mem:.0f}", "", ""])  # fmt: skip
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    print(f"machine: {machine()}; seconds per stage (each a fresh `orchard-yield` process)")
+    print(table(["input", "tile", "segment", "count", "report", "total", "peak RSS MB", "trees", "apples"], rows))
+
+
+if __name__ == "__main__":
+    main()

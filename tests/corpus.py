@@ -1,0 +1,287 @@
+"""Builders of malformed inputs for the reliability tests (generated at test time; no binary junk in git).
+
+Each builder writes one damaged file into ``d`` and returns its path. ``CLOUD_CASES`` maps a case name to
+(builder, text the one-line error must contain); every case must make ``orchard-yield tile`` exit 2."""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from orchard_yield.cloud import PointCloud
+from orchard_yield.io import write_cloud
+
+
+def small_cloud(n: int = 2000, seed: int = 0) -> PointCloud:
+    rng = np.random.default_rng(seed)
+    xyz = rng.random((n, 3)) * [6.0, 4.0, 3.0] + [361234.0, 5621987.0, 112.0]
+    return PointCloud.from_absolute(xyz, rng.integers(0, 256, (n, 3)).astype(np.uint8),
+                                    {"semantic": rng.integers(0, 6, n)})  # fmt: skip
+
+
+def _ply_bytes(d: Path, binary: bool = True, n: int = 2000) -> bytes:
+    p = d / f".valid_{int(binary)}_{n}.ply"
+    if not p.exists():
+        write_cloud(p, small_cloud(n), binary=binary)
+    return p.read_bytes()
+
+
+def _split_header(raw: bytes) -> tuple[bytes, bytes]:
+    i = raw.index(b"end_header\n") + len(b"end_header\n")
+    return raw[:i], raw[i:]
+
+
+# ----------------------------------------------------------------------------- PLY
+def ply_truncated_header(d: Path) -> Path:
+    head, _ = _split_header(_ply_bytes(d))
+    p = d / "truncated_header.ply"
+    p.write_bytes(head[: len(head) // 2])  # cut inside the header: no end_header, no data
+    return p
+
+
+def ply_truncated_data(d: Path) -> Path:
+    raw = _ply_bytes(d)
+    p = d / "truncated_data.ply"
+    p.write_bytes(raw[: len(raw) * 2 // 3])  # a half-copied file from an SD card
+    return p
+
+
+def ply_lying_count(d: Path) -> Path:
+    head, body = _split_header(_ply_bytes(d))
+    p = d / "lying_count.ply"
+    p.write_bytes(head.replace(b"element vertex 2000", b"element vertex 9000000") + body)
+    return p
+
+
+def ply_lying_type(d: Path) -> Path:
+    head, body = _split_header(_ply_bytes(d))
+    p = d / "lying_type.ply"
+    p.write_bytes(head.replace(b"property double x", b"property blob x") + body)
+    return p
+
+
+def ply_lying_count_ascii(d: Path) -> Path:
+    head, body = _split_header(_ply_bytes(d, binary=False))
+    p = d / "lying_count_ascii.ply"
+    p.write_bytes(head.replace(b"element vertex 2000", b"element vertex 2500") + body)
+    return p
+
+
+def ply_negative_count(d: Path) -> Path:
+    head, body = _split_header(_ply_bytes(d))
+    p = d / "negative_count.ply"
+    p.write_bytes(head.replace(b"element vertex 2000", b"element vertex -5") + body)
+    return p
+
+
+def ply_zero_vertices(d: Path) -> Path:
+    p = d / "zero_vertices.ply"
+    p.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 0\n"
+                  b"property float x\nproperty float y\nproperty float z\nend_header\n")  # fmt: skip
+    return p
+
+
+def ply_missing_x(d: Path) -> Path:
+    p = d / "missing_x.ply"
+    rows = "".join(f"{k} {k * 0.5}\n" for k in range(10))
+    p.write_text(f"ply\nformat ascii 1.0\nelement vertex 10\nproperty float y\nproperty float z\nend_header\n{rows}")
+    return p
+
+
+def ply_not_ply(d: Path) -> Path:
+    p = d / "not_a_ply.ply"
+    p.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4)
+    return p
+
+
+def ply_ascii_garbage_row(d: Path) -> Path:
+    head, body = _split_header(_ply_bytes(d, binary=False, n=50))
+    lines = body.split(b"\n")
+    lines[20] = b"1.0 banana 3.0 1 2 3 4"
+    p = d / "ascii_garbage.ply"
+    p.write_bytes(head + b"\n".join(lines))
+    return p
+
+
+# ----------------------------------------------------------------------------- LAS / LAZ
+def _las_bytes(d: Path, ext: str) -> bytes:
+    p = d / f".valid.{ext}"
+    if not p.exists():
+        write_cloud(p, small_cloud(3000))
+    return p.read_bytes()
+
+
+def _patch_las_count(raw: bytes, n: int) -> bytes:
+    b = bytearray(raw)
+    b[107:111] = struct.pack("<I", n)  # legacy number of point records (LAS 1.2-1.4)
+    minor = b[25]
+    if minor >= 4 and len(b) >= 255:
+        b[247:255] = struct.pack("<Q", n)  # LAS 1.4 64-bit point count
+    return bytes(b)
+
+
+def las_wrong_count(d: Path) -> Path:
+    p = d / "wrong_count.las"
+    p.write_bytes(_patch_las_count(_las_bytes(d, "las"), 50_000))  # says 50 000, holds 3 000
+    return p
+
+
+def laz_wrong_count(d: Path) -> Path:
+    p = d / "wrong_count.laz"
+    p.write_bytes(_patch_las_count(_las_bytes(d, "laz"), 50_000))
+    return p
+
+
+def laz_corrupt_chunk(d: Path) -> Path:
+    raw = bytearray(_las_bytes(d, "laz"))
+    start = len(raw) // 2
+    rng = np.random.default_rng(3)
+    raw[start : start + 400] = rng.integers(0, 256, 400, dtype=np.uint8).tobytes()
+    p = d / "corrupt_chunk.laz"
+    p.write_bytes(bytes(raw))
+    return p
+
+
+def las_truncated(d: Path) -> Path:
+    raw = _las_bytes(d, "las")
+    p = d / "truncated.las"
+    p.write_bytes(raw[: len(raw) // 2])
+    return p
+
+
+def las_zero_points(d: Path) -> Path:
+    p = d / "zero_points.las"
+    write_cloud(p, PointCloud(np.zeros((0, 3))))
+    return p
+
+
+def zero_byte_laz(d: Path) -> Path:
+    p = d / "zero_byte.laz"
+    p.write_bytes(b"")
+    return p
+
+
+# ----------------------------------------------------------------------------- degenerate coordinates
+def all_nan(d: Path) -> Path:
+    p = d / "all_nan.ply"
+    xyz = np.full((100, 3), np.nan)
+    xyz[::2] = np.inf
+    write_cloud(p, PointCloud(xyz))
+    return p
+
+
+def coords_1e12(d: Path) -> Path:
+    p = d / "coords_1e12.ply"
+    xyz = small_cloud(500).absolute
+    xyz[7] = [1e12, 1e12, 0.0]
+    write_cloud(p, PointCloud(xyz))
+    return p
+
+
+def all_one_voxel(d: Path) -> Path:
+    """Valid: 500 points inside one 2 cm voxel (not an error; one tile, one voxel)."""
+    p = d / "one_voxel.ply"
+    rng = np.random.default_rng(1)
+    write_cloud(p, PointCloud.from_absolute(rng.random((500, 3)) * 0.005 + [361000.0, 5.6e6, 100.0]))
+    return p
+
+
+def duplicate_points(d: Path) -> Path:
+    """Valid: every point written five times (duplicates are kept, all land in one voxel)."""
+    p = d / "duplicates.ply"
+    c = small_cloud(400)
+    write_cloud(p, PointCloud.from_absolute(np.repeat(c.absolute, 5, axis=0), np.repeat(c.rgb, 5, axis=0)))
+    return p
+
+
+def one_point(d: Path) -> Path:
+    p = d / "one_point.ply"
+    write_cloud(p, PointCloud.from_absolute(np.array([[361000.0, 5.6e6, 100.0]])))
+    return p
+
+
+# (builder, needle in the error) — each must exit 2 from `tile`, one line, no traceback
+CLOUD_CASES: dict[str, tuple[Callable[[Path], Path], str]] = {
+    "ply_truncated_header": (ply_truncated_header, "ply"),
+    "ply_truncated_data": (ply_truncated_data, "ply"),
+    "ply_lying_count": (ply_lying_count, "ply"),
+    "ply_lying_count_ascii": (ply_lying_count_ascii, "ply"),
+    "ply_lying_type": (ply_lying_type, "ply"),
+    "ply_negative_count": (ply_negative_count, "ply"),
+    "ply_zero_vertices": (ply_zero_vertices, "ply"),
+    "ply_missing_x": (ply_missing_x, "x"),
+    "ply_not_ply": (ply_not_ply, "ply"),
+    "ply_ascii_garbage_row": (ply_ascii_garbage_row, "ply"),
+    "las_wrong_count": (las_wrong_count, "las"),
+    "laz_wrong_count": (laz_wrong_count, "laz"),
+    "laz_corrupt_chunk": (laz_corrupt_chunk, "laz"),
+    "las_truncated": (las_truncated, "las"),
+    "las_zero_points": (las_zero_points, "las"),
+    "zero_byte_laz": (zero_byte_laz, "empty"),
+    "all_nan_inf": (all_nan, "NaN/inf"),
+    "coords_1e12": (coords_1e12, "coordinates look wrong"),
+}
+
+# valid but degenerate clouds: `tile` must succeed
+DEGENERATE_CASES: dict[str, Callable[[Path], Path]] = {
+    "all_one_voxel": all_one_voxel,
+    "duplicate_points": duplicate_points,
+    "one_point": one_point,
+}
+
+
+# ----------------------------------------------------------------------------- images
+def jpeg_zero_byte(d: Path) -> Path:
+    p = d / "zero.jpg"
+    p.write_bytes(b"")
+    return p
+
+
+def jpeg_truncated(src: Path, d: Path) -> Path:
+    p = d / "truncated.jpg"
+    raw = src.read_bytes()
+    p.write_bytes(raw[: len(raw) // 3])
+    return p
+
+
+def jpeg_garbage_exif(src: Path, d: Path, name: str = "garbage_exif.jpg") -> Path:
+    """A valid JPEG whose APP1 Exif segment is random bytes (a broken camera firmware)."""
+    raw = src.read_bytes()
+    assert raw[:2] == b"\xff\xd8"
+    junk = b"Exif\x00\x00" + b"II*\x00" + np.random.default_rng(5).integers(0, 256, 600, dtype=np.uint8).tobytes()
+    seg = b"\xff\xe1" + struct.pack(">H", len(junk) + 2) + junk
+    p = d / name
+    p.write_bytes(raw[:2] + seg + raw[2:])
+    return p
+
+
+# ----------------------------------------------------------------------------- models, configs, manifests
+def model_cut_in_half(model: Path, d: Path) -> Path:
+    p = d / "half.pt"
+    raw = model.read_bytes()
+    p.write_bytes(raw[: len(raw) // 2])
+    return p
+
+
+def model_not_torch(d: Path) -> Path:
+    p = d / "not_a_model.pt"
+    p.write_text("this is a text file named .pt\n")
+    return p
+
+
+BAD_TRAIN_CONFIGS: dict[str, tuple[str, str]] = {
+    "unknown_top": ("seed: 1\nepochz: 3\n", "unknown key 'epochz'"),
+    "unknown_nested": ("optimizer: {lr: 0.01, momentum: 0.9}\n", "unknown key 'optimizer.momentum'"),
+    "wrong_type": ("epochs: many\n", "'epochs'"),
+    "wrong_nested_type": ("model: {width: [1, 2]}\n", "model.width"),
+    "not_mapping": ("- a\n- b\n", "mapping"),
+    "bad_yaml": ("seed: [1,\n", "not valid YAML"),
+}
+
+BAD_RECONSTRUCT_CONFIGS: dict[str, tuple[str, str]] = {
+    "unknown_key": ("matcher: exhaustive\nbanana: 3\n", "banana"),
+    "wrong_type": ("max_image_size: huge\n", "max_image_size"),
+}

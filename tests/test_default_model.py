@@ -1,0 +1,59 @@
+"""The shipped default model (orchard_yield/models/default.pt, docs/model-card.md): it loads with
+``weights_only``, has the documented configuration and size, and segments a fixed-seed synthetic tile
+clearly better than chance and than predicting the majority class everywhere."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from orchard_yield.labels import NUM_CLASSES, VOID
+from orchard_yield.nn.inference import default_model_path, load_model, predict_tile
+from orchard_yield.nn.model import count_parameters
+
+# The documented configuration (docs/model-card.md, configs/train/default_cpu.yaml).
+DOCUMENTED = {"width": 0.25, "skip_scheme": "D", "stem_kernel": 3, "voxel_size": 0.02}
+PARAMS = 1_214_084
+MAX_BYTES = 25 * 1024 * 1024
+# Point accuracy of the shipped model on the tile below is ACCURACY (measured when it was trained);
+# the threshold leaves a wide margin while staying far above the majority-class baseline.
+MIN_ACCURACY = 0.80
+MIN_MARGIN_OVER_MAJORITY = 0.15
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    path = default_model_path()
+    if not path.is_file():
+        pytest.fail(f"the default model {path} is missing: it must ship with the package")
+    return path
+
+
+def test_loads_with_weights_only_and_is_small(shipped):
+    assert shipped.stat().st_size <= MAX_BYTES
+    obj = torch.load(shipped, map_location="cpu", weights_only=True)
+    assert obj["format"] == "orchard-yield-hapt3d"
+    model, cfg, meta = load_model(shipped)
+    for key, value in DOCUMENTED.items():
+        assert getattr(cfg, key) == value, key
+    assert count_parameters(model) == PARAMS
+    assert not model.training
+
+
+def test_segments_a_synthetic_tile_well_above_chance(shipped):
+    from orchard_yield.synth import generate_tile
+
+    torch.set_num_threads(1)
+    cloud, _ = generate_tile(seed=7, sensor="TLS", n_points=20_000, split="test")
+    model, cfg, _ = load_model(shipped)
+    pred = predict_tile(model, cfg, cloud.xyz, cloud.colors)
+    gt = cloud.fields["semantic"]
+    keep = gt != VOID
+    sem = pred["semantic"]
+    assert sem.shape == gt.shape and sem.min() >= 1 and sem.max() < NUM_CLASSES
+    accuracy = float(np.mean(sem[keep] == gt[keep]))
+    majority = float(np.bincount(gt[keep]).max() / keep.sum())
+    assert accuracy >= MIN_ACCURACY, accuracy
+    assert accuracy >= majority + MIN_MARGIN_OVER_MAJORITY, (accuracy, majority)
+    assert pred["tree"].shape == gt.shape and pred["instance"].shape == gt.shape
