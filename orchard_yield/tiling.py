@@ -22,6 +22,8 @@ from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "tile"
 CODE_VERSION = "1"
+INDEX_COLUMNS = ("tile_id", "i", "j", "xmin", "ymin", "xmax", "ymax", "zmin", "zmax", "points", "core_points",
+                 "voxels", "file")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -309,7 +311,8 @@ def run_tile(
         for stale in tiles_dir.glob("*.npz"):
             if stale.name not in keep:
                 stale.unlink()
-        df = pd.DataFrame(rows)
+        # explicit column order: rows of resumed tiles come back from JSON with sorted keys
+        df = pd.DataFrame(rows, columns=list(INDEX_COLUMNS))
         index = run.dir / "tiles.parquet"
         from .fsutil import atomic_path
 

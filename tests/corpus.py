@@ -152,6 +152,36 @@ def las_truncated(d: Path) -> Path:
     return p
 
 
+def laz_huge_chunk_table(d: Path) -> Path:
+    """The chunk table claims 4 billion chunks (found by the fuzzer: lazrs aborted the process)."""
+    raw = bytearray(_las_bytes(d, "laz"))
+    (start,) = struct.unpack_from("<I", raw, 96)
+    (pos,) = struct.unpack_from("<q", raw, start)
+    raw[pos + 4 : pos + 8] = struct.pack("<I", 0xFFFFFFF0)
+    p = d / "huge_chunk_table.laz"
+    p.write_bytes(bytes(raw))
+    return p
+
+
+def laz_huge_chunk_size(d: Path) -> Path:
+    """The laszip VLR's chunk size is 4 billion points (fuzzer: a 4 GiB allocation, process aborted)."""
+    raw = bytearray(_las_bytes(d, "laz"))
+    i = raw.index(b"laszip encoded") - 2 + 54  # VLR header: reserved(2) user_id(16) id len desc(32)
+    raw[i + 12 : i + 16] = struct.pack("<I", 0xFFFFFF00)
+    p = d / "huge_chunk_size.laz"
+    p.write_bytes(bytes(raw))
+    return p
+
+
+def las_huge_evlr_count(d: Path) -> Path:
+    """A LAS 1.4 header claiming a billion extended VLRs (fuzzer: laspy allocated until memory ran out)."""
+    raw = bytearray(_las_bytes(d, "las"))
+    raw[235:247] = struct.pack("<QI", 1000, 1_000_000_000)
+    p = d / "huge_evlr_count.las"
+    p.write_bytes(bytes(raw))
+    return p
+
+
 def las_zero_points(d: Path) -> Path:
     p = d / "zero_points.las"
     write_cloud(p, PointCloud(np.zeros((0, 3))))
@@ -219,6 +249,9 @@ CLOUD_CASES: dict[str, tuple[Callable[[Path], Path], str]] = {
     "laz_wrong_count": (laz_wrong_count, "laz"),
     "laz_corrupt_chunk": (laz_corrupt_chunk, "laz"),
     "las_truncated": (las_truncated, "las"),
+    "laz_huge_chunk_table": (laz_huge_chunk_table, "laz"),
+    "laz_huge_chunk_size": (laz_huge_chunk_size, "laz"),
+    "las_huge_evlr_count": (las_huge_evlr_count, "las"),
     "las_zero_points": (las_zero_points, "las"),
     "zero_byte_laz": (zero_byte_laz, "empty"),
     "all_nan_inf": (all_nan, "NaN/inf"),

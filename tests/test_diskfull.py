@@ -85,7 +85,8 @@ def prepared(tmp_path_factory):
 
 # free space left, as a fraction of the stage's output size; segment at 0.6 runs out while filling its
 # assembly memmaps (a SIGBUS before segment._reserve), at 0.33 while writing its tile units
-@pytest.mark.parametrize("stage, leave", [("tile", 0.33), ("segment", 0.33), ("segment", 0.6), ("count", 0.33)])
+@pytest.mark.parametrize("stage, leave", [("tile", 0.33), pytest.param("segment", 0.33, marks=pytest.mark.slow),
+                                          ("segment", 0.6), ("count", 0.33)])
 def test_disk_full_fails_cleanly_then_rerun_completes(stage, leave, prepared, small_disk):
     ws = small_disk / "ws"
     if stage in prepared["before"]:

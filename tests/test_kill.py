@@ -13,7 +13,7 @@ workspace trusts lists outputs whose size and hash match, and no `<stage>/.work`
 final. Kill times are spread over the measured duration of the uninterrupted command (seeded), so
 kills land in start-up, in the units, in the final writes and after the manifest.
 
-Fast suite: 2 moments per stage. ``-m slow``: 20 per stage (set KILL_TRIALS to change)."""
+Fast suite: 1-2 moments per stage. ``-m slow``: 20 per stage (set KILL_TRIALS to change)."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-FAST_TRIALS = 2
+FAST_TRIALS = {"tile": 2, "segment": 2, "count": 1, "report": 1, "train": 1, "reconstruct": 1}  # ~3 min in all
 SLOW_TRIALS = int(os.environ.get("KILL_TRIALS", "20"))
 TILE = ["--tile-size", "4", "--overlap", "1", "--voxel-size", "0.04", "--chunk-points", "5000"]
 STATS: dict[str, dict[str, int]] = {}  # stage -> {"trials", "killed_running", "failures"}: printed at the end
@@ -172,7 +172,7 @@ def _run_stage_kills(flow, stage, trials):
 
 @pytest.mark.parametrize("stage", ["tile", "segment", "count", "report"])
 def test_kill_and_rerun_is_byte_identical(flow, stage):
-    _run_stage_kills(flow, stage, FAST_TRIALS)
+    _run_stage_kills(flow, stage, FAST_TRIALS[stage])
 
 
 @pytest.mark.slow
@@ -253,7 +253,7 @@ def _train_loop(train_setup, trials, tmp_path):
 
 
 def test_kill_train_and_resume_gives_same_weights(train_setup, tmp_path):
-    _train_loop(train_setup, 1, tmp_path)  # one moment: a train run is the slowest of the fast suite
+    _train_loop(train_setup, FAST_TRIALS["train"], tmp_path)
 
 
 @pytest.mark.slow
@@ -303,7 +303,8 @@ def _recon_check(ref: Path):
 
 def test_kill_reconstruct_and_rerun_completes(recon_setup, tmp_path):
     d, ref, t = recon_setup
-    kill_loop("reconstruct", lambda ws: _recon_args(d, ws), None, tmp_path / "ws", t, FAST_TRIALS - 1, _recon_check(ref))
+    kill_loop("reconstruct", lambda ws: _recon_args(d, ws), None, tmp_path / "ws", t, FAST_TRIALS["reconstruct"],
+              _recon_check(ref))
 
 
 @pytest.mark.slow

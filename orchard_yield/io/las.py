@@ -36,17 +36,102 @@ def _wrap(path: Path, exc: Exception) -> InputError:
     return InputError(f"{path} is not a readable LAS/LAZ file ({msg})", "copy the file again or export it anew")
 
 
+def _check_header_bounds(path: Path) -> None:
+    """Refuse headers whose VLR/EVLR tables cannot fit in the file before laspy reads them: laspy trusts
+    the counts, and a damaged EVLR count (a billion records) makes it allocate until memory runs out."""
+    import struct
+
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        raw = fh.read(255)
+
+    def bad(what: str) -> InputError:
+        return InputError(f"{path} is not a readable LAS/LAZ file (damaged header: {what})",
+                          "copy the file again or export it anew")  # fmt: skip
+
+    if len(raw) < 227 or raw[:4] != b"LASF":
+        raise bad("too short or no 'LASF' signature")
+    minor = raw[25]
+    (hsize,) = struct.unpack_from("<H", raw, 94)
+    offset, n_vlr = struct.unpack_from("<II", raw, 96)
+    if not hsize <= offset <= size:
+        raise bad(f"point data offset {offset} outside the {size}-byte file")
+    if n_vlr * 54 > offset - hsize:
+        raise bad(f"{n_vlr} VLRs cannot fit before the point data")
+    if minor >= 4 and len(raw) >= 247:
+        start, n_evlr = struct.unpack_from("<QI", raw, 235)
+        if n_evlr and (start < offset or start + 60 * n_evlr > size):
+            raise bad(f"{n_evlr} extended VLRs cannot fit in the file")
+
+
 def las_point_count(path: str | os.PathLike) -> int:
     path = Path(path)
     laspy = _laspy()
+    _check_header_bounds(path)
     try:
         with laspy.open(path) as reader:
             n = int(reader.header.point_count)
+            start = int(reader.header.offset_to_point_data)
+            laz = _laszip_vlr(reader.header) if reader.header.are_points_compressed else None
+            rec_len = int(reader.header.point_format.size)
     except Exception as exc:  # laspy raises many exception types for corrupt files
         raise _wrap(path, exc) from None
     if n == 0:
         raise InputError(f"{path} has zero points", "export the cloud again or pick another file")
+    if laz is not None:
+        compressor, chunk_size, item_bytes = laz
+        # lazrs allocates chunk_size × record size and the chunk table unchecked: a damaged VLR
+        # aborts the process on a failed allocation, so refuse impossible values here
+        if item_bytes != rec_len or (chunk_size != 0xFFFFFFFF and chunk_size > max(n, 1_000_000)):
+            raise InputError(f"{path} is not a readable LAZ file (damaged laszip VLR)",
+                             "copy the file again or export it anew")  # fmt: skip
+        if compressor in (2, 3):
+            _check_chunk_table(path, start, n)
     return n
+
+
+def _laszip_vlr(header) -> tuple[int, int, int] | None:
+    """(compressor, chunk size, sum of item sizes) from the laszip VLR; compressor 2, 3: chunked,
+    with a chunk table; 1: point-wise, none. None when the VLR is missing (laspy then fails)."""
+    import struct
+
+    for v in header.vlrs:
+        if getattr(v, "user_id", "") == "laszip encoded" and getattr(v, "record_id", 0) == 22204:
+            data = bytes(getattr(v, "record_data", b"") or b"")
+            if len(data) < 34:
+                return (-1, 0xFFFFFFFF, -1)
+            compressor = struct.unpack_from("<H", data, 0)[0]
+            chunk_size = struct.unpack_from("<I", data, 12)[0]
+            n_items = struct.unpack_from("<H", data, 32)[0]
+            if len(data) < 34 + 6 * n_items:
+                return (compressor, chunk_size, -1)
+            sizes = sum(struct.unpack_from("<H", data, 34 + 6 * k + 2)[0] for k in range(n_items))
+            return compressor, chunk_size, sizes
+    return None
+
+
+def _check_chunk_table(path: Path, start: int, n_points: int) -> None:
+    """Refuse a LAZ chunk table whose size is impossible for the file: lazrs allocates it unchecked
+    and a damaged count (billions of chunks) aborts the whole process on a failed allocation."""
+    import struct
+
+    size = path.stat().st_size
+    bad = InputError(f"{path} is not a readable LAZ file (damaged chunk table)", "copy the file again or export it anew")
+    with open(path, "rb") as fh:
+        fh.seek(start)
+        raw = fh.read(8)
+        if len(raw) < 8:
+            raise bad
+        (pos,) = struct.unpack("<q", raw)
+        if pos == -1:  # written by a streaming compressor: the real position is in the last 8 bytes
+            fh.seek(max(0, size - 8))
+            (pos,) = struct.unpack("<q", fh.read(8).rjust(8, b"\0"))
+        if pos < start + 8 or pos + 8 > size:
+            raise bad
+        fh.seek(pos)
+        version, chunks = struct.unpack("<II", fh.read(8))
+        if version != 0 or chunks > max(1, n_points) or chunks > size - pos:
+            raise bad
 
 
 def _points_to_cloud(points, offset: np.ndarray, extra_names: list[str], has_rgb: bool) -> PointCloud:

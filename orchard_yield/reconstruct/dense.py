@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 import warnings
 from pathlib import Path
@@ -100,8 +99,6 @@ def _pair_depth(rec, i: int, j: int, imgs: dict[int, np.ndarray], sparse_depth: 
     sgbm = cv2.StereoSGBM_create(minDisparity=min_disp, numDisparities=num, blockSize=bs, P1=8 * bs * bs,
                                  P2=32 * bs * bs, disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100,
                                  speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)  # fmt: skip
-    if os.environ.get("OY_DEBUG_DENSE"):
-        print("pair", i, j, vertical, sign, f, B, zmin, zmax, min_disp, num, g1.shape, g2.shape)
     disp = sgbm.compute(g1, g2).astype(np.float32) / 16.0
     if sign < 0:
         disp = disp[:, ::-1]

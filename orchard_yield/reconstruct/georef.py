@@ -197,7 +197,7 @@ def align_to_gps(
     res = np.array([np.linalg.norm(after[n] - local[n]) for n in names])
     out: dict[str, Any] = {"method": "gps", "metric": True, "scale": float(sim.scale), "origin": origin,
                            "gps_images": len(names), "gps_residual_median_m": float(np.median(res))}  # fmt: skip
-    # collinear positions (a straight UGV row) leave the roll about the line free
+    # collinear positions (a straight UGV row, one flight line) leave the roll about the line free;
     # (near-)collinear: the RMS distance from the best line is under 1 m (GPS noise) or 5 % of its length
     c = tgt - tgt.mean(axis=0)
     sv = np.linalg.svd(c, compute_uv=False) / math.sqrt(len(c))
@@ -205,9 +205,10 @@ def align_to_gps(
         axis = np.linalg.svd(c, full_matrices=False)[2][0]
         up = up_hint(rec, sensor)
         gp = ground_plane(rec, seed, up)
-        if gp is not None or sensor == "ugv":
+        # without a clear ground plane: the cameras' up axis (UGV upright; UAV near-nadir, gimbal-levelled)
+        z = np.array([0, 0, 1.0])
+        if gp is not None or sensor == "ugv" or up @ z > math.cos(math.radians(25)):
             n = gp[0] if gp is not None else up
-            z = np.array([0, 0, 1.0])
             npp, zp = n - (n @ axis) * axis, z - (z @ axis) * axis
             ang = math.atan2(np.cross(npp, zp) @ axis, npp @ zp)
             from scipy.spatial.transform import Rotation
@@ -215,7 +216,8 @@ def align_to_gps(
             R = Rotation.from_rotvec(axis * ang).as_matrix()
             ctr = tgt.mean(axis=0)
             _sim(rec, 1.0, R, ctr - R @ ctr)
-            how = "ground plane" if gp is not None else "camera up axis (assumes a level-mounted camera)"
+            how = ("ground plane" if gp is not None else "camera up axis (assumes a level-mounted camera)"
+                   if sensor == "ugv" else "mean viewing direction (assumes near-nadir views)")  # fmt: skip
             out["roll_fixed"] = how
             out["warning"] = ("GPS positions lie on a line: the roll about the driving direction was set from "
                               f"the {how}, not measured (no IMU gravity or markers)")  # fmt: skip
