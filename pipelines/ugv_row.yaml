@@ -16,7 +16,7 @@ stages:
     overlap: 1.5
     voxel_size: 0.02
   segment:
-    workers: 1
+    workers: 2              # tiles in parallel processes (one core each)
   count:
     density: 0.808
   report:

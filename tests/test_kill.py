@@ -10,8 +10,8 @@ finish time differ; its key and output hashes must be equal). Not byte-identical
 
 After every kill, before the rerun, nothing half-written may look complete: every manifest that the
 workspace trusts lists outputs whose size and hash match, and no `<stage>/.work` result is read as
-final. Kill times are spread over the measured duration of the uninterrupted command (seeded), so
-kills land in start-up, in the units, in the final writes and after the manifest.
+final. Kill times are spread (seeded) from just before the uninterrupted command began its work (its lock appeared) to just
+after it ended, so kills land in start-up, in the units, in the final writes and after the manifest.
 
 Fast suite: 1-2 moments per stage. ``-m slow``: 20 per stage (set KILL_TRIALS to change)."""
 
@@ -37,15 +37,30 @@ STATS: dict[str, dict[str, int]] = {}  # stage -> {"trials", "killed_running", "
 
 
 # ----------------------------------------------------------------------------- harness
+def _delays(name: str, window: tuple[float, float], trials: int) -> np.ndarray:
+    """Seeded kill moments from a little before the stage's work began to a little after the run ended."""
+    t_work, total = window
+    rng = np.random.default_rng(sum(map(ord, name)))
+    return np.sort(rng.uniform(0.8 * t_work, 1.05 * total, trials))
+
+
 def _cli(*args) -> list[str]:
     return [sys.executable, "-m", "orchard_yield.cli", *map(str, args)]
 
 
-def _timed(args: list) -> float:
+def _timed(args: list, marker: Path) -> tuple[float, float]:
+    """Run the CLI uninterrupted: (seconds until ``marker`` appeared — the stage's work began —, total)."""
+    env = dict(os.environ, ORCHARD_YIELD_QUIET="1")
     t0 = time.perf_counter()
-    r = run_cli(*args)
-    assert r.returncode == 0, r.stderr
-    return time.perf_counter() - t0
+    p = subprocess.Popen(_cli(*args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, text=True)
+    t_mark = None
+    while p.poll() is None:
+        if t_mark is None and marker.exists():
+            t_mark = time.perf_counter() - t0
+        time.sleep(0.01)
+    total = time.perf_counter() - t0
+    assert p.returncode == 0, p.stderr.read()
+    return (t_mark if t_mark is not None else 0.5 * total), total
 
 
 def _kill_at(args: list, delay: float) -> bool:
@@ -58,7 +73,11 @@ def _kill_at(args: list, delay: float) -> bool:
         p.wait(timeout=delay)
         return False
     except subprocess.TimeoutExpired:
-        os.killpg(p.pid, signal.SIGKILL)
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:  # it ended just now
+            p.wait()
+            return False
         p.wait()
         return True
 
@@ -94,12 +113,13 @@ def _manifest_core(ws: Path, stage: str) -> dict:
             "counts": m["counts"]}  # fmt: skip
 
 
-def kill_loop(stage: str, args_for, seed_ws: Path | None, ws: Path, duration: float, trials: int, check) -> None:
+def kill_loop(stage: str, args_for, seed_ws: Path | None, ws: Path, window: tuple[float, float], trials: int,
+              check) -> None:  # fmt: skip
     """``trials`` seeded kills of ``args_for(ws)``, each followed by an uninterrupted rerun and ``check(ws)``.
 
     ``ws`` is the same path in every trial (the report names its workspace's folder and path)."""
-    rng = np.random.default_rng(sum(map(ord, stage)))  # seeded per stage
-    delays = np.sort(rng.uniform(0.3, 1.05, trials)) * duration
+    delays = _delays(stage, window, trials)
+    duration = window[1]
     st = STATS.setdefault(stage, {"trials": 0, "killed_running": 0, "failures": 0})
     for k, delay in enumerate(delays):
         if ws.exists():
@@ -116,10 +136,11 @@ def kill_loop(stage: str, args_for, seed_ws: Path | None, ws: Path, duration: fl
             check(ws)
             assert not (ws / ".lock").exists()
             assert not list((ws / stage).rglob(".*.tmp*")) if (ws / stage).exists() else True
-        except AssertionError as e:
+        except Exception as e:
             st["failures"] += 1
             raise AssertionError(f"{stage} trial {k} (kill at {delay:.2f} s of {duration:.2f} s): {e}") from None
         shutil.rmtree(ws, ignore_errors=True)
+    print(f"\nKILL FIGURES {stage} {json.dumps(st)} window {window[0]:.2f}-{window[1]:.2f} s", flush=True)
 
 
 # ----------------------------------------------------------------------------- fixtures
@@ -152,7 +173,7 @@ def flow(tmp_path_factory):
         before[st] = d / f"before_{st}"
         if ref.exists():
             shutil.copytree(ref, before[st])
-        times[st] = _timed(a(ref))
+        times[st] = _timed(a(ref), ref / ".lock")
     ref = ref.rename(d / "ws_ref")
     return {"dir": d, "ref": ref, "args": args, "times": times, "before": before, "ws": d / "ws"}
 
@@ -205,7 +226,7 @@ def train_setup(tmp_path_factory):
             write_tile(d / "data" / split / "TLS" / f"t{j}.ply", toy_tile(100 * (split == "val") + j))
     (d / "cfg.yaml").write_text(TRAIN_CFG)
     ref = d / "ref"
-    t = _timed(_train_args(d, ref, resume=False))
+    t = _timed(_train_args(d, ref, resume=False), ref / "config.yaml")
     return d, ref, t
 
 
@@ -227,9 +248,8 @@ def _train_loop(train_setup, trials, tmp_path):
     d, ref, duration = train_setup
     ck_ref, hist_ref = _train_state(ref)
     best_ref = torch.load(ref / "best.pt", map_location="cpu", weights_only=True)
-    rng = np.random.default_rng(5)
     st = STATS.setdefault("train", {"trials": 0, "killed_running": 0, "failures": 0})
-    for k, delay in enumerate(np.sort(rng.uniform(0.3, 1.05, trials)) * duration):
+    for k, delay in enumerate(_delays("train", duration, trials)):
         run = tmp_path / f"run{k}"
         st["trials"] += 1
         try:
@@ -246,10 +266,11 @@ def _train_loop(train_setup, trials, tmp_path):
             best = torch.load(run / "best.pt", map_location="cpu", weights_only=True)
             assert all(torch.equal(v, best["state_dict"][n]) for n, v in best_ref["state_dict"].items())
             assert not list(run.glob(".*tmp*"))
-        except AssertionError as e:
+        except Exception as e:
             st["failures"] += 1
-            raise AssertionError(f"train trial {k} (kill at {delay:.2f} s of {duration:.2f} s): {e}") from None
+            raise AssertionError(f"train trial {k} (kill at {delay:.2f} s of {duration[1]:.2f} s): {e}") from None
         shutil.rmtree(run, ignore_errors=True)
+    print(f"\nKILL FIGURES train {json.dumps(st)} window {duration[0]:.2f}-{duration[1]:.2f} s", flush=True)
 
 
 def test_kill_train_and_resume_gives_same_weights(train_setup, tmp_path):
@@ -276,7 +297,7 @@ def recon_setup(tmp_path_factory):
     dist = float(np.linalg.norm(np.subtract(c["uav_000.jpg"], c["uav_007.jpg"])))
     (d / "rec.yaml").write_text(RECON_CFG + f"scale_from: 'distance:uav_000.jpg,uav_007.jpg,{dist}'\n")
     ref = d / "ref"
-    t = _timed(_recon_args(d, ref))
+    t = _timed(_recon_args(d, ref), ref / ".lock")
     return d, ref, t
 
 
@@ -333,7 +354,7 @@ def test_second_run_on_a_busy_workspace_stops_at_once(flow, tmp_path):
         assert f"in use by process {seg.pid}" in r.stderr and "orchard-yield segment" in r.stderr
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) <= 3
         assert seg.poll() is None or seg.returncode == 0, "the first run was disturbed"
-        assert took < flow["times"]["tile"] + 5  # it did not wait for the holder
+        assert took < flow["times"]["tile"][1] + 5  # it did not wait for the holder
     finally:
         _, err = seg.communicate(timeout=300)
     assert seg.returncode == 0, err
