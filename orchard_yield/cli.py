@@ -60,6 +60,13 @@ def run_cli(fn, *args, **kwargs):
         hint = "free disk space and rerun" if full else "check the path and permissions"
         text = "No space left on device" if full and exc.errno is None else (exc.strerror or exc)
         _fail(f"{text}{where} — {hint}", 1)
+    except typer.Exit:
+        raise
+    except Exception as exc:  # a bug: still one line, the traceback only with --debug
+        if _STATE["debug"]:
+            raise
+        _fail(f"internal error: {type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''} — "
+              "rerun with --debug for the traceback and please report it", 1)
 
 
 @app.callback()

@@ -31,9 +31,10 @@ def _as_field(values: np.ndarray, n: int, name: str) -> np.ndarray:
 
 def choose_offset(xyz_abs: np.ndarray) -> np.ndarray:
     """A round offset (whole metres, 0 for small coordinates) that keeps local coordinates small."""
-    if len(xyz_abs) == 0:
+    finite = xyz_abs[np.all(np.isfinite(xyz_abs), axis=1)] if len(xyz_abs) else xyz_abs
+    if len(finite) == 0:
         return np.zeros(3)
-    lo = np.min(xyz_abs, axis=0)
+    lo = np.min(finite, axis=0)
     off = np.where(np.abs(lo) > 1000.0, np.floor(lo), 0.0)
     return off.astype(np.float64)
 

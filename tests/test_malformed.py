@@ -113,10 +113,7 @@ def _tiny_model(d: Path) -> Path:
     return p
 
 
-@pytest.mark.parametrize("which", ["half", pytest.param("text", marks=pytest.mark.xfail(
-    reason="BUG nn/inference.py:load_model: torch.load(weights_only=True) of a text file raises IndexError "
-           "(pop from empty list), not in its except tuple -> traceback; catch Exception there", strict=True)),
-    "missing", "folder"])
+@pytest.mark.parametrize("which", ["half", "text", "missing", "folder"])
 def test_bad_model_file(which, good, bad_dir):
     d, ws = good
     model = {"half": lambda: corpus.model_cut_in_half(_tiny_model(bad_dir), bad_dir),
@@ -281,8 +278,6 @@ def test_nan_rows_mixed_in_are_dropped_not_fatal(tmp_path):
     assert m["counts"]["dropped_non_finite"] == 200
 
 
-@pytest.mark.xfail(strict=True, reason="BUG cloud.py:choose_offset: np.min over rows holding -inf gives offset -inf, "
-                   "so PointCloud.from_absolute turns EVERY point into NaN (use the finite rows, as io/ply.py does)")
 def test_from_absolute_with_some_inf_rows_keeps_the_finite_ones():
     from orchard_yield.cloud import PointCloud
 

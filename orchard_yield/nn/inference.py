@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import os
-import pickle
 import time
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -114,7 +112,7 @@ def load_model(
         raise InputError(f"device {device} requested but CUDA is not available", "use --device cpu")
     try:
         obj = torch.load(p, map_location=device, weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, OSError) as e:
+    except Exception as e:  # torch.load raises many types for foreign files (IndexError for plain text)
         reason = str(e).splitlines()[0][:120] if str(e) else type(e).__name__
         raise InputError(f"model file {p} is truncated or not a torch checkpoint ({reason})") from None
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
