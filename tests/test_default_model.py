@@ -13,10 +13,10 @@ from orchard_yield.nn.inference import default_model_path, load_model, predict_t
 from orchard_yield.nn.model import count_parameters
 
 # The documented configuration (docs/model-card.md, configs/train/default_cpu.yaml).
-DOCUMENTED = {"width": 0.25, "skip_scheme": "D", "stem_kernel": 3, "voxel_size": 0.02}
+DOCUMENTED = {"width": 0.25, "skip_scheme": "D", "stem_kernel": 3, "voxel_size": 0.02, "var_tree": 0.02}
 PARAMS = 1_214_084
 MAX_BYTES = 25 * 1024 * 1024
-# Point accuracy of the shipped model on the tile below is ACCURACY (measured when it was trained);
+# Point accuracy of the shipped model on the tile below was 0.990 when it was trained (majority class 0.614);
 # the threshold leaves a wide margin while staying far above the majority-class baseline.
 MIN_ACCURACY = 0.80
 MIN_MARGIN_OVER_MAJORITY = 0.15
@@ -37,6 +37,7 @@ def test_loads_with_weights_only_and_is_small(shipped):
     model, cfg, meta = load_model(shipped)
     for key, value in DOCUMENTED.items():
         assert getattr(cfg, key) == value, key
+    assert cfg.postprocess.backend == "fast_hdbscan"  # the 15 s budget on 2 cores needs it
     assert count_parameters(model) == PARAMS
     assert not model.training
 
