@@ -15,6 +15,7 @@ import csv
 import io
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -434,6 +435,9 @@ def train(
                 "class_weights": weights.tolist(),
             })
             atomic_write_text(run / "metrics.csv", _csv_text(history))
+            if not sys.stderr.isatty():  # logs get one line per epoch (the bar only draws on a terminal)
+                val = f" val mIoU {row['val_miou']:.3f} mPQ {row['val_mpq']:.3f}" if "val_mpq" in row else ""
+                info(f"epoch {epoch + 1}/{cfg.epochs}: loss {row['loss']:.4f}, {row['s_per_it']:.2f} s/it{val}")
             b.update(status=f"epoch {epoch + 1}/{cfg.epochs} loss {row['loss']:.3f}"
                             + (f" val mPQ {row['val_mpq']:.3f}" if "val_mpq" in row else ""))
     return TrainResult(run, cfg.epochs, best_epoch, best_mpq, history, weights.tolist())
