@@ -49,32 +49,28 @@ def ply_truncated_data(d: Path) -> Path:
     return p
 
 
-def ply_lying_count(d: Path) -> Path:
-    head, body = _split_header(_ply_bytes(d))
-    p = d / "lying_count.ply"
-    p.write_bytes(head.replace(b"element vertex 2000", b"element vertex 9000000") + body)
+def _edited_header(d: Path, name: str, old: bytes, new: bytes, binary: bool = True) -> Path:
+    """A valid PLY whose header line ``old`` was replaced by ``new`` (the body left as it was)."""
+    head, body = _split_header(_ply_bytes(d, binary=binary))
+    p = d / name
+    p.write_bytes(head.replace(old, new) + body)
     return p
+
+
+def ply_lying_count(d: Path) -> Path:
+    return _edited_header(d, "lying_count.ply", b"element vertex 2000", b"element vertex 9000000")
 
 
 def ply_lying_type(d: Path) -> Path:
-    head, body = _split_header(_ply_bytes(d))
-    p = d / "lying_type.ply"
-    p.write_bytes(head.replace(b"property double x", b"property blob x") + body)
-    return p
+    return _edited_header(d, "lying_type.ply", b"property double x", b"property blob x")
 
 
 def ply_lying_count_ascii(d: Path) -> Path:
-    head, body = _split_header(_ply_bytes(d, binary=False))
-    p = d / "lying_count_ascii.ply"
-    p.write_bytes(head.replace(b"element vertex 2000", b"element vertex 2500") + body)
-    return p
+    return _edited_header(d, "lying_count_ascii.ply", b"element vertex 2000", b"element vertex 2500", binary=False)
 
 
 def ply_negative_count(d: Path) -> Path:
-    head, body = _split_header(_ply_bytes(d))
-    p = d / "negative_count.ply"
-    p.write_bytes(head.replace(b"element vertex 2000", b"element vertex -5") + body)
-    return p
+    return _edited_header(d, "negative_count.ply", b"element vertex 2000", b"element vertex -5")
 
 
 def ply_zero_vertices(d: Path) -> Path:
