@@ -145,7 +145,8 @@ def load_pipeline(path: str | os.PathLike) -> PipelineSpec:
     return spec
 
 
-def default_pipeline(input_path: Path) -> PipelineSpec:
+def default_pipeline() -> PipelineSpec:
+    """Every stage with its own defaults."""
     return PipelineSpec(name="default", stages=StageSettings())
 
 
@@ -188,7 +189,7 @@ def _tile_options(d: dict[str, Any]):
 def _reconstruct_options(d: dict[str, Any]):
     from .reconstruct.stage import ReconstructOptions
 
-    return ReconstructOptions.from_config(**d) if hasattr(ReconstructOptions, "from_config") else ReconstructOptions(**d)
+    return ReconstructOptions.from_config(**d)  # configs/stages/reconstruct.yaml, then the pipeline's keys
 
 
 def _segment_options(d: dict[str, Any]):
@@ -329,7 +330,7 @@ def run_pipeline(
     else:
         if ws.manifest("tile") is None and ws.manifest("reconstruct") is None:
             raise InputError("no INPUT given and the workspace has no earlier stage", "pass images or a cloud")
-    spec = spec or default_pipeline(input_path or ws.root)
+    spec = spec or default_pipeline()
     if spec.input and kind and spec.input != kind:
         raise InputError(f"pipeline '{spec.name}' expects {spec.input} but {input_path} is {kind}")
     _validate_stage_options(spec, spec_path)
@@ -429,9 +430,7 @@ def _run_unit(unit: BatchUnit, base: Path, default_pipeline_path: Path, rerun_fr
     ppath = (base / unit.pipeline) if unit.pipeline else default_pipeline_path
     try:
         spec = load_pipeline(ppath)
-        spec.stages.report = None
-        stages = dict(spec.stages)
-        stages.pop("report", None)
+        spec.stages.report = None  # one report of the whole batch comes after all units
         run_pipeline(base / unit.input, base / unit.workspace, spec, ppath, rerun_from,
                      end_with if end_with != "report" else None, dry_run)  # fmt: skip
     except OrchardError as exc:
