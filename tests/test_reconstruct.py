@@ -17,7 +17,8 @@ from orchard_yield.reconstruct.testscene import evaluate, render_views
 pycolmap = pytest.importorskip("pycolmap")
 
 W, H = 320, 240
-FAST = {"threads": 2, "max_num_features": 2000, "dense_max_image_size": 320, "max_image_size": 320}
+# one thread: COLMAP is then deterministic, so the accuracy checks do not depend on thread scheduling
+FAST = {"threads": 1, "max_num_features": 2000, "dense_max_image_size": 320, "max_image_size": 320}
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "photos"
 
 
