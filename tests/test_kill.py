@@ -283,7 +283,7 @@ def test_kill_train_many_moments(train_setup, tmp_path):
 
 
 # ----------------------------------------------------------------------------- reconstruct
-RECON_CFG = "threads: 2\nmax_num_features: 1500\nmax_image_size: 320\ndense_max_image_size: 320\n"
+RECON_CFG = "threads: 1\nmax_num_features: 1500\nmax_image_size: 320\ndense_max_image_size: 320\n"
 
 
 @pytest.fixture(scope="module")
