@@ -336,30 +336,36 @@ def test_kill_reconstruct_many_moments(recon_setup, tmp_path):
 
 # ----------------------------------------------------------------------------- two runs, one workspace
 def test_second_run_on_a_busy_workspace_stops_at_once(flow, tmp_path):
-    """A real segment run holds the workspace; a real tile run on it stops at once, exit 2, one line."""
+    """A process holding the workspace (through the project's own lock, as every stage takes it) makes a
+    real tile run stop at once, exit 2, one line; afterwards the workspace is usable and unchanged.
+    (A real segment run on this tiny workspace can finish before the second command has even started.)"""
     ws = tmp_path / "ws"
     shutil.copytree(flow["before"]["segment"], ws)
     env = dict(os.environ, ORCHARD_YIELD_QUIET="1")
-    seg = subprocess.Popen(_cli(*flow["args"]["segment"](ws)), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                           env=env, start_new_session=True)  # fmt: skip
+    holder_code = ("import sys, time\nfrom orchard_yield.workspace import Workspace\n"
+                   "with Workspace(sys.argv[1]).lock('orchard-yield segment'):\n"
+                   "    print('locked', flush=True)\n    time.sleep(120)\n")  # fmt: skip
+    holder = subprocess.Popen([sys.executable, "-c", holder_code, str(ws)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, env=env, text=True, start_new_session=True)  # fmt: skip
     try:
-        t0 = time.time()
-        while not (ws / ".lock").exists() and seg.poll() is None and time.time() - t0 < 60:
-            time.sleep(0.05)
-        assert (ws / ".lock").exists(), "segment never took the lock"
+        assert holder.stdout.readline().strip() == "locked"
+        assert (ws / ".lock").exists()
         t1 = time.perf_counter()
         r = run_cli(*flow["args"]["tile"](ws))
         took = time.perf_counter() - t1
         assert r.returncode == 2, r.stderr
-        assert f"in use by process {seg.pid}" in r.stderr and "orchard-yield segment" in r.stderr
+        assert f"in use by process {holder.pid}" in r.stderr and "orchard-yield segment" in r.stderr
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) <= 3
-        assert seg.poll() is None or seg.returncode == 0, "the first run was disturbed"
+        assert holder.poll() is None, "the first run was disturbed"
         assert took < flow["times"]["tile"][1] + 5  # it did not wait for the holder
     finally:
-        _, err = seg.communicate(timeout=300)
-    assert seg.returncode == 0, err
-    assert stage_bytes(ws, "segment") == stage_bytes(flow["ref"], "segment")
+        holder.kill()
+        holder.wait()
     assert stage_bytes(ws, "tile") == stage_bytes(flow["ref"], "tile")  # the refused run changed nothing
+    # the holder died without releasing: its lock is stale, and the next real run takes it over
+    r = run_cli(*flow["args"]["segment"](ws))
+    assert r.returncode == 0, r.stderr
+    assert stage_bytes(ws, "segment") == stage_bytes(flow["ref"], "segment")
 
 
 def test_zz_print_figures():
