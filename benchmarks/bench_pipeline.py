@@ -2,10 +2,13 @@
 optionally with Dask workers; and from images (reconstruct first).
 
     python benchmarks/bench_pipeline.py --sizes 1000000 5000000 20000000 [--model PATH] [--dask local:2]
-    python benchmarks/bench_pipeline.py --images 20 40
+    python benchmarks/bench_pipeline.py --sizes --images 20 40
 
 Clouds are synthetic orchard rows (``orchard_yield.synth``) laid side by side until the size is
-reached. Each stage runs as `orchard-yield run` runs it; peak memory is the child's max RSS."""
+reached; each stage is its own `orchard-yield <stage>` process. Images are a synthetic UAV flight
+(``synth --images``, 640x480) run through ``pipelines/uav_flight.yaml`` one stage per process
+(``run --end-with STAGE``, the earlier stages skipped as up to date). Peak memory is the largest
+max RSS of the stage processes."""
 
 from __future__ import annotations
 
@@ -25,6 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, table  # noqa: E402
 
 STAGES = ("tile", "segment", "count", "report")
+ALL_STAGES = ("reconstruct",) + STAGES
+REPO = Path(__file__).resolve().parents[1]
 
 
 def make_block(n: int, out: Path, seed: int = 0) -> Path:
@@ -84,9 +89,7 @@ def main() -> None:
             times, mems = {}, {}
             for st in STAGES:
                 times[st], mems[st] = run_stage_timed(cmds[st])
-            m = json.loads((ws / "segment" / "manifest.json").read_text())
-            rows.append([f"{n:,}"] + [f"{times[s]:.1f}" for s in STAGES] + [f"{sum(times.values()):.1f}",
-                        f"{max(mems.values()):.0f}", m["counts"].get("trees", "?"), m["counts"].get("apples", "?")])  # fmt: skip
+            rows.append(_row(f"{n:,} points", ws, times, mems))
             shutil.rmtree(ws)
             src.unlink()
         for k in args.images:
@@ -95,14 +98,25 @@ def main() -> None:
                                         "--images", "--n-images", str(k), "--image-width", "640",
                                         "--image-height", "480"])  # fmt: skip
             ws = tmp / f"wsimg{k}"
-            t, mem = run_stage_timed(["reconstruct", str(out / "images" / "uav"), "-w", str(ws)])
+            times, mems = {}, {}
+            for st in ALL_STAGES:
+                run = ["run", str(out / "images" / "uav"), "-w", str(ws), "--pipeline",
+                       str(REPO / "pipelines" / "uav_flight.yaml"), "--end-with", st]  # fmt: skip
+                times[st], mems[st] = run_stage_timed(run)
             rep = json.loads((ws / "reconstruct" / "report.json").read_text())
-            rows.append([f"{k} images → {rep.get('cloud_points', '?'):,} pts", f"reconstruct {t:.1f}", "", "", "",
-                         f"{t:.1f}", f"{mem:.0f}", "", ""])  # fmt: skip
+            rows.append(_row(f"{k} images ({rep.get('cloud_points', 0):,} points)", ws, times, mems))
+            shutil.rmtree(ws)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(f"machine: {machine()}; seconds per stage (each a fresh `orchard-yield` process)")
-    print(table(["input", "tile", "segment", "count", "report", "total", "peak RSS MB", "trees", "apples"], rows))
+    print(table(["input", *ALL_STAGES, "total", "peak RSS MB", "trees", "apples"], rows))
+
+
+def _row(name: str, ws: Path, times: dict[str, float], mems: dict[str, float]) -> list[str]:
+    m = json.loads((ws / "segment" / "manifest.json").read_text())
+    return ([name] + [f"{times[s]:.1f}" if s in times else "-" for s in ALL_STAGES]
+            + [f"{sum(times.values()):.1f}", f"{max(mems.values()):.0f}", str(m["counts"].get("trees", "?")),
+               str(m["counts"].get("apples", "?"))])  # fmt: skip
 
 
 if __name__ == "__main__":

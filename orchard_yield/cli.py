@@ -191,6 +191,38 @@ def evaluate(
             device=device)
 
 
+# ----------------------------------------------------------------------------- tune
+@app.command()
+def tune(
+    data: Annotated[Path, typer.Option("--data", help="HOPS-layout root with labelled tiles.")],
+    out: Annotated[Path, typer.Option("--out", help="Where to write the tuned model (.pt).")],
+    model: Annotated[
+        Path | None, typer.Option("--model", help="Model to tune (.pt); default the shipped model.")
+    ] = None,
+    split: Annotated[str, typer.Option(help="Split to tune on (normally val).")] = "val",
+    sensor: Annotated[
+        list[str] | None, typer.Option("--sensor", help="Sensor folder(s) to use (repeatable); default all.")
+    ] = None,
+    max_tiles: Annotated[int | None, typer.Option("--max-tiles", min=1, help="Use at most N tiles.")] = None,
+    tau: Annotated[
+        list[float] | None, typer.Option("--tau", help="Prior-correction strengths to try (repeatable).")
+    ] = None,
+    scale: Annotated[
+        list[float] | None, typer.Option("--scale", help="Offset scales to try (repeatable).")
+    ] = None,
+    bn_tiles: Annotated[
+        int, typer.Option("--bn-tiles", min=0, help="First recompute BatchNorm statistics over N train tiles.")
+    ] = 0,
+) -> None:
+    """Calibrate a trained model on labelled tiles: class prior correction and offset scales (no retraining)."""
+    from .tune import SCALES, TAUS, tune_model
+
+    if split not in ("train", "val", "test"):
+        _fail(f"--split must be train, val or test (got '{split}')", 2)
+    run_cli(tune_model, model, data, out, split=split, sensors=sensor or None, max_tiles=max_tiles,
+            taus=tuple(tau) if tau else TAUS, scales=tuple(scale) if scale else SCALES, bn_tiles=bn_tiles)
+
+
 # ----------------------------------------------------------------------------- segment
 @app.command()
 def segment(

@@ -85,6 +85,12 @@ class TrainConfig(BaseModel):
     device: Literal["auto", "cpu", "cuda"] = "auto"
     deterministic: bool = True
     validate_every: int = Field(1, ge=1, description="epochs between validations")
+    bn_recalibration_tiles: int = Field(
+        0, ge=0, description="before each validation, recompute the BatchNorm running statistics over this "
+        "many whole training tiles (batch 1 and mixed sensors leave them noisy); does not change the steps")
+    init: str | None = Field(
+        None, description="start from the weights of this model file ('default': the shipped model); "
+        "its architecture must match 'model'. Optimiser and schedule start fresh (fine-tuning)")
     model: ModelConfig = ModelConfig()
     optimizer: OptimizerConfig = OptimizerConfig()
     scheduler: SchedulerConfig = SchedulerConfig()
@@ -269,8 +275,23 @@ def _seed_all(seed: int, deterministic: bool, device) -> None:
 
 
 def _resumable(cfg: dict) -> dict:
-    """The parts of a config that must not change on --resume (epochs, threads and device may)."""
-    return {k: v for k, v in cfg.items() if k not in ("epochs", "threads", "device")}
+    """The parts of a config that must not change on --resume (epochs, threads, device and the BatchNorm
+    recalibration may: none of them changes the optimisation steps)."""
+    return {k: v for k, v in cfg.items() if k not in ("epochs", "threads", "device", "bn_recalibration_tiles")}
+
+
+def init_from(model, cfg: TrainConfig) -> None:
+    """Load the weights of ``cfg.init`` (a model file) into ``model``; the architectures must match."""
+    from .nn.inference import default_model_path, load_model
+
+    path = default_model_path() if cfg.init == "default" else Path(cfg.init)
+    src, src_cfg, _ = load_model(path)
+    keys = ("width", "skip_scheme", "stem_kernel", "init_dim", "planes", "in_channels", "num_classes")
+    diff = [k for k in keys if getattr(src_cfg, k) != getattr(cfg.model, k)]
+    if diff:
+        raise InputError(f"init: {path} has a different architecture ({', '.join(diff)})",
+                         f"set model.{diff[0]} to {getattr(src_cfg, diff[0])!r} or train from scratch")
+    model.load_state_dict(src.state_dict())
 
 
 def train_step(model, optimizer, cloud: PointCloud, cfg: TrainConfig, weights, device) -> dict[str, float]:
@@ -286,7 +307,8 @@ def train_step(model, optimizer, cloud: PointCloud, cfg: TrainConfig, weights, d
     if device.type != "cpu":
         batch = batch.to(device)
     out = model(batch)
-    loss, parts = hapt3d_loss(out, batch, weights, var_inst=cfg.model.var_inst, var_tree=cfg.model.var_tree)
+    loss, parts = hapt3d_loss(out, batch, weights, var_inst=cfg.model.var_inst, var_tree=cfg.model.var_tree,
+                              var_trunk=cfg.model.var_trunk)
     if not torch.isfinite(loss):
         raise ProcessingError("the training loss became NaN/inf", "lower optimizer.lr or check the input colours")
     optimizer.zero_grad(set_to_none=True)
@@ -296,6 +318,43 @@ def train_step(model, optimizer, cloud: PointCloud, cfg: TrainConfig, weights, d
     optimizer.step()
     return {"loss": float(loss.detach()), "loss_semantic": parts["semantic"], "loss_tree": parts["tree"],
             "loss_instance": parts["instance"]}
+
+
+def recalibration_tiles(train: list[tuple[str, Path]], n: int) -> list[Path]:
+    """``n`` training tiles spread evenly over the sorted list (every sensor folder gets its share)."""
+    if n <= 0 or not train:
+        return []
+    idx = np.unique(np.linspace(0, len(train) - 1, min(n, len(train))).round().astype(int))
+    return [train[i][1] for i in idx]
+
+
+def recalibrate_batchnorm(model, model_cfg: ModelConfig, paths: list[Path], device) -> None:
+    """Recompute every BatchNorm layer's running mean and variance as the plain average over whole
+    ``paths`` tiles (forward passes in train mode, no gradients); the weights are not touched.
+
+    With batch 1 the exponential running averages follow the last few tiles, so a model validated
+    right after a run of UAV tiles sees the wrong statistics on TLS (measured: val mIoU 66.4 -> 78.6)."""
+    import torch
+
+    from .hops import read_tile
+    from .nn.preprocess import prepare_tile
+
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if not paths or not bns:
+        return
+    was_training = model.training
+    momenta = [b.momentum for b in bns]
+    for b in bns:
+        b.reset_running_stats()
+        b.momentum = None  # cumulative average over the passes
+    model.train()
+    with torch.no_grad():
+        for p in paths:
+            c = read_tile(p)
+            model(prepare_tile(c.xyz, c.colors, model_cfg).to(device))
+    for b, mom in zip(bns, momenta):
+        b.momentum = mom
+    model.train(was_training)
 
 
 def validate(model, model_cfg: ModelConfig, val: list[tuple[str, Path]], device) -> SplitMetrics:
@@ -366,6 +425,9 @@ def train(
     )
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.scheduler.gamma)
     start, history, best_mpq, best_epoch, best_loss = 0, [], None, None, math.inf
+    pending = False
+    if cfg.init and not resume:
+        init_from(model, cfg)
     if resume:
         ck = load_checkpoint(last)
         saved = ck.get("config")
@@ -379,9 +441,46 @@ def train(
         start = int(ck["epoch"])
         history = list(ck["history"])
         best_mpq, best_epoch, best_loss = ck["best_mpq"], ck["best_epoch"], ck["best_loss"]
+        pending = bool(ck.get("pending_val", False))
         info(f"resuming {run} after epoch {start}")
     run.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run / "config.yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+
+    def checkpoint(epoch: int, hist: list[dict], pending_val: bool = False) -> dict:
+        return {
+            "version": CHECKPOINT_VERSION,
+            "epoch": epoch + 1,
+            "config": cfg.model_dump(mode="json"),
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "scheduler": sched.state_dict(),
+            "rng": _rng_state(),
+            "history": hist,
+            "best_mpq": best_mpq,
+            "best_epoch": best_epoch,
+            "best_loss": best_loss,
+            "class_weights": weights.tolist(),
+            "pending_val": pending_val,
+        }
+
+    bn_paths = recalibration_tiles(data.train, cfg.bn_recalibration_tiles)
+    if resume and pending and data.val:
+        # Killed during the validation of epoch `start`: its steps are in last.pt, its metrics are not.
+        row = history.pop()
+        recalibrate_batchnorm(model, cfg.model, bn_paths, device)
+        m = validate(model, cfg.model, data.val, device)
+        row.update(val_miou=m.miou, val_pq=m.pq, val_pq_tree=m.pq_tree, val_mpq=m.mpq)
+        row["best"] = int(best_mpq is None or m.mpq > best_mpq)
+        if row["best"]:
+            from .nn.inference import save_model
+
+            best_mpq, best_epoch = m.mpq, start
+            save_model(run / "best.pt", model, cfg.model, extra={
+                "epoch": start, "val_mpq": m.mpq, "train_loss": row["loss"],
+                "seed": cfg.seed, "class_weights": weights.tolist()})
+        history.append(row)
+        save_checkpoint(last, checkpoint(start - 1, history))
+        atomic_write_text(run / "metrics.csv", _csv_text(history))
 
     n = len(data.train)
     model.train()
@@ -404,7 +503,12 @@ def train(
             row = {"epoch": epoch + 1, "lr": lr, "seconds": secs, "s_per_it": secs / n}
             row.update({k: v / n for k, v in sums.items()})
             is_best = False
-            if data.val and ((epoch + 1) % cfg.validate_every == 0 or epoch + 1 == cfg.epochs):
+            due = bool(data.val) and ((epoch + 1) % cfg.validate_every == 0 or epoch + 1 == cfg.epochs)
+            if due:
+                # The epoch's steps are saved before the (long) validation: a kill there loses no steps.
+                save_checkpoint(last, checkpoint(epoch, history + [row], pending_val=True))
+            if due:
+                recalibrate_batchnorm(model, cfg.model, bn_paths, device)
                 m = validate(model, cfg.model, data.val, device)
                 row.update(val_miou=m.miou, val_pq=m.pq, val_pq_tree=m.pq_tree, val_mpq=m.mpq)
                 is_best = best_mpq is None or m.mpq > best_mpq
@@ -420,20 +524,7 @@ def train(
                 save_model(run / "best.pt", model, cfg.model, extra={
                     "epoch": epoch + 1, "val_mpq": row.get("val_mpq"), "train_loss": row["loss"],
                     "seed": cfg.seed, "class_weights": weights.tolist()})
-            save_checkpoint(last, {
-                "version": CHECKPOINT_VERSION,
-                "epoch": epoch + 1,
-                "config": cfg.model_dump(mode="json"),
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(),
-                "rng": _rng_state(),
-                "history": history,
-                "best_mpq": best_mpq,
-                "best_epoch": best_epoch,
-                "best_loss": best_loss,
-                "class_weights": weights.tolist(),
-            })
+            save_checkpoint(last, checkpoint(epoch, history))
             atomic_write_text(run / "metrics.csv", _csv_text(history))
             if not sys.stderr.isatty():  # logs get one line per epoch (the bar only draws on a terminal)
                 val = f" val mIoU {row['val_miou']:.3f} mPQ {row['val_mpq']:.3f}" if "val_mpq" in row else ""

@@ -147,3 +147,23 @@ def test_gradients_reach_every_decoder():
         grads = [p.grad for p in getattr(model, name).parameters()]
         assert all(g is not None for g in grads), name
         assert sum(float(g.abs().sum()) for g in grads) > 0, name
+
+
+def test_var_trunk_changes_only_the_trunk_term():
+    from orchard_yield.nn.losses import soft_mask_lovasz
+
+    b = _scene()
+    p = b["positions"]
+    torch.manual_seed(0)
+    e = p + 0.05 * torch.randn_like(p)
+    out = {"semantic_logits": torch.zeros(len(p), 6), "inst_embed": e, "tree_embed": e}
+    _, same = hapt3d_loss(out, b, var_inst=0.01)
+    _, explicit = hapt3d_loss(out, b, var_inst=0.01, var_trunk=0.01)
+    assert same == explicit  # None means var_inst, as the reference
+    _, wide = hapt3d_loss(out, b, var_inst=0.01, var_trunk=0.5)
+    sem, inst = b["semantic"], b["instance"]
+    fruit, trunk = sem == APPLE, sem == TRUNK
+    lf, nf = soft_mask_lovasz(e, torch.where(fruit, inst, 0), fruit, 0.01)
+    lt, nt = soft_mask_lovasz(e, torch.where(trunk, inst, 0), trunk, 0.5)
+    assert wide["instance"] == pytest.approx(float((lf + lt) / (nf + nt)), rel=1e-6)
+    assert wide["instance"] != same["instance"] and wide["tree"] == same["tree"]

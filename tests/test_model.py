@@ -173,3 +173,63 @@ def test_checkpoint_roundtrip_errors_and_predict(tmp_path):
     with pytest.raises(InputError, match="classes"):
         load_model(wrong)
     assert default_model_path().name == "default.pt"
+
+
+def test_semantic_bias_shifts_the_decision_and_is_validated(tmp_path):
+    from pydantic import ValidationError
+
+    xyz, rgb, _ = _tile(n=1500)
+    cfg = ModelConfig(**TINY)
+    torch.manual_seed(1)
+    model = HAPT3D(cfg).eval()
+    base = predict_tile(model, cfg, xyz, rgb)
+    assert np.array_equal(predict_tile(model, cfg.model_copy(update={"semantic_bias": (0.0,) * 6}), xyz, rgb)
+                          ["semantic"], base["semantic"])  # fmt: skip
+    # a large bias towards one class makes it win everywhere; the bias travels in the saved model
+    biased = ModelConfig(**TINY, semantic_bias=(0, 0, 0, 50.0, 0, 0))
+    save_model(tmp_path / "b.pt", model, biased)
+    m2, cfg2, _ = load_model(tmp_path / "b.pt")
+    assert cfg2.semantic_bias == (0, 0, 0, 50.0, 0, 0)
+    assert (predict_tile(m2, cfg2, xyz, rgb)["semantic"] == 3).all()
+    with pytest.raises(ValidationError, match="semantic_bias needs 6"):
+        ModelConfig(**TINY, semantic_bias=(1.0, 2.0))
+
+
+def test_offset_scale_zero_clusters_positions():
+    from orchard_yield.nn.config import PostprocessConfig
+    from orchard_yield.nn.preprocess import prepare_tile
+
+    xyz, rgb, _ = _tile(n=1500)
+    cfg = ModelConfig(**TINY)
+    torch.manual_seed(1)
+    model = HAPT3D(cfg).eval()
+    base = predict_tile(model, cfg, xyz, rgb)
+    zero = cfg.model_copy(update={"postprocess": PostprocessConfig(inst_offset_scale=0, tree_offset_scale=0)})
+    res = predict_tile(model, zero, xyz, rgb)
+    batch = prepare_tile(xyz, rgb, cfg)
+    pos = batch.positions.numpy()[batch.inverse.numpy()]
+    assert np.array_equal(res["inst_embed"], pos) and np.array_equal(res["tree_embed"], pos)
+    assert not np.array_equal(base["inst_embed"], pos)
+    assert np.array_equal(res["semantic"], base["semantic"])
+
+
+def test_trunk_offset_scale_applies_to_trunk_voxels_only():
+    from orchard_yield.nn.config import PostprocessConfig
+    from orchard_yield.nn.preprocess import prepare_tile
+
+    xyz, rgb, _ = _tile(n=1500)
+    torch.manual_seed(1)
+    model = HAPT3D(ModelConfig(**TINY)).eval()
+    for b in np.linspace(-3, 3, 61):  # a trunk bias that gives both trunk and other voxels
+        cfg = ModelConfig(**TINY, semantic_bias=(0, 0, 0, 0, float(b), 0))
+        base = predict_tile(model, cfg, xyz, rgb)
+        if 0.2 < (base["semantic"] == 4).mean() < 0.8:
+            break
+    split = cfg.model_copy(update={"postprocess": PostprocessConfig(trunk_offset_scale=0)})
+    res = predict_tile(model, split, xyz, rgb)
+    batch = prepare_tile(xyz, rgb, cfg)
+    pos = batch.positions.numpy()[batch.inverse.numpy()]
+    trunk = res["semantic"] == 4
+    assert trunk.any() and (~trunk).any()
+    assert np.array_equal(res["inst_embed"][trunk], pos[trunk])
+    assert np.array_equal(res["inst_embed"][~trunk], base["inst_embed"][~trunk])

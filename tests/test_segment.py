@@ -178,6 +178,48 @@ def test_workers_give_identical_bytes(segmented, tmp_path) -> None:
         assert (ws2 / "segment" / n).read_bytes() == (ws / "segment" / n).read_bytes(), n
 
 
+class BrokenOracle(OraclePredictor):
+    """The oracle that raises (a bad tile, a worker error) on tiles with more than ``limit`` points."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+
+    def __call__(self, xyz_local, rgb, ground_z=None):
+        if len(xyz_local) > self.limit:
+            raise ValueError("this tile is broken")
+        return super().__call__(xyz_local, rgb, ground_z)
+
+
+def test_dask_failing_tile_fails_alone_and_is_retried(segmented, tmp_path) -> None:
+    from distributed import Client, LocalCluster
+
+    from orchard_yield.errors import ProcessingError
+
+    ws, _, path = segmented
+    ws2 = tmp_path / "ws2"
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:  # fmt: skip
+        import pandas as pd
+
+        tiles = pd.read_parquet(ws / "tile" / "tiles.parquet")
+        sizes = sorted(int(n) for n in tiles["points"])
+        limit = sizes[-2]  # the largest tile fails
+        n_fail = sum(n > limit for n in sizes)
+        with pytest.raises(ProcessingError, match=rf"{n_fail} of {len(sizes)} tiles failed on the cluster.*broken"):
+            run_segment(ws2, SegmentOptions(), cloud=path, tile_options=TILES, predictor=BrokenOracle(limit),
+                        executor=client.get_executor())  # fmt: skip
+        units = sorted((ws2 / "segment" / ".work").glob("*/units/*.npz"))
+        assert len(units) == len(sizes) - n_fail and not (ws2 / "segment" / "manifest.json").exists()
+        kept = {u.name: u.read_bytes() for u in units}
+        plan = run_segment(ws2, SegmentOptions(), predictor=OraclePredictor(), executor=client.get_executor())
+    assert plan.reason == "resuming an interrupted run"
+    events = [json.loads(x) for x in (ws2 / "logs" / "segment.jsonl").read_text().splitlines()]
+    assert sum(e["event"] == "skip_unit" for e in events) == len(kept)
+    assert sum(e["event"] == "unit" for e in events) == len(sizes)  # the first run's units + the retried ones
+    for n in OUTPUTS:
+        assert (ws2 / "segment" / n).read_bytes() == (ws / "segment" / n).read_bytes(), n
+
+
 def test_bad_input_is_one_line_and_exit_2(tmp_path) -> None:
     r = CliRunner()
     empty = tmp_path / "empty"

@@ -190,3 +190,78 @@ def test_train_cli_runs_and_reports_bad_skip(data_root, tiny_cfg, tmp_path):
     r = CliRunner().invoke(app, ["train", "--data", str(tmp_path / "none"), "--config", str(tiny_cfg), "--out",
                                  str(tmp_path / "run3")])
     assert r.exit_code == 2 and "does not exist" in r.output and "Traceback" not in r.output
+
+
+def test_kill_during_validation_keeps_the_epoch(data_root, tiny_cfg, tmp_path):
+    """last.pt is written before validation (flagged pending); a resume validates that epoch first and
+    then goes on exactly as a straight run."""
+    from orchard_yield.train import load_train_config, save_checkpoint, train
+
+    cfg = load_train_config(tiny_cfg)
+    train(data_root, cfg, tmp_path / "a")
+    train(data_root, load_train_config(tiny_cfg, epochs=1), tmp_path / "c")
+    # the state a kill during epoch 1's validation leaves: steps saved, metrics and best.pt not yet
+    ck = _weights(tmp_path / "c")
+    row = {k: v for k, v in ck["history"][-1].items() if not k.startswith("val_") and k != "best"}
+    ck.update(pending_val=True, history=[row], best_mpq=None, best_epoch=None)
+    save_checkpoint(tmp_path / "c" / "last.pt", ck)
+    (tmp_path / "c" / "best.pt").unlink()
+    train(data_root, cfg, tmp_path / "c", resume=True)
+    wa, wc = _weights(tmp_path / "a"), _weights(tmp_path / "c")
+    assert all(torch.equal(v, wc["model"][k]) for k, v in wa["model"].items())
+    def metrics(run):  # all but the timings
+        return [{k: v for k, v in r.items() if k not in ("seconds", "s_per_it")}
+                for r in csv.DictReader((run / "metrics.csv").open())]
+
+    assert metrics(tmp_path / "a") == metrics(tmp_path / "c")
+    assert wc["best_epoch"] == wa["best_epoch"] and not wc["pending_val"]
+    assert (tmp_path / "c" / "best.pt").is_file()
+
+
+def test_init_starts_from_given_weights(data_root, tiny_cfg, tmp_path):
+    from orchard_yield.nn.inference import load_model, save_model
+    from orchard_yield.nn.model import HAPT3D
+    from orchard_yield.train import init_from, load_train_config, train
+
+    cfg = load_train_config(tiny_cfg, epochs=1)
+    torch.manual_seed(9)
+    src = HAPT3D(cfg.model)
+    save_model(tmp_path / "src.pt", src, cfg.model)
+    model = HAPT3D(cfg.model)
+    init_from(model, load_train_config(tiny_cfg, init=str(tmp_path / "src.pt")))
+    assert all(torch.equal(v, src.state_dict()[k]) for k, v in model.state_dict().items())
+    with pytest.raises(InputError, match=r"different architecture \(width\)"):
+        init_from(model, load_train_config(tiny_cfg, init=str(tmp_path / "src.pt"), **{"model.width": 0.25}))
+    ft = train(data_root, load_train_config(tiny_cfg, epochs=1, init=str(tmp_path / "src.pt")), tmp_path / "ft")
+    scratch = train(data_root, cfg, tmp_path / "scratch")
+    assert ft.history[0]["loss"] != scratch.history[0]["loss"]
+    load_model(tmp_path / "ft" / "best.pt")
+
+
+def test_batchnorm_recalibration_is_the_plain_average(data_root, tiny_cfg):
+    from orchard_yield.hops import list_tiles
+    from orchard_yield.nn.model import HAPT3D
+    from orchard_yield.nn.preprocess import prepare_tile
+    from orchard_yield.train import load_train_config, recalibrate_batchnorm, recalibration_tiles
+
+    cfg = load_train_config(tiny_cfg)
+    torch.manual_seed(0)
+    model = HAPT3D(cfg.model).eval()
+    paths = recalibration_tiles(list_tiles(data_root, "train"), 5)
+    assert len(paths) == 2  # all there are, each once
+    weights = {k: v.clone() for k, v in model.state_dict().items() if "running" not in k and "num_batches" not in k}
+    bn = next(m for m in model.modules() if isinstance(m, torch.nn.BatchNorm1d))
+    seen = []
+    hook = bn.register_forward_hook(lambda mod, inp, out: seen.append(inp[0].feats.detach().mean(0)))
+    recalibrate_batchnorm(model, cfg.model, paths, "cpu")
+    hook.remove()
+    assert len(seen) == 2 and torch.allclose(bn.running_mean, (seen[0] + seen[1]) / 2, atol=1e-6)
+    assert not model.training and bn.momentum == 0.1
+    first = {k: v.clone() for k, v in model.state_dict().items()}
+    recalibrate_batchnorm(model, cfg.model, paths[::-1], "cpu")  # order and earlier stats do not matter
+    assert all(torch.allclose(v, model.state_dict()[k], atol=1e-6) for k, v in first.items())
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in weights.items())
+    from orchard_yield.hops import read_tile
+
+    c = read_tile(paths[0])
+    assert prepare_tile(c.xyz, c.colors, cfg.model).n_voxels > 0

@@ -29,6 +29,11 @@ class PostprocessConfig(BaseModel):
     density_fraction: float = Field(0.5, gt=0, le=1)
     min_size_floor: int = Field(5, ge=2)
     backend: Literal["auto", "hdbscan", "fast_hdbscan"] = "auto"
+    inst_offset_scale: float = Field(
+        1.0, ge=0, le=4, description="fruits (and trunks, unless trunk_offset_scale is set) are clustered on "
+        "e = p + s*o; 0 clusters the positions alone (for offsets that did not train: measure on val tiles)")
+    trunk_offset_scale: float | None = Field(None, ge=0, le=4, description="s for trunks; None: inst_offset_scale")
+    tree_offset_scale: float = Field(1.0, ge=0, le=4, description="the same for the tree embedding")
 
 
 class ModelConfig(BaseModel):
@@ -48,14 +53,28 @@ class ModelConfig(BaseModel):
     bn_momentum: float = 0.1
     voxel_size: float = Field(0.01, gt=0, description="voxel edge in metres")
     ground_percentile: float = Field(2.0, ge=0, le=50, description="robust ground z at inference")
-    var_inst: float = Field(0.01, gt=0)
+    var_inst: float = Field(0.01, gt=0, description="soft-mask variance of fruit instances (and of trunks "
+                            "unless var_trunk is set), normalised units")
+    var_trunk: float | None = Field(None, gt=0, description="soft-mask variance of trunks; None: var_inst "
+                                    "(the reference uses one value for both)")
     var_tree: float = Field(0.5, gt=0)
+    semantic_bias: tuple[float, ...] | None = Field(
+        None, description="added to the semantic logits at inference (one per class, void first); a "
+        "class-weighted loss inflates rare classes by log w_k, and -tau*log(w_k) takes that back")
     postprocess: PostprocessConfig = PostprocessConfig()
 
     @field_validator("class_names")
     @classmethod
     def _names(cls, v: tuple[str, ...]) -> tuple[str, ...]:
         return tuple(v)
+
+    @field_validator("semantic_bias")
+    @classmethod
+    def _bias(cls, v: tuple[float, ...] | None, info) -> tuple[float, ...] | None:
+        n = info.data.get("num_classes", len(CLASS_NAMES))
+        if v is not None and len(v) != n:
+            raise ValueError(f"semantic_bias needs {n} numbers (one per class, void first), got {len(v)}")
+        return None if v is None else tuple(float(x) for x in v)
 
     def channels(self, c: int) -> int:
         """Width-scaled channel count (multiple of 4, at least 4; exact at width 1)."""

@@ -12,7 +12,7 @@ import torch
 
 from ..errors import InputError
 from ..fsutil import atomic_path
-from ..labels import CLASS_NAMES
+from ..labels import CLASS_NAMES, TRUNK
 from ..postprocess import cluster_instances
 from .config import ModelConfig
 from .model import HAPT3D
@@ -152,7 +152,7 @@ def predict_tile(
 ) -> dict[str, np.ndarray]:
     """Per ORIGINAL point: ``semantic`` int32 (1..5), ``confidence`` float32 (softmax max), ``instance``
     int32 (fruit/trunk id, 0 none), ``tree`` int32 (tree id, 0 none), ``tree_embed``/``inst_embed`` float32
-    (N, 3) in normalised units. If given, ``timings`` receives seconds per phase (voxelize, network,
+    (N, 3) in normalised units (the embeddings that were clustered: p + s*o, s from ``cfg.postprocess``). If given, ``timings`` receives seconds per phase (voxelize, network,
     clustering) and n_voxels, min_sizes, centre, scale, precision. ``precision``: "float32" (default),
     "bfloat16" (convolutions in bfloat16: 2-5x faster on AMX CPUs; check the metrics first) or "auto"
     (whichever a quick probe on this machine finds faster)."""
@@ -163,12 +163,20 @@ def predict_tile(
     dt = _compute_dtype(precision, device)
     with torch.inference_mode(), compute_dtype(dt):
         out = model(batch.to(device))
-        prob = torch.softmax(out["semantic_logits"].float(), 1)
+        logits = out["semantic_logits"].float()
+        if cfg.semantic_bias is not None:
+            logits = logits + torch.tensor(cfg.semantic_bias, dtype=logits.dtype, device=logits.device)
+        prob = torch.softmax(logits, 1)
         conf, cls = prob[:, 1:].max(1)  # void is not a prediction
         sem_v = (cls + 1).to(torch.int32).cpu().numpy()
         conf_v = conf.cpu().numpy().astype(np.float32)
-        te = out["tree_embed"].float().cpu().numpy()
-        ie = out["inst_embed"].float().cpu().numpy()
+        pp, te = cfg.postprocess, out["tree_embed"]
+        pos = batch.positions.to(device=te.device, dtype=te.dtype)
+        te = (pos + pp.tree_offset_scale * out["tree_offsets"]).float().cpu().numpy()
+        s_inst = torch.full((len(pos), 1), pp.inst_offset_scale, dtype=pos.dtype, device=pos.device)
+        if pp.trunk_offset_scale is not None:
+            s_inst[(cls + 1) == TRUNK] = pp.trunk_offset_scale
+        ie = (pos + s_inst * out["inst_offsets"]).float().cpu().numpy()
         if str(device).startswith("cuda"):
             torch.cuda.synchronize()
     t2 = time.perf_counter()

@@ -92,10 +92,11 @@ def hapt3d_loss(
     class_weights: Sequence[float] | torch.Tensor | None = None,
     var_inst: float = 0.01,
     var_tree: float = 0.5,
+    var_trunk: float | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """(total, {"semantic", "instance", "tree", "n_instances", "n_trees"}). ``batch`` has per-voxel
     ``semantic`` (0 = void, ignored), ``instance`` and ``tree`` ids; ``class_weights`` defaults to the
-    reference weights."""
+    reference weights. ``var_trunk`` (default ``var_inst``, as the reference) is the trunks' variance."""
     logits = outputs["semantic_logits"]
     dev = logits.device
     sem = _labels(batch, "semantic").to(dev).long()
@@ -113,7 +114,8 @@ def hapt3d_loss(
         ce = logits.sum() * 0.0
     fruit, trunk = sem == APPLE, sem == TRUNK
     li_f, nf = soft_mask_lovasz(outputs["inst_embed"], torch.where(fruit, inst, 0), fruit, var_inst)
-    li_t, nt = soft_mask_lovasz(outputs["inst_embed"], torch.where(trunk, inst, 0), trunk, var_inst)
+    li_t, nt = soft_mask_lovasz(outputs["inst_embed"], torch.where(trunk, inst, 0), trunk,
+                                var_inst if var_trunk is None else var_trunk)
     n_inst = nf + nt
     l_inst = (li_f + li_t) / max(1, n_inst)
     thing = fruit | trunk
