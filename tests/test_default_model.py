@@ -13,7 +13,8 @@ from orchard_yield.nn.inference import default_model_path, load_model, predict_t
 from orchard_yield.nn.model import count_parameters
 
 # The documented configuration (docs/model-card.md, configs/train/default_cpu.yaml).
-DOCUMENTED = {"width": 0.25, "skip_scheme": "D", "stem_kernel": 3, "voxel_size": 0.02, "var_tree": 0.02}
+DOCUMENTED = {"width": 0.25, "skip_scheme": "D", "stem_kernel": 3, "voxel_size": 0.02, "var_tree": 0.02,
+              "var_inst": 0.0002, "var_trunk": 0.01}
 PARAMS = 1_214_084
 MAX_BYTES = 25 * 1024 * 1024
 # Point accuracy of the shipped model on the tile below was 0.990 when it was trained (majority class 0.614);
@@ -37,7 +38,7 @@ def test_loads_with_weights_only_and_is_small(shipped):
     model, cfg, meta = load_model(shipped)
     for key, value in DOCUMENTED.items():
         assert getattr(cfg, key) == value, key
-    assert cfg.postprocess.backend == "fast_hdbscan"  # the 15 s budget on 2 cores needs it
+    assert cfg.postprocess.backend == "hdbscan"  # no numba compilation on a fresh machine
     assert count_parameters(model) == PARAMS
     assert not model.training
 
