@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
+import os
 import shutil
 import subprocess
 import sys
@@ -58,13 +58,17 @@ def make_block(n: int, out: Path, seed: int = 0) -> Path:
 
 
 def run_stage_timed(args: list[str]) -> tuple[float, float]:
+    """(wall seconds, peak RSS MiB) of one `orchard-yield` child process (os.wait4: this child's own
+    rusage; RUSAGE_CHILDREN would report the largest child so far)."""
     t0 = time.perf_counter()
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    r = subprocess.run([sys.executable, "-m", "orchard_yield.cli", *args], capture_output=True, text=True)
-    if r.returncode != 0:
-        raise SystemExit(f"{' '.join(args)} failed: {r.stderr.strip()[-400:]}")
-    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return time.perf_counter() - t0, max(before, after) / 1024.0
+    proc = subprocess.Popen([sys.executable, "-m", "orchard_yield.cli", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    err = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(args)} failed: {err.strip()[-400:]}")
+    return time.perf_counter() - t0, usage.ru_maxrss / 1024.0
 
 
 def main() -> None:

@@ -52,7 +52,9 @@ def hdbscan_labels(x: np.ndarray, min_cluster_size: int, backend: Backend = "aut
             import hdbscan
         except ImportError as e:  # pragma: no cover - hdbscan is a hard dependency
             raise ProcessingError("the 'hdbscan' package is missing", "pip install hdbscan") from e
-        lab = hdbscan.HDBSCAN(min_cluster_size=int(min_cluster_size)).fit_predict(x)
+        # core_dist_n_jobs=1: its default (4) starts joblib worker processes on every call, which
+        # oversubscribes the cores when tiles already run in parallel (measured: 5x slower segment)
+        lab = hdbscan.HDBSCAN(min_cluster_size=int(min_cluster_size), core_dist_n_jobs=1).fit_predict(x)
     return (np.asarray(lab, dtype=np.int64) + 1).astype(np.int32)
 
 
