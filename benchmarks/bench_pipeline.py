@@ -78,12 +78,18 @@ def main() -> None:
     ap.add_argument("--model", type=str, default=None)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--dask", type=str, default=None)
+    ap.add_argument("--make-block", nargs=2, metavar=("N", "DIR"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.make_block:
+        make_block(int(args.make_block[0]), Path(args.make_block[1]))
+        return
     tmp = Path(tempfile.mkdtemp(prefix="bench_pipe_"))
     rows = []
     try:
         for n in args.sizes:
-            src = make_block(n, tmp)
+            # generated in a child: a forked child inherits this process's RSS high-water mark
+            subprocess.run([sys.executable, __file__, "--make-block", str(n), str(tmp)], check=True)
+            src = tmp / f"block_{n}.laz"
             ws = tmp / f"ws{n}"
             seg = ["segment", "-w", str(ws), "--workers", str(args.workers)]
             if args.model:
