@@ -75,6 +75,27 @@ def min_cluster_sizes(semantic: np.ndarray, xyz: np.ndarray, cfg: PostprocessCon
     return sizes
 
 
+def cluster_things(semantic: np.ndarray, inst_embed: np.ndarray, sizes: dict[str, int],
+                   backend: Backend) -> np.ndarray:  # fmt: skip
+    """Fruit ids 1..F then trunk ids F+1.. (0 none): each class clustered on its own voxels."""
+    instance = np.zeros(len(semantic), np.int32)
+    next_id = 0
+    for cls, key in ((APPLE, "fruit"), (TRUNK, "trunk")):
+        idx = np.flatnonzero(semantic == cls)
+        lab = hdbscan_labels(inst_embed[idx], sizes[key], backend)
+        instance[idx] = np.where(lab > 0, lab + next_id, 0)
+        next_id += int(lab.max()) if len(lab) else 0
+    return instance
+
+
+def cluster_trees(semantic: np.ndarray, tree_embed: np.ndarray, sizes: dict[str, int], backend: Backend) -> np.ndarray:
+    """Tree ids 1..T (0 none): one clustering over all voxels of fruit or trunk."""
+    tree = np.zeros(len(semantic), np.int32)
+    idx = np.flatnonzero((semantic == APPLE) | (semantic == TRUNK))
+    tree[idx] = hdbscan_labels(tree_embed[idx], sizes["tree"], backend)
+    return tree
+
+
 def cluster_instances(
     semantic: np.ndarray,
     inst_embed: np.ndarray,
@@ -88,18 +109,9 @@ def cluster_instances(
     cfg = cfg or PostprocessConfig()
     t0 = time.perf_counter()
     semantic = np.asarray(semantic)
-    n = len(semantic)
     backend: Backend = "hdbscan" if cfg.backend == "auto" else cfg.backend
     sizes = min_cluster_sizes(semantic, np.asarray(xyz, dtype=np.float64), cfg)
-    instance = np.zeros(n, np.int32)
-    next_id = 0
-    for cls, key in ((APPLE, "fruit"), (TRUNK, "trunk")):
-        idx = np.flatnonzero(semantic == cls)
-        lab = hdbscan_labels(inst_embed[idx], sizes[key], backend)
-        instance[idx] = np.where(lab > 0, lab + next_id, 0)
-        next_id += int(lab.max()) if len(lab) else 0
-    tree = np.zeros(n, np.int32)
-    idx = np.flatnonzero((semantic == APPLE) | (semantic == TRUNK))
-    tree[idx] = hdbscan_labels(tree_embed[idx], sizes["tree"], backend)
+    instance = cluster_things(semantic, inst_embed, sizes, backend)
+    tree = cluster_trees(semantic, tree_embed, sizes, backend)
     info = {"min_sizes": sizes, "seconds": time.perf_counter() - t0, "backend": backend}
     return instance, tree, info

@@ -507,7 +507,6 @@ def train(
             if due:
                 # The epoch's steps are saved before the (long) validation: a kill there loses no steps.
                 save_checkpoint(last, checkpoint(epoch, history + [row], pending_val=True))
-            if due:
                 recalibrate_batchnorm(model, cfg.model, bn_paths, device)
                 m = validate(model, cfg.model, data.val, device)
                 row.update(val_miou=m.miou, val_pq=m.pq, val_pq_tree=m.pq_tree, val_mpq=m.mpq)

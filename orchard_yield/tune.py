@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .labels import APPLE, TRUNK
+from .labels import TRUNK
 
 TAUS = (0.0, 0.25, 0.5, 0.75, 1.0)
 SCALES = (0.0, 0.5, 1.0, 1.5)
@@ -99,32 +99,24 @@ def _score(cache: list[_Tile], sems: list[np.ndarray], insts=None, trees=None):
     return ev.result()
 
 
-def _things(t: _Tile, sem: np.ndarray, scale: float, pp, trunk_scale: float | None = None) -> np.ndarray:
-    from .postprocess import hdbscan_labels, min_cluster_sizes
+def _things(t: _Tile, sem: np.ndarray, sizes: dict, scale: float, pp, trunk_scale: float | None = None) -> np.ndarray:
+    from .postprocess import cluster_things
 
-    backend = "hdbscan" if pp.backend == "auto" else pp.backend
-    sizes = min_cluster_sizes(sem, t.vox_xyz, pp)
-    instance = np.zeros(len(sem), np.int32)
-    next_id = 0
-    for cls, key, s in ((APPLE, "fruit", scale), (TRUNK, "trunk", scale if trunk_scale is None else trunk_scale)):
-        idx = np.flatnonzero(sem == cls)
-        # the same float32 arithmetic as predict_tile, so the sweep's numbers are the file's
-        emb = t.pos[idx] + np.float32(s) * t.inst_off[idx]
-        lab = hdbscan_labels(emb, sizes[key], backend)
-        instance[idx] = np.where(lab > 0, lab + next_id, 0)
-        next_id += int(lab.max()) if len(lab) else 0
-    return instance
+    s = np.full((len(sem), 1), scale, np.float32)
+    if trunk_scale is not None:
+        s[sem == TRUNK] = trunk_scale
+    # the same float32 arithmetic as predict_tile, so the sweep's numbers are the file's
+    return cluster_things(sem, t.pos + s * t.inst_off, sizes, _backend(pp))
 
 
-def _trees(t: _Tile, sem: np.ndarray, scale: float, pp) -> np.ndarray:
-    from .postprocess import hdbscan_labels, min_cluster_sizes
+def _trees(t: _Tile, sem: np.ndarray, sizes: dict, scale: float, pp) -> np.ndarray:
+    from .postprocess import cluster_trees
 
-    backend = "hdbscan" if pp.backend == "auto" else pp.backend
-    sizes = min_cluster_sizes(sem, t.vox_xyz, pp)
-    tree = np.zeros(len(sem), np.int32)
-    idx = np.flatnonzero((sem == APPLE) | (sem == TRUNK))
-    tree[idx] = hdbscan_labels(t.pos[idx] + np.float32(scale) * t.tree_off[idx], sizes["tree"], backend)
-    return tree
+    return cluster_trees(sem, t.pos + np.float32(scale) * t.tree_off, sizes, _backend(pp))
+
+
+def _backend(pp) -> str:
+    return "hdbscan" if pp.backend == "auto" else pp.backend
 
 
 def _metrics_pct(m) -> dict:
@@ -180,17 +172,26 @@ def tune_model(
     total = len(taus) + 2 * len(scales) + 4 + (2 if bn_paths else 0)
     with bar("tune: sweep", total * len(cache)) as b:
 
+        from .postprocess import min_cluster_sizes
+
+        memo: dict[int, tuple[list, list[dict]]] = {}
+
+        def sizes_of(sems):  # the minimum sizes depend on the semantics only: once per prediction
+            if id(sems) not in memo:
+                memo[id(sems)] = (sems, [min_cluster_sizes(sem, t.vox_xyz, pp) for t, sem in zip(cache, sems)])
+            return memo[id(sems)][1]
+
         def things(sems, s, trunk_s=None):
             r = []
-            for t, sem in zip(cache, sems):
-                r.append(_things(t, sem, s, pp, trunk_s))
+            for t, sem, sz in zip(cache, sems, sizes_of(sems)):
+                r.append(_things(t, sem, sz, s, pp, trunk_s))
                 b.advance()
             return r
 
         def trees(sems, s):
             r = []
-            for t, sem in zip(cache, sems):
-                r.append(_trees(t, sem, s, pp))
+            for t, sem, sz in zip(cache, sems, sizes_of(sems)):
+                r.append(_trees(t, sem, sz, s, pp))
                 b.advance()
             return r
 

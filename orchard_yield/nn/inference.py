@@ -170,8 +170,8 @@ def predict_tile(
         conf, cls = prob[:, 1:].max(1)  # void is not a prediction
         sem_v = (cls + 1).to(torch.int32).cpu().numpy()
         conf_v = conf.cpu().numpy().astype(np.float32)
-        pp, te = cfg.postprocess, out["tree_embed"]
-        pos = batch.positions.to(device=te.device, dtype=te.dtype)
+        pp = cfg.postprocess
+        pos = batch.positions.to(device=out["tree_offsets"].device, dtype=out["tree_offsets"].dtype)
         te = (pos + pp.tree_offset_scale * out["tree_offsets"]).float().cpu().numpy()
         s_inst = torch.full((len(pos), 1), pp.inst_offset_scale, dtype=pos.dtype, device=pos.device)
         if pp.trunk_offset_scale is not None:
