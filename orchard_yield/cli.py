@@ -89,10 +89,12 @@ def version() -> None:
 def tile(
     cloud: Annotated[Path, typer.Argument(help="Input cloud (.ply, .las, .laz).")],
     workspace: Workspace,
-    tile_size: Annotated[float, typer.Option(help="Tile edge in metres (XY).")] = 8.0,
-    overlap: Annotated[float, typer.Option(help="Overlap between neighbouring tiles in metres.")] = 1.0,
-    voxel_size: Annotated[float, typer.Option(help="Voxel edge in metres.")] = 0.02,
-    chunk_points: Annotated[int, typer.Option(help="Points read per chunk (bounds memory).")] = 2_000_000,
+    tile_size: Annotated[float | None, typer.Option(help="Tile core edge in metres (XY) [default: 16].")] = None,
+    overlap: Annotated[
+        float | None, typer.Option(help="Overlap between neighbouring tiles in metres, half on each side [default: 4].")
+    ] = None,
+    voxel_size: Annotated[float | None, typer.Option(help="Voxel edge in metres [default: 0.02].")] = None,
+    chunk_points: Annotated[int | None, typer.Option(help="Points read per chunk (bounds memory).")] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
@@ -234,16 +236,26 @@ def segment(
     workers: Annotated[int, typer.Option(help="Tiles segmented in parallel processes (same results).")] = 1,
     threads: Annotated[int, typer.Option(help="Torch CPU threads per tile (results depend on it).")] = 1,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    tree_spacing: Annotated[
+        float | None, typer.Option(help="Tree spacing along the rows (m); estimated when not given.")
+    ] = None,
+    row_spacing: Annotated[float | None, typer.Option(help="Distance between rows (m); estimated when not given.")] = None,
+    tree_map: Annotated[
+        Path | None, typer.Option(help="Grower's tree map: CSV x,y[,tree_id] or GeoJSON points (cloud coordinates).")
+    ] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
-    """Hierarchical panoptic segmentation of the workspace's tiles, stitched into one cloud."""
+    """Hierarchical panoptic segmentation of the workspace's tiles, stitched into one cloud; trees
+    delineated along the orchard's rows (or fixed by --tree-map)."""
     from pydantic import ValidationError
 
     from .segment import SegmentOptions, run_segment
 
     try:
-        opts = SegmentOptions(model=str(model) if model else None, workers=workers, threads=threads, device=device)
+        opts = SegmentOptions(model=str(model) if model else None, workers=workers, threads=threads, device=device,
+                              tree_spacing=tree_spacing, row_spacing=row_spacing,
+                              tree_map=str(tree_map) if tree_map else None)  # fmt: skip
     except ValidationError as exc:
         err = exc.errors()[0]
         _fail(f"--{err['loc'][0]}: {err['msg']} (got {err.get('input')!r})", 2)
@@ -259,15 +271,12 @@ def count(
         Path | None, typer.Option(help="Hand counts CSV (tree_id,hand_count or x,y,hand_count) to calibrate.")
     ] = None,
     density: Annotated[float, typer.Option(help="Fruit density in g/cm³ (mass = density × sphere volume).")] = 0.808,
-    assign_radius: Annotated[float, typer.Option(help="Fruit without a tree → nearest trunk within this (m).")] = 1.0,
     min_diameter: Annotated[float, typer.Option(help="Smallest plausible fruit diameter (m).")] = 0.05,
     max_diameter: Annotated[float, typer.Option(help="Largest plausible fruit diameter (m).")] = 0.10,
     min_points: Annotated[int, typer.Option(help="Apple instances with fewer points are not counted.")] = 5,
     min_fruit_points: Annotated[int, typer.Option(help="Fruits with fewer points are flagged low-point.")] = 30,
-    canopy_radius: Annotated[float, typer.Option(help="Canopy within this XY distance of a trunk (m).")] = 1.5,
     canopy_voxel: Annotated[float, typer.Option(help="Voxel edge for canopy volume (m).")] = 0.05,
     border_margin: Annotated[float, typer.Option(help="Trunk closer to the scan border is flagged (m).")] = 0.75,
-    row_gap: Annotated[float, typer.Option(help="Minimum gap between rows (m).")] = 1.5,
     seed: Annotated[int, typer.Option(help="Random seed (sphere fits, bootstrap).")] = 0,
     force: Force = False,
     dry_run: DryRun = False,
@@ -276,9 +285,9 @@ def count(
     from .count import CountOptions, run_count
 
     opts = run_cli(
-        CountOptions.checked, per_tree=per_tree, density=density, assign_radius=assign_radius,
+        CountOptions.checked, per_tree=per_tree, density=density,
         min_diameter=min_diameter, max_diameter=max_diameter, min_points=min_points, min_fruit_points=min_fruit_points,
-        canopy_radius=canopy_radius, canopy_voxel=canopy_voxel, border_margin=border_margin, row_gap=row_gap,
+        canopy_voxel=canopy_voxel, border_margin=border_margin,
         seed=seed, calibration=str(calibration) if calibration else None,
     )  # fmt: skip
     run_cli(run_count, workspace, opts, force=force, dry_run=dry_run)

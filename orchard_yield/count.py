@@ -4,15 +4,16 @@ Reads ``WS/segment/labeled.ply`` in chunks (memory: the apple and trunk points p
 and the canopy's voxel set) and writes ``WS/count/``: ``per_tree.parquet|csv``,
 ``fruits.parquet|csv`` and ``summary.json``. Columns and units: docs/reports.md.
 
-- A fruit is an apple instance; its tree is the most common non-zero ``tree`` label of its
-  points. Fruits without a tree go to the nearest trunk within ``assign_radius`` (flagged
-  ``assigned=nearest_trunk``); the rest are orphans (tree 0).
-- Trunk base: centroid of the trunk's lowest points (within ``base_band`` of its 2nd z percentile).
+- Trees, their positions and rows are the segment stage's delineation (``segment/trees.parquet``,
+  ``rows.parquet``; :mod:`orchard_yield.delineation`). A fruit is an apple instance; its tree is the
+  ``tree`` label of its points (the same delineation), with the assignment confidence from
+  ``segment/instances.parquet``; fruit outside every row's trees are orphans (tree 0).
 - Diameter: robust sphere fit (:mod:`orchard_yield.spherefit`); mass = ρ·π·d³/6.
-- Canopy: canopy voxels go to the nearest trunk (XY) within ``canopy_radius``; height is the
-  top of the tree's canopy or fruit above the trunk base, volume the convex hull of its voxels.
-- Rows from trunk positions (:mod:`orchard_yield.rows`); calibration by hand counts
-  (:mod:`orchard_yield.calibration`)."""
+- Canopy: canopy voxels go to trees by the same delineation; height is the top of the tree's
+  canopy or fruit above the trunk base, volume the convex hull of its voxels.
+- Count interval: a tree's fruits whose assignment confidence is below ``uncertain_p`` may belong
+  to the neighbour across the nearest cell border (and the neighbours' to it): ``n_fruits_low`` /
+  ``n_fruits_high``. Calibration by hand counts (:mod:`orchard_yield.calibration`)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ from .labels import APPLE, CANOPY, TRUNK
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: trees from segment/trees.parquet, count intervals
 DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh as measured for apples
 
 
@@ -37,7 +38,6 @@ DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh as measured for apples
 class CountOptions:
     per_tree: bool = True
     density: float = DEFAULT_DENSITY  # g/cm³
-    assign_radius: float = 1.0  # m, tree-less fruit → nearest trunk within this XY distance
     min_diameter: float = 0.05  # m, sphere-fit prior
     max_diameter: float = 0.10  # m
     fit_tolerance: float = 0.004  # m, RANSAC inlier distance
@@ -45,13 +45,12 @@ class CountOptions:
     min_fruit_points: int = 30  # fewer points: a "low-point" fruit (size unreliable)
     low_point_fraction: float = 0.3  # a tree with more low-point fruits than this is flagged
     canopy_voxel: float = 0.05  # m
-    canopy_radius: float = 1.5  # m
     base_band: float = 0.05  # m
     border_margin: float = 0.75  # m, trunk closer than this to the scan's XY border → flagged as cut
     orphan_radius: float = 2.0  # m, orphans counted around each tree
     orphan_fraction: float = 0.2  # more orphans nearby than this × n_fruits (and ≥ 3) → flagged
     low_confidence: float = 0.5
-    row_gap: float = 1.5  # m, minimum gap between rows across the row direction
+    uncertain_p: float = 0.8  # fruit whose tree assignment confidence is below this widen the count interval
     calibration_radius: float = 1.0  # m, hand-count position → nearest trunk
     seed: int = 0
     calibration: str | None = None  # hand-count CSV (hashed as an input, not an option)
@@ -67,9 +66,8 @@ class CountOptions:
                 raise InputError(f"--{name.replace('_', '-')} must be a number in (0, {hi}] {unit} (got {v})")
 
         pos("density", 2.0, "g/cm³")
-        for name, hi in (("assign_radius", 10), ("canopy_voxel", 1), ("canopy_radius", 10), ("base_band", 2),
-                         ("border_margin", 20), ("orphan_radius", 20), ("row_gap", 50), ("fit_tolerance", 0.05),
-                         ("calibration_radius", 10)):  # fmt: skip
+        for name, hi in (("canopy_voxel", 1), ("base_band", 2), ("border_margin", 20), ("orphan_radius", 20),
+                         ("fit_tolerance", 0.05), ("calibration_radius", 10)):  # fmt: skip
             pos(name, hi)
         if not (0.005 <= o.min_diameter < o.max_diameter <= 0.5):
             raise InputError(
@@ -77,7 +75,7 @@ class CountOptions:
                 f"(got --min-diameter {o.min_diameter}, --max-diameter {o.max_diameter})",
                 "apples are about 0.05–0.10 m",
             )
-        for name in ("low_point_fraction", "orphan_fraction", "low_confidence"):
+        for name in ("low_point_fraction", "orphan_fraction", "low_confidence", "uncertain_p"):
             v = getattr(o, name)
             if not (math.isfinite(v) and 0 <= v <= 1):
                 raise InputError(f"--{name.replace('_', '-')} must be between 0 and 1 (got {v})")
@@ -175,37 +173,45 @@ def _mode_nonzero(values: np.ndarray) -> int:
 
 
 # ============================================================================ counting
-def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None = None):
-    """(per_tree DataFrame, fruits DataFrame, summary dict) from the labeled points."""
+@dataclass
+class SegmentTables:
+    """The segment stage's delineation and instance tables that count reads."""
+
+    trees: Any  # DataFrame, segment/trees.parquet
+    rows: Any  # DataFrame, segment/rows.parquet
+    instances: Any  # DataFrame, segment/instances.parquet
+
+    def delineation(self):
+        from .delineation import from_tables
+
+        spacing = float(self.rows["block_tree_spacing_m"].iloc[0]) if len(self.rows) else 1.0
+        across = float(self.rows["max_across_m"].iloc[0]) if len(self.rows) else 2.0
+        return from_tables(self.trees, self.rows, spacing, across)
+
+
+def count_trees(pts: _Points, opts: CountOptions, seg: SegmentTables, calibration_csv: Path | None = None):
+    """(per_tree DataFrame, fruits DataFrame, summary dict) from the labeled points and the delineation."""
     import pandas as pd
     from scipy.spatial import cKDTree
 
-    from .rows import find_rows
     from .spherefit import fit_sphere
 
     off = pts.offset
-    # ---------------------------------------------------------------- trunks → trees
-    tmask = pts.semantic == TRUNK
-    t_idx = np.flatnonzero(tmask)
-    t_ids, t_groups = _groups(pts.instance[t_idx])
-    tree_pts: dict[int, list[np.ndarray]] = {}
-    next_id = int(max(pts.tree.max(initial=0), 0)) + 1
-    for g in t_groups:
-        gi = t_idx[g]
-        tid = _mode_nonzero(pts.tree[gi])
-        if tid == 0:  # a trunk the segmenter gave no tree: it is a tree of its own
-            tid, next_id = next_id, next_id + 1
-        tree_pts.setdefault(tid, []).append(gi)
-    trunk_trees = sorted(tree_pts)
+    # ---------------------------------------------------------------- trees (segment's delineation)
+    trees_df = seg.trees
+    trunk_trees = [int(t) for t in trees_df["tree_id"]]
     base: dict[int, np.ndarray] = {}
     trunk_n: dict[int, int] = {}
-    for tid in trunk_trees:
-        gi = np.concatenate(tree_pts[tid])
-        z = pts.xyz[gi, 2]
-        z0 = np.percentile(z, 2)
-        low = gi[z <= z0 + opts.base_band]
-        base[tid] = pts.xyz[low].mean(axis=0)
-        trunk_n[tid] = len(gi)
+    row_of_tree: dict[int, int] = {}
+    for r in trees_df.itertuples(index=False):
+        base[int(r.tree_id)] = np.array([r.x - off[0], r.y - off[1], r.z - off[2]])
+        trunk_n[int(r.tree_id)] = int(r.trunk_points)
+        row_of_tree[int(r.tree_id)] = int(r.row)
+    source_of = dict(zip(trees_df["tree_id"].astype(int), trees_df["source"].astype(str)))
+    tmask = pts.semantic == TRUNK
+    tree_pts: dict[int, list[np.ndarray]] = {}
+    for t, g in zip(*_groups(np.where(tmask, pts.tree, 0))):
+        tree_pts.setdefault(int(t), []).append(g)
 
     # ---------------------------------------------------------------- fruits
     amask = pts.semantic == APPLE
@@ -235,28 +241,25 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
         f_conf[k] = float(pts.confidence[gi].mean())
         f_tree[k] = _mode_nonzero(pts.tree[gi])
         f_top[k] = float(p[:, 2].max())
-    f_assigned = np.where(f_tree > 0, "instance", "orphan").astype(object)
-    trunk_xy = np.array([base[t][:2] for t in trunk_trees]).reshape(-1, 2)
-    trunk_kd = cKDTree(trunk_xy) if len(trunk_trees) else None
-    lone = np.flatnonzero(f_tree == 0)
-    if len(lone) and trunk_kd is not None:
-        d, j = trunk_kd.query(f_center[lone, :2])
-        near = d <= opts.assign_radius
-        f_tree[lone[near]] = np.asarray(trunk_trees)[j[near]]
-        f_assigned[lone[near]] = "nearest_trunk"
+    f_assigned = np.where(f_tree > 0, "tree", "orphan").astype(object)
+    inst = seg.instances.set_index("id") if len(seg.instances) else None
+    f_p = np.ones(nf)
+    f_other = np.zeros(nf, np.int64)
+    if inst is not None and "tree_p" in inst:
+        hit = np.isin(f_ids, inst.index.to_numpy())
+        f_p[hit] = inst.loc[f_ids[hit], "tree_p"].to_numpy(np.float64)
+        f_other[hit] = inst.loc[f_ids[hit], "tree_other"].to_numpy(np.int64)
+    f_p = np.where(f_tree > 0, np.nan_to_num(f_p, nan=1.0), np.nan)
 
     # ---------------------------------------------------------------- trees table skeleton
-    fruit_trees = sorted(set(int(t) for t in f_tree if t > 0) - set(trunk_trees))
-    all_trees = sorted(set(trunk_trees) | set(fruit_trees))
-    for tid in fruit_trees:  # a tree seen only through its fruit: place it under them, flagged
-        m = f_tree == tid
-        base[tid] = np.array([*f_center[m, :2].mean(axis=0), np.nan])
-        trunk_n[tid] = 0
+    unknown = set(int(t) for t in f_tree if t > 0) - set(trunk_trees)
+    if unknown:  # the labeled cloud and trees.parquet are written together by segment
+        raise InputError(f"segment outputs disagree: tree ids {sorted(unknown)[:5]} are not in trees.parquet",
+                         "rerun `orchard-yield segment --force`")  # fmt: skip
+    all_trees = sorted(trunk_trees)
     nt = len(all_trees)
-    bxyz = np.array([base[t] for t in all_trees]).reshape(-1, 3)
-    row_of, lines = find_rows(bxyz[:, :2], opts.row_gap)
-    tpos = {t: i for i, t in enumerate(all_trees)}
-    f_row = np.array([row_of[tpos[int(t)]] if t > 0 else 0 for t in f_tree], dtype=np.int32)
+    row_of = np.array([row_of_tree[t] for t in all_trees], dtype=np.int32)
+    f_row = np.array([row_of_tree.get(int(t), 0) for t in f_tree], dtype=np.int32)
 
     # mass: fruit with a failed fit take their tree's (else the block's) median fitted diameter
     f_mass_d = f_diam.copy()
@@ -275,10 +278,13 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
     can_hull = np.zeros(nt)
     can_top = np.full(nt, -np.inf)
     if len(cv) and nt:
+        dl = seg.delineation()
         centres = (cv + 0.5) * opts.canopy_voxel
-        d, j = cKDTree(bxyz[:, :2]).query(centres[:, :2])
-        m = d <= opts.canopy_radius
-        centres, j = centres[m], j[m]
+        tid_c, _, _, _ = dl.assign(centres[:, :2] + off[:2] - dl.frame)
+        tpos_all = {t: i for i, t in enumerate(all_trees)}
+        m = tid_c > 0
+        centres = centres[m]
+        j = np.array([tpos_all[int(t)] for t in tid_c[m]], dtype=np.int64)
         order = np.argsort(j, kind="stable")
         js = j[order]
         u, start = np.unique(js, return_index=True)
@@ -295,6 +301,8 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
     conf_sum = {t: 0.0 for t in all_trees}
     conf_cnt = {t: 0 for t in all_trees}
     for t in trunk_trees:
+        if t not in tree_pts:
+            continue
         gi = np.concatenate(tree_pts[t])
         conf_sum[t] += float(pts.confidence[gi].sum())
         conf_cnt[t] += len(gi)
@@ -316,17 +324,22 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
         )
         conf = conf_sum[t] / conf_cnt[t] if conf_cnt[t] else float("nan")
         low_frac = float(f_low[m].mean()) if n_f else 0.0
+        unsure = m & (f_p < opts.uncertain_p)
+        gain = (f_tree != t) & (f_tree > 0) & (f_other == t) & (f_p < opts.uncertain_p)
         flags = {
             "flag_border": dist_border < opts.border_margin,
             "flag_low_points": n_f > 0 and low_frac > opts.low_point_fraction,
             "flag_orphans_nearby": orphans_near >= max(3, opts.orphan_fraction * n_f),
             "flag_low_confidence": bool(np.isfinite(conf) and conf < opts.low_confidence),
             "flag_no_trunk": trunk_n[t] == 0,
+            "flag_uncertain_boundary": n_f > 0 and (int(unsure.sum()) + int(gain.sum())) > 0.2 * n_f,
         }
         rows.append({
             "tree_id": int(t), "row": int(row_of[i]),
             "x": float(b[0] + off[0]), "y": float(b[1] + off[1]), "z": float(b[2] + off[2]),
-            "n_fruits": n_f, "n_fruits_nearest_trunk": int((m & (f_assigned == "nearest_trunk")).sum()),
+            "tree_source": source_of[t],
+            "n_fruits": n_f, "n_fruits_low": n_f - int(unsure.sum()), "n_fruits_high": n_f + int(gain.sum()),
+            "assignment_confidence": float(np.mean(f_p[m])) if n_f else float("nan"),
             "n_fruits_sized": int(okm.sum()),
             "diameter_mean_mm": float(dmm.mean()) if len(dmm) else float("nan"),
             "diameter_p10_mm": float(np.percentile(dmm, 10)) if len(dmm) else float("nan"),
@@ -379,13 +392,13 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
 
     fruits = pd.DataFrame({
         "fruit_id": f_ids.astype(np.int64), "tree_id": f_tree.astype(np.int64), "row": f_row,
-        "assigned": pd.Series(f_assigned, dtype=object).astype(str),
+        "assigned": pd.Series(f_assigned, dtype=object).astype(str), "tree_p": f_p, "tree_other": f_other,
         "x": f_center[:, 0] + off[0], "y": f_center[:, 1] + off[1], "z": f_center[:, 2] + off[2],
         "diameter_mm": f_diam * 1000.0, "diameter_fit_ok": f_ok, "mass_g": f_mass,
         "points": f_points, "low_points": f_low, "confidence": f_conf,
     }, columns=FRUIT_COLUMNS)  # fmt: skip
 
-    summary = _summary(per_tree, fruits, pts, opts, cal, lines, off)
+    summary = _summary(per_tree, fruits, pts, opts, cal, seg.rows)
     summary["instances_below_min_points"] = n_tiny
     return per_tree, fruits, summary
 
@@ -403,33 +416,38 @@ def _hull_volume(c: np.ndarray, voxel: float) -> float:
 
 
 PER_TREE_COLUMNS = [
-    "tree_id", "row", "x", "y", "z", "n_fruits", "n_fruits_nearest_trunk", "n_fruits_sized",
+    "tree_id", "row", "x", "y", "z", "tree_source", "n_fruits", "n_fruits_low", "n_fruits_high",
+    "assignment_confidence", "n_fruits_sized",
     "diameter_mean_mm", "diameter_p10_mm", "diameter_p50_mm", "diameter_p90_mm", "fruit_mass_mean_g", "yield_kg",
     "canopy_height_m", "canopy_volume_m3", "canopy_voxel_volume_m3", "trunk_points", "fruit_points",
     "low_point_fruits", "orphans_nearby", "border_distance_m", "confidence",
-    "flag_border", "flag_low_points", "flag_orphans_nearby", "flag_low_confidence", "flag_no_trunk", "flags",
+    "flag_border", "flag_low_points", "flag_orphans_nearby", "flag_low_confidence", "flag_no_trunk",
+    "flag_uncertain_boundary", "flags",
     "hand_count", "n_fruits_calibrated", "n_fruits_calibrated_low", "n_fruits_calibrated_high",
     "yield_kg_calibrated", "yield_kg_calibrated_low", "yield_kg_calibrated_high",
 ]  # fmt: skip
 CALIBRATED_COLUMNS = PER_TREE_COLUMNS[-6:]
-FRUIT_COLUMNS = ["fruit_id", "tree_id", "row", "assigned", "x", "y", "z", "diameter_mm", "diameter_fit_ok",
-                 "mass_g", "points", "low_points", "confidence"]  # fmt: skip
+FRUIT_COLUMNS = ["fruit_id", "tree_id", "row", "assigned", "tree_p", "tree_other", "x", "y", "z", "diameter_mm",
+                 "diameter_fit_ok", "mass_g", "points", "low_points", "confidence"]  # fmt: skip
 
 
 def _num(v: float) -> float | None:
     return None if v is None or not math.isfinite(v) else round(float(v), 6)
 
 
-def _summary(per_tree, fruits, pts: _Points, opts: CountOptions, cal, lines, off: np.ndarray) -> dict:
+def _summary(per_tree, fruits, pts: _Points, opts: CountOptions, cal, rows_df) -> dict:
     by_row = []
+    lines = {int(r.row): r for r in rows_df.itertuples(index=False)}
     for r, g in per_tree.groupby("row", sort=True):
-        line = next((ln for ln in lines if ln.row == r), None)
+        line = lines.get(int(r))
         by_row.append({
             "row": int(r), "trees": len(g), "fruits": int(g["n_fruits"].sum()), "yield_kg": _num(g["yield_kg"].sum()),
             "fruits_calibrated": _num(g["n_fruits_calibrated"].sum()) if cal else None,
             "yield_kg_calibrated": _num(g["yield_kg_calibrated"].sum()) if cal else None,
-            "direction": [_num(v) for v in line.direction] if line else None,
-            "point": [_num(line.point[0] + off[0]), _num(line.point[1] + off[1])] if line else None,
+            "fruits_low": int(g["n_fruits_low"].sum()), "fruits_high": int(g["n_fruits_high"].sum()),
+            "tree_spacing_m": _num(line.tree_spacing_m) if line else None,
+            "direction": [_num(line.direction_x), _num(line.direction_y)] if line else None,
+            "point": [_num(line.x), _num(line.y)] if line else None,
         })  # fmt: skip
     ok = fruits["diameter_fit_ok"].to_numpy(bool)
     d = fruits["diameter_mm"].to_numpy()[ok]
@@ -439,7 +457,9 @@ def _summary(per_tree, fruits, pts: _Points, opts: CountOptions, cal, lines, off
         "rows": len(by_row),
         "fruits": int(len(fruits)),
         "fruits_on_trees": int((fruits["tree_id"] > 0).sum()),
-        "fruits_nearest_trunk": int((fruits["assigned"] == "nearest_trunk").sum()),
+        "fruits_uncertain_tree": int((fruits["tree_p"] < opts.uncertain_p).sum()),
+        "tree_sources": {str(k): int(v) for k, v in per_tree["tree_source"].value_counts().sort_index().items()},
+        "tree_spacing_m": _num(float(rows_df["block_tree_spacing_m"].iloc[0])) if len(rows_df) else None,
         "orphans": int((fruits["tree_id"] == 0).sum()),
         "yield_kg": _num(per_tree["yield_kg"].sum()),
         "orphan_kg": _num(fruits.loc[fruits["tree_id"] == 0, "mass_g"].sum() / 1000.0),
@@ -468,20 +488,29 @@ def _summary(per_tree, fruits, pts: _Points, opts: CountOptions, cal, lines, off
 
 
 # ============================================================================ stage
-def _segment_outputs(ws: Workspace) -> tuple[Path, Path]:
-    """The labeled cloud and instance table of the finished segment stage (found by file name)."""
+SEGMENT_FILES = ("labeled.ply", "instances.parquet", "trees.parquet", "rows.parquet")
+
+
+def _segment_outputs(ws: Workspace) -> dict[str, Path]:
+    """The finished segment stage's files that count reads (by file name): SEGMENT_FILES."""
     m = ws.require("segment", " (count needs its labeled cloud)")
     found: dict[str, Path] = {}
     for rec in m["outputs"].values():
         p = ws.root / rec["path"]
-        if p.name in ("labeled.ply", "instances.parquet"):
+        if p.name in SEGMENT_FILES:
             found[p.name] = p
-    for name in ("labeled.ply", "instances.parquet"):
+    for name in SEGMENT_FILES:
         if name not in found or not found[name].is_file():
             raise InputError(
                 f"workspace {ws.root}: segment output {name} is missing", "rerun `orchard-yield segment`"
             )
-    return found["labeled.ply"], found["instances.parquet"]
+    return found
+
+
+def read_segment_tables(found: dict[str, Path]) -> SegmentTables:
+    import pandas as pd
+
+    return SegmentTables(*(pd.read_parquet(found[f]) for f in ("trees.parquet", "rows.parquet", "instances.parquet")))
 
 
 def write_table(df, path: Path) -> None:
@@ -508,7 +537,8 @@ def run_count(
 
     opts = options or CountOptions()
     ws = Workspace(workspace, create=False)
-    labeled, instances = _segment_outputs(ws)
+    seg_files = _segment_outputs(ws)
+    labeled = seg_files["labeled.ply"]
     calibration = calibration or opts.calibration
     cal_path = Path(calibration).absolute() if calibration else None
     if cal_path is not None:
@@ -519,8 +549,9 @@ def run_count(
     def body(run: StageRun) -> dict[str, Path]:
         with run.timed("read"):
             pts = _read_labeled(labeled, opts)
+            seg = read_segment_tables(seg_files)
         with run.timed("count"):
-            per_tree, fruits, summary = count_trees(pts, opts, cal_path)
+            per_tree, fruits, summary = count_trees(pts, opts, seg, cal_path)
         d = run.dir
         outs: dict[str, Path] = {}
         with run.timed("write"):
@@ -546,7 +577,7 @@ def run_count(
             info(summary["calibration_statement"])
         return outs
 
-    inputs: dict[str, Any] = {"labeled": labeled, "instances": instances}
+    inputs: dict[str, Any] = {k.split(".")[0]: v for k, v in seg_files.items()}
     if cal_path is not None:
         inputs["calibration"] = cal_path
     o = asdict(opts)

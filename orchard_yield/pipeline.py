@@ -5,7 +5,7 @@ A pipeline file (``pipelines/uav_flight.yaml``)::
     name: uav-flight
     stages:
       reconstruct: {sensor: uav}
-      tile: {tile_size: 8.0, overlap: 1.0, voxel_size: 0.02}
+      tile: {tile_size: 16.0, overlap: 4.0, voxel_size: 0.02}
       segment: {workers: 1}
       count: {density: 0.808}
       report: {title: "Block A"}

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from .tiling import TileOptions
 
 STAGE = "segment"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: trees from the orchard structure, trees/rows.parquet
 UNIT_FIELDS = ("point_index", "border_distance", "semantic", "confidence", "instance", "tree")
 PHASES = ("load", "voxelize", "network", "clustering", "stitching", "write")
 
@@ -57,12 +57,16 @@ class SegmentOptions(BaseModel):
     )
     min_shared_points: int = Field(3, ge=1, description="shared points needed to merge two tiles' instances")
     preview_points: int = Field(2_000_000, ge=1000, description="at most this many points per preview cloud")
+    tree_spacing: float | None = Field(None, gt=0.2, le=20, description="in-row tree spacing (m); estimated when None")
+    row_spacing: float | None = Field(None, gt=0.5, le=50, description="distance between rows (m); estimated when None")
+    tree_map: str | None = Field(None, description="grower's tree map (CSV x,y[,tree_id] or GeoJSON), hashed as an input")
     chunk_points: int = Field(2_000_000, ge=1000, description="rows per chunk when writing outputs")
 
     def key_options(self, device: str) -> dict[str, Any]:
         """The options that decide the output bytes (the model file is an input, hashed)."""
         return {"device": device, "threads": self.threads, "min_overlap": self.min_overlap,
-                "min_shared_points": self.min_shared_points, "preview_points": self.preview_points}  # fmt: skip
+                "min_shared_points": self.min_shared_points, "preview_points": self.preview_points,
+                "tree_spacing": self.tree_spacing, "row_spacing": self.row_spacing}  # fmt: skip
 
 
 # ============================================================================ predictors
@@ -297,19 +301,20 @@ def _fit_diameter(xyz: np.ndarray, seed: int) -> float:
 
 def instances_table(
     index: np.ndarray, inst: np.ndarray, sem: np.ndarray, tree: np.ndarray, conf: np.ndarray,
-    xyz_of: Callable[[np.ndarray], np.ndarray],
+    xyz_of: Callable[[np.ndarray], np.ndarray], instance_tree: dict | None = None,
 ):  # fmt: skip
     """One row per instance (docs/workspace.md) from the points with an instance id.
 
-    ``xyz_of(rows)`` returns absolute coordinates of input rows (sorted ascending)."""
+    ``xyz_of(rows)`` returns absolute coordinates of input rows (sorted ascending); ``instance_tree``
+    (id → (tree, p, border distance, other tree)) gives the delineation's assignment confidence."""
     import pandas as pd
 
     cols = ["id", "kind", "tree_id", "points", "cx", "cy", "cz", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax",
-            "diameter", "confidence"]  # fmt: skip
+            "diameter", "confidence", "tree_p", "tree_border_m", "tree_other"]  # fmt: skip
+    types = ["int32", "str", "int32", "int32"] + ["float64"] * 10 + ["float32", "float64", "float64", "int32"]
+    instance_tree = instance_tree or {}
     if len(index) == 0:
-        df = pd.DataFrame({c: pd.Series(dtype=t) for c, t in zip(cols, ["int32", "str", "int32", "int32"]
-                                                                 + ["float64"] * 10 + ["float32"])})  # fmt: skip
-        return df
+        return pd.DataFrame({c: pd.Series(dtype=t) for c, t in zip(cols, types)})
     order = np.lexsort((index, inst))
     index, inst, sem, tree, conf = index[order], inst[order], sem[order], tree[order], conf[order]
     cuts = np.r_[0, np.flatnonzero(np.diff(inst)) + 1]
@@ -332,13 +337,16 @@ def instances_table(
         c = xyz.mean(axis=0)
         lo, hi = xyz.min(axis=0), xyz.max(axis=0)
         diam = _fit_diameter(xyz, seed=iid) if kind == "apple" else float("nan")
+        a = instance_tree.get(iid, (0, float("nan"), float("nan"), 0))
         rows.append({"id": iid, "kind": kind, "tree_id": int(tree_of.get(iid, (0, 0))[0]), "points": n,
                      "cx": c[0], "cy": c[1], "cz": c[2], "xmin": lo[0], "ymin": lo[1], "zmin": lo[2],
                      "xmax": hi[0], "ymax": hi[1], "zmax": hi[2], "diameter": diam,
-                     "confidence": float(conf[s : s + n].mean())})  # fmt: skip
+                     "confidence": float(conf[s : s + n].mean()),
+                     "tree_p": a[1], "tree_border_m": a[2], "tree_other": a[3]})  # fmt: skip
     df = pd.DataFrame(rows, columns=cols)
-    for c, t in (("id", "int32"), ("tree_id", "int32"), ("points", "int32"), ("confidence", "float32")):
-        df[c] = df[c].astype(t)
+    for c, t in zip(cols, types):
+        if t != "str":
+            df[c] = df[c].astype(t)
     return df
 
 
@@ -424,6 +432,12 @@ def run_segment(
                               + [ws.root / "tile" / r["file"] for r in tiles]}  # fmt: skip
     if model_path is not None:
         inputs["model"] = model_path
+    tree_map = None
+    if opts.tree_map:
+        from .delineation import read_tree_map
+
+        inputs["tree_map"] = Path(opts.tree_map).absolute()
+        tree_map = read_tree_map(opts.tree_map, np.array(cloud_info["min"]), np.array(cloud_info["max"]))[:2]
     n_points = int(cloud_info["points"])
     has_rgb = bool(cloud_info.get("has_rgb"))
     if not has_rgb and isinstance(predictor, NetworkPredictor) and not dry_run:
@@ -496,17 +510,22 @@ def run_segment(
                      on_owned=on_owned, chunk=opts.chunk_points)  # fmt: skip
         phase["stitching"] += time.perf_counter() - t0
         run.timings["stitching"] = time.perf_counter() - t0
+        with run.timed("delineate"):
+            trees = _delineate(run, out, xyz_mm, n_points, opts, tree_map)
         with run.timed("write"):
             t0 = time.perf_counter()
-            outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts)
+            outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts, trees.instance_tree)
             phase["write"] += time.perf_counter() - t0
+        outputs.update(trees=run.dir / "trees.parquet", rows=run.dir / "rows.parquet")
         elapsed = time.perf_counter() - t_start
         pts_s = n_points / elapsed if elapsed > 0 else float("inf")
         df = outputs.pop("_table")
         run.counts.update(points=n_points, tiles=len(tiles), tile_points=unit_points,
-                          unassigned=rep.unassigned, trees=rep.objects["tree"],
+                          unassigned=rep.unassigned, trees=trees.delineation.n,
+                          rows=len(trees.delineation.rows.rows),
                           apples=int((df["kind"] == "apple").sum()), trunks=int((df["kind"] == "trunk").sum()),
-                          merged_instances=rep.merges["instance"], merged_trees=rep.merges["tree"])  # fmt: skip
+                          merged_instances=rep.merges["instance"])  # fmt: skip
+        run.extra.update(delineation=_delineation_summary(trees.delineation))
         run.extra.update(device=device, workers=opts.workers, points_per_s=round(pts_s, 1),
                          phases={k: round(v, 4) for k, v in phase.items()})  # fmt: skip
         info(f"segment: {n_points:,} points, {len(tiles)} tiles in {elapsed:.1f} s — {pts_s:,.0f} points/s; "
@@ -514,6 +533,43 @@ def run_segment(
         return outputs
 
     return run_stage(ws, STAGE, inputs, key_opts, body, CODE_VERSION, force=force, dry_run=dry_run)
+
+
+def _delineate(run: StageRun, out: dict[str, np.ndarray], xyz_mm: np.ndarray, n: int, opts: SegmentOptions,
+               tree_map) -> Any:  # fmt: skip
+    return write_delineation(run.dir, out["semantic"], out["instance"], out["tree"], xyz_mm, n, opts, tree_map)
+
+
+def write_delineation(d: Path, semantic, instance, tree_out, xyz, n: int, opts: SegmentOptions | None = None,
+                      tree_map=None) -> Any:  # fmt: skip
+    """Trees from the orchard's structure (orchard_yield.delineation) of a stitched cloud (arrays or
+    memmaps of ``n``; ``xyz`` absolute): rewrites ``tree_out``, writes ``d/trees.parquet`` and
+    ``d/rows.parquet``, returns the :class:`~orchard_yield.delineation.CloudTrees`."""
+    from .delineation import delineate_cloud, write_tree_field
+
+    opts = opts or SegmentOptions()
+    ct = delineate_cloud(semantic, instance, xyz, n, opts.chunk_points, opts.tree_spacing, opts.row_spacing,
+                         tree_map)  # fmt: skip
+    write_tree_field(tree_out, semantic, instance, n, ct.instance_tree, opts.chunk_points)
+    trees_df, rows_df = ct.delineation.tables()
+    trees_df.insert(4, "z", ct.base_z)
+    rows_df["block_tree_spacing_m"] = ct.delineation.tree_spacing
+    rows_df["max_across_m"] = ct.delineation.max_across
+    for name, df in (("trees.parquet", trees_df), ("rows.parquet", rows_df)):
+        with atomic_path(d / name) as tmp:
+            df.to_parquet(tmp, index=False)
+    return ct
+
+
+def _delineation_summary(d) -> dict[str, Any]:
+    def r(v):
+        return None if v is None or not math.isfinite(v) else round(float(v), 4)
+
+    return {"trees": d.n, "rows": len(d.rows.rows), "tree_spacing_m": r(d.tree_spacing),
+            "tree_spacing_from": d.extra.get("tree_spacing_from"), "row_spacing_m": r(d.rows.row_spacing),
+            "row_spacing_given": d.rows.row_spacing_given,
+            "row_direction": [r(v) for v in d.rows.direction],
+            "sources": {k: int((d.source == k).sum()) for k in sorted(set(d.source.tolist()))}}  # fmt: skip
 
 
 def _reserve(path: Path) -> None:
@@ -569,7 +625,7 @@ def _run_pool(workers, threads, todo, tile_files, units, metas, predictor, done)
 
 
 def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarray, rgb_mm: np.ndarray | None,
-                   opts: SegmentOptions) -> dict[str, Any]:  # fmt: skip
+                   opts: SegmentOptions, instance_tree: dict | None = None) -> dict[str, Any]:  # fmt: skip
     """labeled.ply / .laz, previews and instances.parquet, streamed from the memmaps in chunks."""
     import laspy
 
@@ -649,7 +705,8 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
     cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in things.items()}
     df = instances_table(cat["index"].astype(np.int64), cat["instance"].astype(np.int32),
                          cat["semantic"].astype(np.int32), cat["tree"].astype(np.int32),
-                         cat["confidence"].astype(np.float32), lambda rows: np.asarray(xyz_mm[rows]))  # fmt: skip
+                         cat["confidence"].astype(np.float32), lambda rows: np.asarray(xyz_mm[rows]),
+                         instance_tree)  # fmt: skip
     paths["instances"] = d / "instances.parquet"
     with atomic_path(paths["instances"]) as tmp:
         df.to_parquet(tmp, index=False)

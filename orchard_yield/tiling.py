@@ -21,28 +21,30 @@ from .voxel import voxel_coords, voxelize_coords
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "tile"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: centred grid, one tile when the cloud fits, 2 m buffers
 INDEX_COLUMNS = ("tile_id", "i", "j", "xmin", "ymin", "xmax", "ymax", "zmin", "zmax", "points", "core_points",
                  "voxels", "file")  # fmt: skip
 
 
 @dataclass(frozen=True)
 class TileOptions:
-    tile_size: float = 8.0
-    overlap: float = 1.0
+    tile_size: float = 16.0  # m, core of a tile
+    # m in all, half on each side: 2 m of buffer holds a whole crown around every core point, so
+    # objects cut by a core border are seen whole by the tiles on both sides (docs/workspace.md)
+    overlap: float = 4.0
     voxel_size: float = 0.02
     chunk_points: int = 2_000_000
 
     @classmethod
     def checked(cls, **kw) -> TileOptions:
-        o = cls(**kw)
+        o = cls(**{k: v for k, v in kw.items() if v is not None})  # None: the default here
         for name in ("tile_size", "voxel_size"):
             v = getattr(o, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise InputError(f"--{name.replace('_', '-')} must be a positive number of metres (got {v})")
-        if not (math.isfinite(o.overlap) and 0 <= o.overlap < o.tile_size):
+        if not (math.isfinite(o.overlap) and 0 <= o.overlap < 2 * o.tile_size):  # a buffer reaches one tile at most
             raise InputError(
-                f"--overlap must be ≥ 0 and smaller than --tile-size (got overlap {o.overlap}, tile {o.tile_size})"
+                f"--overlap must be ≥ 0 and smaller than twice --tile-size (got overlap {o.overlap}, tile {o.tile_size})"
             )
         if o.voxel_size >= o.tile_size / 4:
             raise InputError(f"--voxel-size {o.voxel_size} m is too large for {o.tile_size} m tiles")
@@ -95,6 +97,19 @@ class TileGrid:
         for k, r in zip(key[np.r_[0, cuts]], np.split(row, cuts)):
             out.append((int(k // self.ny), int(k % self.ny), r))
         return out
+
+
+def plan_grid(lo: np.ndarray, hi: np.ndarray, opts: TileOptions) -> TileGrid:
+    """The tile grid of a cloud with XY bounds ``lo``..``hi``: as few tiles as cover it, centred on it.
+
+    A cloud that fits in one tile and its buffer (span ≤ tile_size + overlap) is one tile: no grid
+    line cuts it. Otherwise the grid is centred on the cloud (the old grid at multiples of the tile
+    size cut a cloud around the origin into four even when it was smaller than one tile)."""
+    span = np.maximum(np.asarray(hi[:2], float) - np.asarray(lo[:2], float), 0.0)
+    n = np.where(span <= opts.tile_size + opts.overlap, 1, np.ceil(span / opts.tile_size - 1e-9)).astype(np.int64)
+    n = np.maximum(n, 1)
+    origin = np.asarray(lo[:2], float) - (n * opts.tile_size - span) / 2
+    return TileGrid(origin, opts.tile_size, opts.overlap, int(n[0]), int(n[1]))
 
 
 def _spill_dtype(fields: list[str], has_rgb: bool) -> np.dtype:
@@ -274,14 +289,8 @@ def run_tile(
         if scan["non_finite"]:
             warn(f"dropped {scan['non_finite']} of {scan['points']} points with NaN/inf coordinates")
         lo, hi = np.array(scan["min"]), np.array(scan["max"])
-        origin = np.floor(lo[:2] / opts.tile_size) * opts.tile_size
-        nx = max(1, int(math.ceil((hi[0] - origin[0]) / opts.tile_size + 1e-9)))
-        ny = max(1, int(math.ceil((hi[1] - origin[1]) / opts.tile_size + 1e-9)))
-        if (hi[0] - origin[0]) % opts.tile_size == 0:
-            nx += 1
-        if (hi[1] - origin[1]) % opts.tile_size == 0:
-            ny += 1
-        grid = TileGrid(origin, opts.tile_size, opts.overlap, nx, ny)
+        grid = plan_grid(lo, hi, opts)
+        origin, nx, ny = grid.origin, grid.nx, grid.ny
         vox_origin = np.floor(lo / opts.voxel_size) * opts.voxel_size
         with run.timed("partition"):
             counts = _partition(run, cloud, grid, scan, opts)

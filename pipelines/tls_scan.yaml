@@ -5,8 +5,8 @@ description: A registered TLS cloud to per-tree counts
 input: cloud
 stages:
   tile:
-    tile_size: 8.0
-    overlap: 1.5
+    tile_size: 16.0         # metres, the core of a tile
+    overlap: 4.0            # metres, half on each side: a whole crown around every core point
     voxel_size: 0.02
   segment:
     workers: 2

@@ -12,8 +12,8 @@ stages:
     # camera_params: [615.0, 615.0, 320.0, 240.0]
     dense: true
   tile:
-    tile_size: 6.0
-    overlap: 1.5
+    tile_size: 16.0         # metres, the core of a tile
+    overlap: 4.0            # metres, half on each side: a whole crown around every core point
     voxel_size: 0.02
   segment:
     workers: 2              # tiles in parallel processes (one core each)

@@ -89,19 +89,30 @@ def make_scene(seed: int = 0):
     return np.concatenate(xyz), fields, pd.DataFrame(gt_tree), pd.DataFrame(gt_fruit)
 
 
-def write_segment(ws_root: Path, xyz_local: np.ndarray, fields: dict, offset=OFFSET, rgb=None) -> Path:
-    """A finished `segment` stage in ``ws_root`` from labels (labeled.ply + instances.parquet + manifest)."""
+def write_segment(ws_root: Path, xyz_local: np.ndarray, fields: dict, offset=OFFSET, rgb=None, **seg_opts) -> Path:
+    """A finished `segment` stage in ``ws_root`` from labels: the segment stage's own delineation of
+    the trees (its ``tree`` field replaces the labels'), labeled.ply, instances/trees/rows.parquet."""
     from orchard_yield.cloud import PointCloud
     from orchard_yield.count import write_table
     from orchard_yield.io.ply import write_ply
+    from orchard_yield.segment import SegmentOptions, write_delineation
     from orchard_yield.workspace import Workspace, run_stage
 
     ws = Workspace(ws_root)
     fields = dict(fields)
     fields.setdefault("confidence", np.ones(len(xyz_local), np.float32))
+    fields["tree"] = np.zeros(len(xyz_local), np.int32)
     cloud = PointCloud(xyz_local, offset, rgb, fields)
 
     def body(run):
+        tree_map = None
+        if seg_opts.get("tree_map"):
+            from orchard_yield.delineation import read_tree_map
+
+            a = cloud.absolute
+            tree_map = read_tree_map(seg_opts["tree_map"], a.min(axis=0), a.max(axis=0))[:2]
+        ct = write_delineation(run.dir, fields["semantic"], fields["instance"], cloud.fields["tree"], cloud.absolute,
+                               len(xyz_local), SegmentOptions(**seg_opts), tree_map)  # fmt: skip
         ply = run.dir / "labeled.ply"
         write_ply(ply, cloud, coord_dtype="f8", fields=["semantic", "instance", "tree", "confidence"])
         a = cloud.absolute
@@ -114,10 +125,12 @@ def write_segment(ws_root: Path, xyz_local: np.ndarray, fields: dict, offset=OFF
                          "cx": p[:, 0].mean(), "cy": p[:, 1].mean(), "cz": p[:, 2].mean(),
                          "xmin": p[:, 0].min(), "ymin": p[:, 1].min(), "zmin": p[:, 2].min(),
                          "xmax": p[:, 0].max(), "ymax": p[:, 1].max(), "zmax": p[:, 2].max(),
-                         "diameter": np.nan, "confidence": float(fields["confidence"][m].mean())})  # fmt: skip
+                         "diameter": np.nan, "confidence": float(fields["confidence"][m].mean()),
+                         **dict(zip(("tree_p", "tree_border_m", "tree_other"),
+                                    ct.instance_tree.get(int(i), (0, np.nan, np.nan, 0))[1:]))})  # fmt: skip
         pq = run.dir / "instances.parquet"
         write_table(pd.DataFrame(recs), pq)
-        return {"labeled": ply, "instances": pq}
+        return {"labeled": ply, "instances": pq, "trees": run.dir / "trees.parquet", "rows": run.dir / "rows.parquet"}
 
     run_stage(ws, "segment", {}, {"source": "ground truth"}, body, quiet=True)
     return ws_root
@@ -184,17 +197,15 @@ def test_rows_from_trunks_any_orientation():
     xy = np.column_stack([xs.ravel(), ys.ravel()]) + rng.normal(scale=0.08, size=(48, 2))
     for ang in (0.0, 0.5, 1.3):
         rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
-        labels, lines = find_rows(xy @ rot.T + [360_000.0, 5_600_000.0])
-        assert len(lines) == 4
-        # each true row is exactly one found row
+        model = find_rows(xy @ rot.T + [360_000.0, 5_600_000.0])
+        assert len(model.rows) == 4 and model.row_spacing == pytest.approx(3.6, abs=0.1)
+        labels, _, _ = model.nearest(xy @ rot.T + [360_000.0, 5_600_000.0])
         truth = np.repeat(np.arange(4), 12)
-        for r in range(4):
+        for r in range(4):  # each true row is exactly one found row
             assert len(set(labels[truth == r])) == 1
-        d = lines[0].direction
-        assert abs(abs(d @ rot[:, 0]) - 1) < 0.01
-    one, lines = find_rows(np.array([[0.0, 0.0]]))
-    assert one.tolist() == [1] and len(lines) == 1
-    assert find_rows(np.zeros((0, 2)))[0].shape == (0,)
+        assert abs(abs(model.direction @ rot[:, 0]) - 1) < 0.01
+    assert len(find_rows(np.array([[0.0, 0.0]])).rows) == 1
+    assert find_rows(np.zeros((0, 2))).rows == []
 
 
 # ============================================================================ calibration
@@ -228,9 +239,10 @@ def test_count_matches_ground_truth(counted, scene):
     pt = pd.read_parquet(counted / "count" / "per_tree.parquet")
     fr = pd.read_parquet(counted / "count" / "fruits.parquet")
     assert len(pt) == len(gt_tree)
-    m = pt.merge(gt_tree, on="tree_id")
-    assert (m["n_fruits"] == m["n"]).all()  # incl. the fruit assigned to the nearest trunk
-    assert (m["n_fruits_nearest_trunk"] == 1).all()
+    m = pt.merge(gt_tree, on="tree_id")  # the delineation numbers trees by row, then along it: as here
+    assert (m["n_fruits"] == m["n"]).all()  # incl. the fruit that had lost its tree label
+    assert (m["tree_source"] == "trunk").all()
+    assert (m["n_fruits_low"] <= m["n_fruits"]).all() and (m["n_fruits"] <= m["n_fruits_high"]).all()
     # trunk base: absolute coordinates, offset restored, float64
     assert pt["x"].dtype == np.float64
     assert np.allclose(m["x_x"], m["x_y"] + OFFSET[0], rtol=0, atol=0.02)
@@ -346,8 +358,8 @@ def _synth_generate():
 def test_counts_on_synth_ground_truth(tmp_path):
     """Per-tree MAE/MAPE of counts vs the synthetic ground truth of visible apples (TLS, seed 0).
 
-    The labels are the generator's own, so this measures the count stage alone (assignment,
-    minimum points, trunk bases), not the segmenter."""
+    Semantics and instances are the generator's own, so this measures the delineation and the count
+    stage (assignment, minimum points, trunk bases), not the segmenter."""
     from orchard_yield.count import run_count
     from orchard_yield.hops import read_tile
 
@@ -375,7 +387,9 @@ def test_counts_on_synth_ground_truth(tmp_path):
         )
     sys.stderr.write(f"\nsynth TLS seed 0: {json.dumps(res)}\n")
     (Path(os.environ.get("COUNT_BENCH_OUT", tmp_path)) / "count_synth.json").write_text(json.dumps(res))
-    assert len(m) >= 2 and mae <= 0.5 and mape <= 2.0
+    # the trees come from the delineation (rows, trunks, cells along the row), not from the labels: fruit
+    # of overlapping crowns near a cell border can land on the neighbour (1.3 per tree of 79 here)
+    assert len(m) >= 2 and mae <= 2.0 and mape <= 3.0 and res["counted"] == res["visible_apples"]
     assert res.get("trunk_base_error_m", 0) < 0.05 and res.get("diameter_mean_error_mm", 0) < 3.0
 
 

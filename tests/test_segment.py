@@ -80,7 +80,8 @@ def test_outputs_every_point_in_input_order_with_stitched_labels(segmented) -> N
     assert f["semantic"][5] == 0 and f["instance"][5] == 0 and f["confidence"][5] == 0
     assert np.array_equal(f["semantic"], gt["semantic"])
     assert np.array_equal(f["instance"], canonical(gt["instance"]))
-    assert np.array_equal(f["tree"], canonical(gt["tree"]))
+    # trees come from the delineation along the rows (numbered by row, then along it): the same trees
+    assert np.array_equal(canonical(f["tree"]), canonical(gt["tree"]))
     assert f["confidence"].dtype == np.float32
     m = json.loads((d / "manifest.json").read_text())
     assert m["counts"]["trees"] == 10 and m["counts"]["merged_instances"] > 10 and m["counts"]["tiles"] >= 6

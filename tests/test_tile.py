@@ -40,7 +40,7 @@ def test_every_point_in_one_core_and_overlap_shared(tmp_path, cloud_file):
     ws = tmp_path / "ws"
     run_tile(cloud_file, ws, TileOptions.checked(tile_size=5.0, overlap=1.0, voxel_size=0.05))
     idx = pd.read_parquet(ws / "tile" / "tiles.parquet")
-    assert len(idx) == 5 * 3  # grid aligned to multiples of the tile size
+    assert len(idx) == 4 * 3  # 20 × 12 m: as few 5 m tiles as cover it, the grid centred on the cloud
     core_hits = np.zeros(60_000, int)
     all_hits = np.zeros(60_000, int)
     for f in idx["file"]:
@@ -70,7 +70,7 @@ def test_rerun_is_skipped_and_option_change_reruns(tmp_path, cloud_file):
     assert json.loads((ws / "tile" / "manifest.json").read_text()) == m1
     r3 = run_cli("tile", cloud_file, "-w", ws, "--tile-size", "6", "--overlap", "2", "--dry-run",
                  env={"ORCHARD_YIELD_QUIET": "0"})
-    assert r3.returncode == 0 and "overlap 1.0 → 2.0" in r3.stderr
+    assert r3.returncode == 0 and "overlap 4.0 → 2.0" in r3.stderr
     assert json.loads((ws / "tile" / "manifest.json").read_text()) == m1
     r4 = run_cli("tile", cloud_file, "-w", ws, "--tile-size", "6", "--overlap", "2")
     assert r4.returncode == 0
@@ -122,7 +122,7 @@ def test_lock_blocks_a_second_run_and_stale_lock_is_taken_over(tmp_path, cloud_f
     [
         ({"voxel_size": 0.0}, "--voxel-size must be a positive"),
         ({"voxel_size": -1.0}, "--voxel-size must be a positive"),
-        ({"overlap": 8.0}, "--overlap must be"),
+        ({"overlap": 40.0}, "--overlap must be"),
         ({"tile_size": float("nan")}, "--tile-size must be a positive"),
     ],
 )

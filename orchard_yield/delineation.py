@@ -1,0 +1,597 @@
+"""Tree delineation that uses the orchard's structure: rows, tree positions along them, fruit → tree.
+
+The network's learnt tree embedding alone merges neighbouring trees and splits big ones (a
+CPU-trained model reaches PQ_T 14–49). An orchard is regular, and growers rely on it:
+
+1. **Rows** (:mod:`orchard_yield.rows`) from all tree matter (canopy, fruit, trunk positions).
+2. **Tree positions** along each row from the trunk instances, checked against the in-row spacing
+   (block-wide, estimated from trunk gaps or the canopy's periodicity unless ``tree_spacing`` is
+   given): trunk fragments closer than 0.6 spacing are one tree (a trunk split in two, a pole beside
+   a trunk); a gap of k spacings with tree matter in it gets k−1 trees (hidden trunks); the row's
+   ends are extended by the spacing while tree matter continues; a row without any trunk (nadir
+   UAV) takes the peaks of its canopy density at the spacing. A grower's tree map replaces all of
+   this: its positions and IDs are the trees.
+3. **Assignment**: every fruit, trunk and canopy position goes to the nearest row (within
+   ``max_across`` of its curve) and, inside the row, to the tree whose along-row cell holds it (cell
+   borders halfway between neighbouring trees; the row's end trees reach one spacing beyond).
+   Its confidence falls to 0.5 at a cell border: ``p = 1 − ½·exp(−b / (0.1·spacing))`` for a
+   border distance b. Counts get an interval from the fruits near borders.
+
+Everything here is in local metres (the caller subtracts its offset); tables carry absolute XY."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+from .rows import RowLine, RowModel, find_rows
+
+SOURCES = ("trunk", "trunks_merged", "spacing", "canopy", "map")
+MERGE_FRACTION = 0.6  # trunk candidates closer than this × spacing are one tree
+DENSITY_BIN = 0.1  # m, along-row canopy profile bin
+DEFAULT_SPACING = 1.0  # m, only when nothing tells the spacing (one tree, no periodicity)
+
+
+@dataclass
+class Delineation:
+    rows: RowModel
+    tree_id: np.ndarray  # (t,) int64
+    row: np.ndarray  # (t,) int32 row number (RowLine.row)
+    xy: np.ndarray  # (t, 2) local positions
+    s: np.ndarray  # (t,) along-row coordinate
+    source: np.ndarray  # (t,) str, one of SOURCES
+    trunk_points: np.ndarray  # (t,) int64
+    tree_spacing: float
+    tree_spacing_given: bool
+    max_across: float
+    extra: dict = field(default_factory=dict)
+    frame: np.ndarray = field(default_factory=lambda: np.zeros(2))  # absolute XY of the local origin
+
+    @property
+    def n(self) -> int:
+        return len(self.tree_id)
+
+    def assign(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(tree id or 0, confidence p in [0.5, 1], distance to the cell border in m, the tree across
+        that border or 0) of positions ``xy`` (local)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        n = len(xy)
+        tid = np.zeros(n, np.int64)
+        p = np.zeros(n)
+        bd = np.zeros(n)
+        other = np.zeros(n, np.int64)
+        if n == 0 or self.n == 0:
+            return tid, p, bd, other
+        from scipy.spatial import cKDTree
+
+        k, s, d = self.rows.nearest(xy)
+        tau = 0.1 * self.tree_spacing
+        for ri, line in enumerate(self.rows.rows):
+            m = np.flatnonzero((k == ri) & (d <= self.max_across))
+            sel = np.flatnonzero(self.row == line.row)
+            if len(m) == 0 or len(sel) == 0:
+                continue
+            # nearest tree of the row in (along, across): staggered double rows partition right too
+            t_s, t_d = line.local(self.xy[sel])
+            q = np.column_stack(line.local(xy[m]))
+            kk = min(2, len(sel))
+            dist, j = cKDTree(np.column_stack([t_s, t_d])).query(q, k=kk)
+            dist, j = dist.reshape(len(m), kk), j.reshape(len(m), kk)
+            beyond = np.abs(q[:, 0] - t_s[j[:, 0]]) > self.tree_spacing  # past the row's end tree
+            b = (dist[:, 1] - dist[:, 0]) / 2 if kk == 2 else np.full(len(m), np.inf)
+            ok = ~beyond
+            mm = m[ok]
+            tid[mm] = self.tree_id[sel[j[ok, 0]]]
+            bd[mm] = b[ok]
+            p[mm] = 1.0 - 0.5 * np.exp(-b[ok] / tau)
+            if kk == 2:
+                other[mm] = self.tree_id[sel[j[ok, 1]]]
+        return tid, p, bd, other
+
+    def tables(self):
+        """(trees DataFrame, rows DataFrame) with absolute XY (docs/workspace.md); the row curves'
+        coefficients are in the local frame whose absolute origin is ``frame_x, frame_y``."""
+        import pandas as pd
+
+        off = self.frame
+        spacing_of = self.extra.get("row_tree_spacing", {})
+        trees = pd.DataFrame({
+            "tree_id": self.tree_id.astype(np.int64), "row": self.row.astype(np.int32),
+            "x": self.xy[:, 0] + off[0], "y": self.xy[:, 1] + off[1], "s": self.s,
+            "source": pd.Series(self.source, dtype=object).astype(str), "trunk_points": self.trunk_points.astype(np.int64),
+        })  # fmt: skip
+        recs = []
+        for line in self.rows.rows:
+            c = np.zeros(4)
+            c[: len(line.coef)] = line.coef[:4]
+            pt = line.point
+            recs.append({
+                "row": line.row, "trees": int((self.row == line.row).sum()),
+                "direction_x": float(line.direction[0]), "direction_y": float(line.direction[1]),
+                "x": float(pt[0] + off[0]), "y": float(pt[1] + off[1]),
+                "s_min": line.s_min, "s_max": line.s_max, "length_m": line.s_max - line.s_min,
+                "tree_spacing_m": float(spacing_of.get(line.row, np.nan)),
+                "c0": c[0], "c1": c[1], "c2": c[2], "c3": c[3], "frame_x": off[0], "frame_y": off[1],
+            })  # fmt: skip
+        cols = ["row", "trees", "direction_x", "direction_y", "x", "y", "s_min", "s_max", "length_m",
+                "tree_spacing_m", "c0", "c1", "c2", "c3", "frame_x", "frame_y"]  # fmt: skip
+        return trees, pd.DataFrame(recs, columns=cols)
+
+    def row_polyline(self, row: int, step: float = 0.5) -> np.ndarray:
+        """Absolute XY vertices along row ``row``'s curve (for maps and GIS lines)."""
+        line = next(rl for rl in self.rows.rows if rl.row == row)
+        n = max(2, int(np.ceil((line.s_max - line.s_min) / step)) + 1)
+        return line.xy_at(np.linspace(line.s_min, line.s_max, n)) + self.frame
+
+
+def from_tables(trees, rows, tree_spacing: float, max_across: float) -> Delineation:
+    """The delineation written by :meth:`Delineation.tables`, in its own local frame."""
+    off = rows[["frame_x", "frame_y"]].to_numpy(np.float64)[0] if len(rows) else np.zeros(2)
+    lines = []
+    for r in rows.itertuples(index=False):
+        coef = np.trim_zeros(np.array([r.c0, r.c1, r.c2, r.c3]), "b")
+        coef = coef if len(coef) else np.zeros(1)
+        u = np.array([r.direction_x, r.direction_y])
+        lines.append(RowLine(int(r.row), u, coef, float(r.s_min), float(r.s_max), 0.0, int(r.trees)))
+    model = RowModel(lines, lines[0].direction if lines else np.array([1.0, 0.0]), None)
+    xy = trees[["x", "y"]].to_numpy(np.float64) - off[:2]
+    return Delineation(model, trees["tree_id"].to_numpy(np.int64), trees["row"].to_numpy(np.int32), xy,
+                       trees["s"].to_numpy(np.float64), trees["source"].to_numpy(object),
+                       trees["trunk_points"].to_numpy(np.int64), tree_spacing, False, max_across, frame=off)  # fmt: skip
+
+
+# ============================================================================ spacing
+def spacing_from_gaps(gaps: np.ndarray) -> float | None:
+    """In-row tree spacing from gaps between neighbouring trunk candidates (missing trunks give
+    multiples of it, split trunks tiny gaps): median of the gaps divided by their multiple."""
+    g = np.asarray(gaps, dtype=np.float64)
+    g = g[(g >= 0.3) & (g <= 8.0)]
+    if len(g) == 0:
+        return None
+    s0 = float(np.median(g))
+    for _ in range(3):
+        k = np.maximum(1, np.round(g / s0))
+        ok = g >= 0.6 * s0
+        if not ok.any():
+            break
+        s0 = float(np.median(g[ok] / k[ok]))
+    return s0
+
+
+def spacing_from_profile(prof: np.ndarray, bin_m: float = DENSITY_BIN) -> float | None:
+    """In-row spacing from the periodicity of a canopy density profile (first autocorrelation peak
+    between 0.4 and 4 m); None without a clear period."""
+    from scipy.signal import find_peaks
+
+    x = prof - prof.mean()
+    if len(x) < int(1.0 / bin_m) or not np.any(x):
+        return None
+    ac = np.correlate(x, x, mode="full")[len(x) - 1 :]
+    ac = ac / ac[0]
+    lo, hi = int(0.4 / bin_m), min(len(ac) - 1, int(4.0 / bin_m))
+    if hi <= lo:
+        return None
+    pk, props = find_peaks(ac[: hi + 1], height=0.1)
+    pk = pk[pk >= lo]
+    if len(pk) == 0:
+        return None
+    return float(pk[0] * bin_m)
+
+
+# ============================================================================ positions
+def _profile(s: np.ndarray, w: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, float]:
+    from scipy.ndimage import gaussian_filter1d
+
+    nb = max(1, int(np.ceil((hi - lo) / DENSITY_BIN)) + 1)
+    b = np.clip(((s - lo) / DENSITY_BIN).astype(np.int64), 0, nb - 1)
+    prof = np.bincount(b, weights=w, minlength=nb).astype(np.float64)
+    return gaussian_filter1d(prof, sigma=2.0, mode="constant"), lo
+
+
+def _has_matter(prof: np.ndarray, lo: float, at: np.ndarray, frac: float = 0.25) -> np.ndarray:
+    if prof.max() <= 0:
+        return np.zeros(len(at), bool)
+    ref = float(np.median(prof[prof > 0.05 * prof.max()]))
+    b = np.clip(((np.asarray(at) - lo) / DENSITY_BIN).astype(np.int64), 0, len(prof) - 1)
+    return prof[b] >= frac * ref
+
+
+def merge_candidates(s: np.ndarray, w: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trunk candidates (sorted s, weights w) → tree positions: candidates closer than
+    MERGE_FRACTION·spacing are one tree, at the heaviest candidate (a pole or a branch beside a
+    trunk does not move it), or at their weighted mean when they lie within 0.3 spacing (one trunk
+    split in pieces). Returns (positions, summed weights, number of candidates merged)."""
+    order = np.argsort(s, kind="stable")
+    s, w = np.asarray(s, float)[order], np.asarray(w, float)[order]
+    if len(s) == 0:
+        return s, w, np.zeros(0, np.int64)
+    cut = np.flatnonzero(np.diff(s) >= MERGE_FRACTION * spacing) + 1
+    pos, wt, cnt = [], [], []
+    for gs, gw in zip(np.split(s, cut), np.split(w, cut)):
+        if np.ptp(gs) <= 0.3 * spacing:
+            pos.append(float(np.average(gs, weights=gw)))
+        else:
+            pos.append(float(gs[int(np.argmax(gw))]))
+        wt.append(float(gw.sum()))
+        cnt.append(len(gs))
+    return np.array(pos), np.array(wt), np.array(cnt, np.int64)
+
+
+def row_tree_positions(
+    trunk_s: np.ndarray, trunk_w: np.ndarray, veg_s: np.ndarray, veg_w: np.ndarray, spacing: float,
+    s_lo: float, s_hi: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Tree positions along one row: (s, source, trunk weight) — see the module docstring."""
+    from scipy.signal import find_peaks
+
+    lo = min(s_lo, float(trunk_s.min(initial=s_lo))) - spacing
+    hi = max(s_hi, float(trunk_s.max(initial=s_hi))) + spacing
+    prof, p0 = _profile(veg_s, veg_w, lo, hi)
+    pos, wt, cnt = merge_candidates(trunk_s, trunk_w, spacing)
+    src = np.where(cnt > 1, "trunks_merged", "trunk").astype(object)
+    if len(pos) == 0:  # no trunk: canopy density peaks at the spacing
+        pk, _ = find_peaks(prof, distance=max(1, int(0.7 * spacing / DENSITY_BIN)), height=0.2 * max(prof.max(), 1e-9))
+        if len(pk) == 0:
+            if prof.max() <= 0:
+                return np.zeros(0), np.zeros(0, object), np.zeros(0)
+            pk = np.array([int(np.argmax(prof))])
+        pos = p0 + (pk + 0.5) * DENSITY_BIN
+        wt = np.zeros(len(pos))
+        src = np.full(len(pos), "canopy", dtype=object)
+    # gaps of k spacings with tree matter in them: k-1 hidden trees
+    new_s, new_src, new_w = [pos[:1]], [src[:1]], [wt[:1]]
+    for a, b, sb, wb in zip(pos[:-1], pos[1:], src[1:], wt[1:]):
+        k = int(np.round((b - a) / spacing))
+        if k >= 2:
+            fill = a + (b - a) * np.arange(1, k) / k
+            fill = fill[_has_matter(prof, p0, fill)]
+            new_s.append(fill)
+            new_src.append(np.full(len(fill), "spacing", dtype=object))
+            new_w.append(np.zeros(len(fill)))
+        new_s.append(np.array([b]))
+        new_src.append(np.array([sb], dtype=object))
+        new_w.append(np.array([wb]))
+    pos, src, wt = np.concatenate(new_s), np.concatenate(new_src), np.concatenate(new_w)
+    # the row's ends: continue by the spacing while the tree matter does
+    ext_lo, ext_hi = [], []
+    x = pos[0] - spacing
+    while x >= s_lo - 0.25 * spacing and _has_matter(prof, p0, np.array([x]), 0.4)[0]:
+        ext_lo.append(x)
+        x -= spacing
+    x = pos[-1] + spacing
+    while x <= s_hi + 0.25 * spacing and _has_matter(prof, p0, np.array([x]), 0.4)[0]:
+        ext_hi.append(x)
+        x += spacing
+    pos = np.r_[ext_lo[::-1], pos, ext_hi]
+    src = np.r_[np.full(len(ext_lo), "spacing", dtype=object), src, np.full(len(ext_hi), "spacing", dtype=object)]
+    wt = np.r_[np.zeros(len(ext_lo)), wt, np.zeros(len(ext_hi))]
+    return pos, src, wt
+
+
+def delineate(
+    trunk_xy: np.ndarray, trunk_points: np.ndarray, veg_xy: np.ndarray, veg_w: np.ndarray | None = None,
+    tree_spacing: float | None = None, row_spacing: float | None = None, max_across: float | None = None,
+) -> Delineation:  # fmt: skip
+    """Rows and tree positions from trunk instances (base XY, point counts) and tree matter positions."""
+    trunk_xy = np.asarray(trunk_xy, dtype=np.float64).reshape(-1, 2)
+    trunk_points = np.asarray(trunk_points, dtype=np.float64).reshape(-1)
+    veg_xy = np.asarray(veg_xy, dtype=np.float64).reshape(-1, 2)
+    veg_w = np.ones(len(veg_xy)) if veg_w is None else np.asarray(veg_w, dtype=np.float64)
+    # trunks weigh in the row search as much as a metre of canopy: rows are where the trunks stand
+    tw = np.full(len(trunk_xy), max(1.0, float(veg_w.sum()) / max(1, len(veg_xy))) * 50.0)
+    model = find_rows(np.r_[veg_xy, trunk_xy], np.r_[veg_w, tw], row_spacing)
+    across = max_across or _max_across(model, veg_xy)
+    # block-wide spacing: trunk gaps pooled over the rows, else the canopy's periodicity
+    per_row = []
+    gaps = []
+    vk, vs, vd = model.nearest(veg_xy)
+    tk, ts, td = model.nearest(trunk_xy)
+    td_signed = np.array([model.rows[k].local(trunk_xy[i : i + 1])[1][0] for i, k in enumerate(tk)]) if len(
+        model.rows) else np.zeros(len(trunk_xy))  # fmt: skip
+    for ri in range(len(model.rows)):
+        tm = (tk == ri) & (td <= min(across, 0.75))
+        vm = (vk == ri) & (vd <= across)
+        per_row.append((tm, vm))
+        if tm.sum() >= 2:
+            pos, _, _ = merge_candidates(ts[tm], trunk_points[tm], 0.3 / MERGE_FRACTION)
+            gaps.append(np.diff(pos))
+    spacing = tree_spacing
+    how = "given"
+    if spacing is None:
+        spacing = spacing_from_gaps(np.concatenate(gaps)) if gaps else None
+        how = "trunk gaps"
+    if spacing is None:
+        cands = []
+        for ri, line in enumerate(model.rows):
+            vm = per_row[ri][1]
+            if vm.sum() > 100:
+                prof, _ = _profile(vs[vm], veg_w[vm], line.s_min, line.s_max)
+                sp = spacing_from_profile(prof)
+                if sp:
+                    cands.append(sp)
+        spacing = float(np.median(cands)) if cands else DEFAULT_SPACING
+        how = "canopy periodicity" if cands else "default"
+    rows, xys, ss, srcs, tps = [], [], [], [], []
+    row_spacing_of = {}
+    for ri, line in enumerate(model.rows):
+        tm, vm = per_row[ri]
+        pos, src, wt = row_tree_positions(ts[tm], trunk_points[tm], vs[vm], veg_w[vm], spacing,
+                                          line.s_min, line.s_max)  # fmt: skip
+        if len(pos) >= 2:
+            row_spacing_of[line.row] = float(np.median(np.diff(pos)))
+        rows.append(np.full(len(pos), line.row, np.int32))
+        xys.append(_at_trunks(line, pos, src, ts[tm], td_signed[tm], trunk_points[tm], spacing))
+        ss.append(pos)
+        srcs.append(src)
+        tps.append(wt)
+    if rows:
+        row = np.concatenate(rows)
+        xy, s, src, tp = np.concatenate(xys), np.concatenate(ss), np.concatenate(srcs), np.concatenate(tps)
+    else:
+        row, xy, s, src, tp = np.zeros(0, np.int32), np.zeros((0, 2)), np.zeros(0), np.zeros(0, object), np.zeros(0)
+    model.rows = [_with_trees(line, int((row == line.row).sum())) for line in model.rows]
+    d = Delineation(model, np.arange(1, len(row) + 1, dtype=np.int64), row, xy, s, src, tp.astype(np.int64),
+                    float(spacing), tree_spacing is not None, float(across),
+                    {"tree_spacing_from": how, "row_tree_spacing": row_spacing_of})  # fmt: skip
+    return d
+
+
+def _at_trunks(line: RowLine, pos: np.ndarray, src: np.ndarray, ts: np.ndarray, td: np.ndarray, tw: np.ndarray,
+               spacing: float) -> np.ndarray:  # fmt: skip
+    """XY of tree positions: on the row's curve, moved across it to where their trunks stand."""
+    xy = line.xy_at(pos)
+    for i in np.flatnonzero((src == "trunk") | (src == "trunks_merged")):
+        m = np.abs(ts - pos[i]) <= 0.3 * spacing
+        if m.any():
+            xy[i] += float(np.average(td[m], weights=tw[m] + 1e-9)) * line.normal
+    return xy
+
+
+def _max_across(model: RowModel, veg_xy: np.ndarray) -> float:
+    """How far across its row a tree's fruit may hang: 1.25 × the 98th percentile of the tree matter's
+    distance from the row curves (at least 1 m), at most 0.45 row spacings (3 m for a single row)."""
+    cap = 0.45 * model.row_spacing if model.row_spacing else 3.0
+    if len(veg_xy) == 0 or not model.rows:
+        return float(min(cap, 1.5))
+    _, _, d = model.nearest(veg_xy)
+    d = d[d <= cap]
+    wide = 1.25 * float(np.percentile(d, 98)) if len(d) else 1.0
+    return float(min(cap, max(1.0, wide)))
+
+
+def _with_trees(line: RowLine, n: int) -> RowLine:
+    from dataclasses import replace
+
+    return replace(line, trees=n)
+
+
+def delineate_from_map(
+    map_xy: np.ndarray, map_ids: np.ndarray, veg_xy: np.ndarray, row_spacing: float | None = None,
+    max_across: float | None = None,
+) -> Delineation:  # fmt: skip
+    """Trees fixed by a grower's map (local XY, IDs): rows through the mapped trees, cells between them."""
+    map_xy = np.asarray(map_xy, dtype=np.float64).reshape(-1, 2)
+    model = find_rows(map_xy, None, row_spacing, min_spacing=1.0)
+    k, s, dist = model.nearest(map_xy)
+    rows_num = np.array([model.rows[i].row for i in k], np.int32) if len(model.rows) else np.zeros(0, np.int32)
+    gaps = []
+    for line in model.rows:
+        m = rows_num == line.row
+        if m.sum() >= 2:
+            gaps.append(np.diff(np.sort(s[m])))
+    spacing = spacing_from_gaps(np.concatenate(gaps)) if gaps else None
+    spacing = spacing or DEFAULT_SPACING
+    across = max_across or _max_across(model, veg_xy)
+    # along the row the map positions are the trees; the rows' extents cover them
+    from dataclasses import replace
+
+    model.rows = [replace(line, s_min=float(min(line.s_min, s[rows_num == line.row].min(initial=line.s_min))),
+                          s_max=float(max(line.s_max, s[rows_num == line.row].max(initial=line.s_max))),
+                          trees=int((rows_num == line.row).sum())) for line in model.rows]  # fmt: skip
+    return Delineation(model, np.asarray(map_ids, np.int64), rows_num, map_xy, s,
+                       np.full(len(map_xy), "map", dtype=object), np.zeros(len(map_xy), np.int64),
+                       float(spacing), False, float(across), {"tree_spacing_from": "tree map"})  # fmt: skip
+
+
+# ============================================================================ tree maps
+def read_tree_map(path, cloud_lo: np.ndarray, cloud_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """A grower's tree map: CSV ``x,y[,tree_id]`` (cloud coordinates) or GeoJSON points (``tree_id``
+    property optional). Returns (absolute XY (n, 2), IDs, whether the file gave the IDs).
+
+    Bad maps are one line: missing/unreadable, no points, non-numeric or non-finite coordinates,
+    duplicate or non-positive IDs, no tree within the cloud's XY bounds (± 2 m)."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    hint = "a tree map is a CSV with columns x,y[,tree_id] or GeoJSON points, in the cloud's coordinates"
+    if not p.is_file():
+        raise InputError(f"tree map {p} does not exist", hint)
+    ids = None
+    if p.suffix.lower() in (".geojson", ".json"):
+        try:
+            doc = json.loads(p.read_text())
+            feats = doc["features"] if doc.get("type") == "FeatureCollection" else [doc]
+            xy, idl = [], []
+            for f in feats:
+                g = f.get("geometry") or {}
+                if g.get("type") != "Point":
+                    raise InputError(f"tree map {p}: a feature is a {g.get('type')}, not a Point", hint)
+                xy.append([float(g["coordinates"][0]), float(g["coordinates"][1])])
+                idl.append((f.get("properties") or {}).get("tree_id"))
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise InputError(f"tree map {p} is not valid GeoJSON ({type(exc).__name__}: {exc})", hint) from None
+        xy = np.array(xy, dtype=np.float64).reshape(-1, 2)
+        if any(v is not None for v in idl):
+            if any(v is None for v in idl):
+                raise InputError(f"tree map {p}: some points have a tree_id and some do not", hint)
+            ids = idl
+    else:
+        import pandas as pd
+
+        try:
+            df = pd.read_csv(p)
+        except Exception as exc:  # pandas raises many parser errors; all mean the same to a user
+            raise InputError(f"tree map {p} cannot be read as CSV ({type(exc).__name__})", hint) from None
+        cols = {c.strip().lower(): c for c in df.columns}
+        if "x" not in cols or "y" not in cols:
+            raise InputError(f"tree map {p} has no x and y columns (found: {', '.join(map(str, df.columns))})", hint)
+        try:
+            xy = df[[cols["x"], cols["y"]]].astype(np.float64).to_numpy()
+        except (ValueError, TypeError):
+            raise InputError(f"tree map {p}: x/y are not all numbers", hint) from None
+        if "tree_id" in cols:
+            ids = df[cols["tree_id"]].tolist()
+    if len(xy) == 0:
+        raise InputError(f"tree map {p} has no trees", hint)
+    if not np.all(np.isfinite(xy)):
+        raise InputError(f"tree map {p}: x/y are not all finite numbers", hint)
+    given = ids is not None
+    if given:
+        try:
+            arr = np.array([int(v) for v in ids], dtype=np.int64)
+            if not np.all(np.array([float(v) for v in ids]) == arr):
+                raise ValueError
+        except (ValueError, TypeError):
+            raise InputError(f"tree map {p}: tree_id values must be whole numbers", hint) from None
+        if np.any(arr <= 0):
+            raise InputError(f"tree map {p}: tree_id values must be positive", hint)
+        u, c = np.unique(arr, return_counts=True)
+        if np.any(c > 1):
+            raise InputError(f"tree map {p}: duplicate tree_id {', '.join(map(str, u[c > 1][:5]))}", hint)
+    else:
+        arr = np.arange(1, len(xy) + 1, dtype=np.int64)
+    lo, hi = np.asarray(cloud_lo)[:2] - 2.0, np.asarray(cloud_hi)[:2] + 2.0
+    inside = np.all((xy >= lo) & (xy <= hi), axis=1)
+    if not inside.any():
+        raise InputError(
+            f"tree map {p}: none of its {len(xy)} trees lies within the cloud's XY bounds "
+            f"({lo[0] + 2:.1f}..{hi[0] - 2:.1f}, {lo[1] + 2:.1f}..{hi[1] - 2:.1f})",
+            "the map must use the cloud's coordinates (same CRS, no local offset)",
+        )
+    return xy[inside], arr[inside], given
+
+
+# ============================================================================ the stitched cloud
+VEG_VOXEL = 0.1  # m, canopy positions are counted per voxel of this edge (bounded memory, density kept)
+BASE_BAND = 0.05  # m, a trunk's base: centroid of its points within this of its 2nd z percentile
+
+
+@dataclass
+class CloudTrees:
+    """What :func:`delineate_cloud` found: the delineation and the tree of every instance."""
+
+    delineation: Delineation
+    instance_tree: dict[int, tuple[int, float, float, int]]  # instance id → (tree, p, border m, other tree)
+    base_z: np.ndarray  # (t,) absolute trunk base z per tree (NaN without a trunk)
+
+
+def _instance_groups(inst: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    order = np.argsort(inst, kind="stable")
+    u, start = np.unique(inst[order], return_index=True)
+    return u, np.split(order, start[1:])
+
+
+def delineate_cloud(
+    semantic, instance, xyz, n: int, chunk: int = 2_000_000, tree_spacing: float | None = None,
+    row_spacing: float | None = None, tree_map: tuple[np.ndarray, np.ndarray] | None = None,
+) -> CloudTrees:  # fmt: skip
+    """Delineate the trees of a stitched labeled cloud (per-point arrays or memmaps of ``n``).
+
+    ``tree_map`` is (absolute XY, IDs) from :func:`read_tree_map`. Reads the arrays in chunks: memory is
+    the fruit and trunk points plus one canopy voxel per 10 cm."""
+    from .labels import APPLE, CANOPY, TRUNK
+
+    sel_idx, vox = [], []
+    frame = None
+    for s in range(0, n, chunk):
+        e = min(n, s + chunk)
+        sem = np.asarray(semantic[s:e])
+        x = np.asarray(xyz[s:e])
+        ok = np.all(np.isfinite(x), axis=1)
+        if frame is None and ok.any():
+            frame = np.floor(x[ok][0, :2])
+        th = ok & np.isin(sem, (APPLE, TRUNK)) & (np.asarray(instance[s:e]) > 0)
+        sel_idx.append(np.flatnonzero(th) + s)
+        cm = ok & (sem == CANOPY)
+        if cm.any():
+            vox.append(np.floor((x[cm, :2] - frame) / VEG_VOXEL).astype(np.int64))
+    frame = np.zeros(2) if frame is None else frame
+    idx = np.concatenate(sel_idx) if sel_idx else np.zeros(0, np.int64)
+    p_xyz = np.asarray(xyz[idx]) if len(idx) else np.zeros((0, 3))
+    p_sem = np.asarray(semantic[idx]) if len(idx) else np.zeros(0, np.int32)
+    p_inst = np.asarray(instance[idx]).astype(np.int64) if len(idx) else np.zeros(0, np.int64)
+    ids, groups = _instance_groups(p_inst) if len(idx) else (np.zeros(0, np.int64), [])
+    trunk_xy, trunk_n, trunk_z, trunk_ids, apple_xy, apple_ids = [], [], [], [], [], []
+    for iid, g in zip(ids.tolist(), groups):
+        pts = p_xyz[g]
+        if (p_sem[g] == TRUNK).sum() > (p_sem[g] == APPLE).sum():
+            z = pts[:, 2]
+            low = pts[z <= np.percentile(z, 2) + BASE_BAND]
+            trunk_xy.append(low[:, :2].mean(axis=0) - frame)
+            trunk_z.append(float(low[:, 2].mean()))
+            trunk_n.append(len(g))
+            trunk_ids.append(iid)
+        else:
+            apple_xy.append(pts[:, :2].mean(axis=0) - frame)
+            apple_ids.append(iid)
+    trunk_xy = np.array(trunk_xy).reshape(-1, 2)
+    apple_xy = np.array(apple_xy).reshape(-1, 2)
+    if vox:
+        u, c = np.unique(np.concatenate(vox), axis=0, return_counts=True)
+        veg_xy, veg_w = (u + 0.5) * VEG_VOXEL, c.astype(np.float64)
+    else:
+        veg_xy, veg_w = np.zeros((0, 2)), np.zeros(0)
+    # fruit is tree matter too (a canopy voxel's worth each)
+    veg_xy = np.r_[veg_xy, apple_xy]
+    veg_w = np.r_[veg_w, np.full(len(apple_xy), float(np.median(veg_w)) if len(veg_w) else 1.0)]
+    if tree_map is not None:
+        d = delineate_from_map(tree_map[0] - frame, tree_map[1], veg_xy, row_spacing)
+    else:
+        d = delineate(trunk_xy, np.array(trunk_n), veg_xy, veg_w, tree_spacing, row_spacing)
+    d.frame = frame
+    # trunks and fruit → trees
+    inst_tree: dict[int, tuple[int, float, float, int]] = {}
+    for xy, iids in ((trunk_xy, trunk_ids), (apple_xy, apple_ids)):
+        tid, p, bd, other = d.assign(xy)
+        for k, iid in enumerate(iids):
+            inst_tree[int(iid)] = (int(tid[k]), float(p[k]), float(bd[k]), int(other[k]))
+    base_z = np.full(d.n, np.nan)
+    if len(trunk_xy):
+        tid, _, _, _ = d.assign(trunk_xy)
+        pos = {int(t): i for i, t in enumerate(d.tree_id)}
+        for k, t in enumerate(tid):  # the heaviest trunk of a tree gives its base height
+            if t > 0:
+                i = pos[int(t)]
+                if np.isnan(base_z[i]) or trunk_n[k] > d.trunk_points[i]:
+                    base_z[i] = trunk_z[k]
+        counts = np.bincount([pos[int(t)] for t in tid if t > 0], weights=[trunk_n[k] for k, t in enumerate(tid)
+                             if t > 0], minlength=d.n) if (tid > 0).any() else np.zeros(d.n)  # fmt: skip
+        d.trunk_points = counts.astype(np.int64)
+    return CloudTrees(d, inst_tree, base_z)
+
+
+def write_tree_field(tree_out, semantic, instance, n: int, instance_tree: dict, chunk: int = 2_000_000) -> None:
+    """Set the per-point ``tree`` field from the delineation: an instance's tree on its fruit and trunk
+    points, 0 elsewhere (as in HOPS: tree instances are trunks and their fruit)."""
+    from .labels import APPLE, TRUNK
+
+    if instance_tree:
+        keys = np.array(sorted(instance_tree), dtype=np.int64)
+        vals = np.array([instance_tree[k][0] for k in keys.tolist()], dtype=np.int32)
+    else:
+        keys, vals = np.zeros(0, np.int64), np.zeros(0, np.int32)
+    for s in range(0, n, chunk):
+        e = min(n, s + chunk)
+        inst = np.asarray(instance[s:e]).astype(np.int64)
+        th = np.isin(np.asarray(semantic[s:e]), (APPLE, TRUNK)) & (inst > 0)
+        t = np.zeros(e - s, np.int32)
+        if len(keys) and th.any():
+            j = np.clip(np.searchsorted(keys, inst[th]), 0, len(keys) - 1)
+            hit = keys[j] == inst[th]
+            tt = np.zeros(int(th.sum()), np.int32)
+            tt[hit] = vals[j[hit]]
+            t[th] = tt
+        tree_out[s:e] = t

@@ -1,0 +1,170 @@
+"""Rows, tree positions and fruit → tree assignment on generated orchard layouts.
+
+Each layout is trunk bases, canopy points (overlapping crowns along the row) and fruit positions
+of known trees; the delineation must recover the trees and put the fruit on them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from orchard_yield.delineation import delineate, delineate_from_map, read_tree_map, spacing_from_gaps
+from orchard_yield.errors import InputError
+from orchard_yield.rows import find_rows
+
+
+def layout(seed=0, rows=3, trees=8, spacing=1.0, row_spacing=3.5, curve=0.0, angle=20.0, missing=(),
+           hidden=(), extra_trunks=0, split=(), crown=None, double=False):  # fmt: skip
+    """Trunks (xy, points), canopy xy, fruit xy with their true tree index, true tree xy."""
+    rng = np.random.default_rng(seed)
+    crown = crown or min(0.75, 0.6 * spacing + 0.1)
+    rot = np.array([[np.cos(np.radians(angle)), -np.sin(np.radians(angle))],
+                    [np.sin(np.radians(angle)), np.cos(np.radians(angle))]])  # fmt: skip
+    true, trunks, tw, canopy, fruit, ftree = [], [], [], [], [], []
+    k = 0
+    offsets = [r * row_spacing for r in range(rows)]
+    if double:  # a double row: two lines 0.8 m apart per row, staggered by half the spacing
+        offsets = [o + d for o in offsets for d in (0.0, 0.8)]
+    for r, y0 in enumerate(offsets):
+        for i in range(trees):
+            if (r, i) in missing:
+                continue
+            x = (i + 0.5 * (double and r % 2)) * spacing + rng.normal(0, 0.04 * spacing)
+            y = y0 + curve * (x / 10.0) ** 2 + rng.normal(0, 0.03)
+            true.append((x, y))
+            if (r, i) not in hidden:
+                trunks.append((x, y))
+                tw.append(int(rng.integers(80, 400)))
+                if (r, i) in split:  # the trunk found as two pieces
+                    trunks.append((x + 0.05, y + 0.02))
+                    tw.append(40)
+            c = rng.normal(0, 1, (400, 2)) * [crown / 2, 0.35] + (x, y)
+            canopy.append(c)
+            n_f = int(rng.integers(5, 40))
+            f = rng.normal(0, 1, (n_f, 2)) * [crown / 2.5, 0.25] + (x, y)
+            fruit.append(f)
+            ftree += [k] * n_f
+            k += 1
+    for _ in range(extra_trunks):  # a pole or a branch mistaken for a trunk, beside a real trunk
+        j = int(rng.integers(0, len(true)))
+        trunks.append((true[j][0] + 0.15 * spacing, true[j][1]))
+        tw.append(30)
+    true = np.array(true) @ rot.T
+    trunks = np.array(trunks).reshape(-1, 2) @ rot.T
+    canopy = np.concatenate(canopy) @ rot.T
+    fruit = np.concatenate(fruit) @ rot.T
+    return trunks, np.array(tw), canopy, fruit, np.array(ftree), true
+
+
+def score(d, fruit, ftree, true, spacing):
+    """(recall, precision, fraction of fruit on the tree matched to their true tree, as a margin over
+    what the nearest true tree gets: crowns overlap, so no partition can be right for every fruit)."""
+    from scipy.optimize import linear_sum_assignment
+
+    dist = np.linalg.norm(true[:, None] - d.xy[None], axis=2)
+    ti, pi = linear_sum_assignment(dist)
+    ok = dist[ti, pi] <= spacing / 2
+    match = dict(zip(ti[ok], d.tree_id[pi[ok]]))
+    tid, p, _, _ = d.assign(fruit)
+    right = np.array([match.get(t, -1) == a for t, a in zip(ftree, tid)])
+    oracle = np.argmin(np.linalg.norm(fruit[:, None] - true[None], axis=2), axis=1) == ftree
+    return ok.sum() / len(true), ok.sum() / max(1, d.n), right.mean() - oracle.mean()
+
+
+@pytest.mark.parametrize("spacing", [0.5, 1.0, 2.0, 4.0])
+def test_straight_rows_any_spacing(spacing):
+    tr, tw, can, fr, ft, true = layout(spacing=spacing, row_spacing=max(3.5, spacing + 2.0))
+    d = delineate(tr, tw, can)
+    assert len(d.rows.rows) == 3
+    assert d.tree_spacing == pytest.approx(spacing, rel=0.05)
+    rec, prec, right = score(d, fr, ft, true, spacing)
+    assert rec == 1.0 and prec == 1.0
+    assert right >= -0.02
+
+
+def test_curved_rows():
+    tr, tw, can, fr, ft, true = layout(trees=30, curve=0.5, angle=-35.0, rows=2, row_spacing=4.0)
+    d = delineate(tr, tw, can)
+    assert len(d.rows.rows) == 2
+    rec, prec, right = score(d, fr, ft, true, 1.0)
+    assert rec >= 0.97 and prec >= 0.97 and right >= -0.02
+
+
+def test_missing_hidden_split_and_extra_trunks():
+    hidden = {(0, 2), (1, 5), (2, 0), (2, 7)}  # trunks not seen (nadir view), the trees are there
+    missing = {(1, 3)}  # a tree that is not there at all (a gap in the row)
+    tr, tw, can, fr, ft, true = layout(seed=3, trees=10, hidden=hidden, missing=missing, split={(0, 4)},
+                                       extra_trunks=2)  # fmt: skip
+    d = delineate(tr, tw, can)
+    assert d.tree_spacing == pytest.approx(1.0, rel=0.05)
+    rec, prec, right = score(d, fr, ft, true, 1.0)
+    assert rec == 1.0 and prec == 1.0
+    assert right >= -0.02
+    assert {"spacing", "trunk"} <= set(d.source)
+
+
+def test_no_trunks_at_all_uses_the_canopy_and_a_given_spacing():
+    tr, tw, can, fr, ft, true = layout(seed=5, trees=6, rows=1, hidden={(0, i) for i in range(6)}, spacing=1.5)
+    d = delineate(tr, tw, can, tree_spacing=1.5)
+    assert d.tree_spacing_given
+    rec, prec, right = score(d, fr, ft, true, 1.5)
+    assert rec == 1.0 and prec == 1.0 and right >= -0.03
+
+
+def test_double_rows_are_found():
+    tr, tw, can, fr, ft, true = layout(seed=2, rows=2, double=True, row_spacing=4.5, crown=0.5)
+    d = delineate(tr, tw, can)
+    assert len(d.rows.rows) in (2, 4)  # a double row may be one wide row or two lines
+    rec, prec, right = score(d, fr, ft, true, 0.5)
+    assert rec >= 0.95 and prec >= 0.95 and right >= -0.05
+
+
+def test_one_row_is_one_row():
+    tr, tw, can, fr, ft, true = layout(seed=1, rows=1, trees=4)
+    m = find_rows(np.r_[can, tr])
+    assert len(m.rows) == 1 and m.row_spacing is None
+    d = delineate(tr, tw, can)
+    assert d.n == 4
+
+
+def test_spacing_from_gaps_ignores_missing_and_split():
+    assert spacing_from_gaps(np.array([1.0, 1.02, 2.0, 0.98, 3.01, 1.0])) == pytest.approx(1.0, abs=0.02)
+
+
+def test_tree_map_with_and_without_ids(tmp_path):
+    tr, tw, can, fr, ft, true = layout(seed=4, rows=2, trees=5)
+    off = np.array([361000.0, 5620000.0])
+    lo, hi = can.min(axis=0) + off, can.max(axis=0) + off
+    ids = np.arange(101, 101 + len(true))
+    csv = tmp_path / "map.csv"
+    csv.write_text("x,y,tree_id\n" + "".join(f"{x + off[0]},{y + off[1]},{i}\n" for (x, y), i in zip(true, ids)))
+    xy, got, given = read_tree_map(csv, lo, hi)
+    assert given and list(got) == list(ids)
+    d = delineate_from_map(xy - off, got, can)
+    tid, p, _, _ = d.assign(fr)
+    assert (tid == ids[ft]).mean() >= 0.95
+    plain = tmp_path / "map2.csv"
+    plain.write_text("x,y\n" + "".join(f"{x + off[0]},{y + off[1]}\n" for x, y in true))
+    _, got2, given2 = read_tree_map(plain, lo, hi)
+    assert not given2 and list(got2) == list(range(1, len(true) + 1))
+    gj = tmp_path / "map.geojson"
+    import json
+
+    gj.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "geometry": {"type": "Point", "coordinates": [x + off[0], y + off[1]]},
+         "properties": {"tree_id": int(i)}} for (x, y), i in zip(true, ids)]}))  # fmt: skip
+    _, got3, _ = read_tree_map(gj, lo, hi)
+    assert list(got3) == list(ids)
+
+
+@pytest.mark.parametrize(
+    "text, msg",
+    [("x,y,tree_id\n1,2,1\n3,4,1\n", "duplicate tree_id 1"), ("x,y\na,b\n", "not all numbers"),
+     ("x,y\n0,0\n1,1\n", "none of its 2 trees"), ("east,north\n1,2\n", "no x and y columns"),
+     ("x,y,tree_id\n361001,5620001,1.5\n", "whole numbers")],
+)  # fmt: skip
+def test_bad_tree_maps_are_one_line(tmp_path, text, msg):
+    p = tmp_path / "m.csv"
+    p.write_text(text)
+    with pytest.raises(InputError, match=msg):
+        read_tree_map(p, np.array([361000.0, 5620000.0]), np.array([361010.0, 5620010.0]))
