@@ -1,8 +1,8 @@
 """Per-tree numbers as a user gets them: synthetic blocks → `tile` → `segment` → `count --per-tree`.
 
-Each block is ``--rows`` rows of ``--segments`` synthetic row segments (held-out `test` split, a seed
-per block), laid out as an orchard: segments end to end along x (a gap of about one tree between
-them), rows ``--row-spacing`` apart in y, absolute UTM-like coordinates. Truth: each segment's
+Each block is ``--rows`` synthetic rows of ``--trees`` trees (held-out `test` split, a seed per
+block; one tree spacing per block, drawn in 0.6–1.6 m), rows ``--row-spacing`` apart in y, absolute UTM-like
+coordinates. Truth: each segment's
 ``trees.csv`` (trunk bases, observable apples = apple instances with ≥ 5 points).
 
 Scores per block: tree recall and precision (a predicted tree matches a true trunk within half the
@@ -10,7 +10,7 @@ true tree spacing, one to one), per-tree MAE and MAPE of the fruit count over al
 missed tree counts as 0 fruit), block total error, and with ``--oracle`` the same with the
 ground-truth semantics and instances (the delineation alone, no network).
 
-    python benchmarks/bench_trees.py --sensors TLS UAV UGV SFM --seeds 101 102 --rows 2 --segments 2
+    python benchmarks/bench_trees.py --sensors TLS UAV UGV SFM --seeds 101 102 --rows 3 --trees 8
 """
 
 from __future__ import annotations
@@ -32,30 +32,27 @@ from _common import machine, table  # noqa: E402
 OFFSET = np.array([361000.0, 5621000.0, 100.0])
 
 
-def make_block(out: Path, sensor: str, seed: int, rows: int, segments: int, row_spacing: float,
+def make_block(out: Path, sensor: str, seed: int, rows: int, trees: int, row_spacing: float,
                n_points: int) -> tuple[Path, pd.DataFrame]:  # fmt: skip
-    """A block cloud (LAZ, ground-truth fields kept) and its trees (absolute XY, observable apples)."""
+    """A block cloud (LAZ, ground-truth fields kept) and its trees (absolute XY, observable apples):
+    ``rows`` synthetic rows of ``trees`` trees each (one tree spacing per row, as planted)."""
     from orchard_yield.cloud import PointCloud
     from orchard_yield.io import write_cloud
     from orchard_yield.synth import generate_tile
 
     parts, truth = [], []
-    k = 0
+    spacing = float(np.random.default_rng(seed).uniform(0.6, 1.6))  # one planting distance per block
     for r in range(rows):
-        x0 = 0.0
-        for _ in range(segments):
-            c, t = generate_tile(seed=seed, sensor=sensor, n_points=n_points, split="test", index=k)
-            a = c.absolute
-            shift = np.array([x0 - a[:, 0].min(), r * row_spacing, 0.0])
-            spacing = float(np.median(np.diff(np.sort(t["trunk_base_x"])))) if len(t) > 1 else 1.0
-            x0 += float(np.ptp(a[:, 0])) + 0.25 * spacing
-            for f in ("instance", "tree"):
-                c.fields[f] = np.where(c.fields[f] > 0, c.fields[f] + k * 100_000, 0).astype(np.int32)
-            parts.append(PointCloud.from_absolute(a + shift + OFFSET, c.rgb, c.fields))
-            t = t.assign(x=t["trunk_base_x"] + shift[0] + OFFSET[0], y=t["trunk_base_y"] + shift[1] + OFFSET[1],
-                         spacing=spacing)  # fmt: skip
-            truth.append(t[["x", "y", "apples_visible", "spacing"]])
-            k += 1
+        c, t = generate_tile(seed=seed, sensor=sensor, n_points=n_points * trees, split="test", index=r, n_trees=trees,
+                             tree_spacing=spacing)  # fmt: skip
+        shift = np.array([0.0, r * row_spacing, 0.0])
+        spacing = float(np.median(np.diff(np.sort(t["trunk_base_x"])))) if len(t) > 1 else 1.0
+        for f in ("instance", "tree"):
+            c.fields[f] = np.where(c.fields[f] > 0, c.fields[f] + r * 100_000, 0).astype(np.int32)
+        parts.append(PointCloud.from_absolute(c.absolute + shift + OFFSET, c.rgb, c.fields))
+        t = t.assign(x=t["trunk_base_x"] + shift[0] + OFFSET[0], y=t["trunk_base_y"] + shift[1] + OFFSET[1],
+                     spacing=spacing)  # fmt: skip
+        truth.append(t[["x", "y", "apples_visible", "spacing"]])
     block = PointCloud.concatenate(parts)
     path = out / f"block_{sensor.lower()}_{seed}.laz"
     write_cloud(path, block)
@@ -109,25 +106,30 @@ def main() -> None:
     ap.add_argument("--sensors", nargs="+", default=["TLS", "UAV", "UGV", "SFM"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[101])
     ap.add_argument("--rows", type=int, default=2)
-    ap.add_argument("--segments", type=int, default=2)
+    ap.add_argument("--trees", type=int, default=8, help="trees per row")
     ap.add_argument("--row-spacing", type=float, default=3.5)
-    ap.add_argument("--points", type=int, default=200_000, help="points per row segment")
+    ap.add_argument("--points", type=int, default=60_000, help="points per tree")
+    ap.add_argument("--given-spacing", action="store_true", help="pass the true tree spacing as --tree-spacing")
     ap.add_argument("--oracle", action="store_true", help="also score the ground-truth instances")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--keep", type=Path, help="keep blocks and workspaces in this folder")
     a = ap.parse_args()
     res, rows_md = [], []
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = a.keep or Path(scratch)
+        tmp.mkdir(parents=True, exist_ok=True)
         for sensor in a.sensors:
             for seed in a.seeds:
-                path, truth = make_block(tmp, sensor, seed, a.rows, a.segments, a.row_spacing, a.points)
+                path, truth = make_block(tmp, sensor, seed, a.rows, a.trees, a.row_spacing, a.points)
                 ws = tmp / f"ws_{sensor}_{seed}"
                 t0 = time.perf_counter()
-                cli("segment", "-w", str(ws), str(path))
+                extra = ["--tree-spacing", f"{truth['spacing'].median():.3f}"] if a.given_spacing else []
+                cli("segment", "-w", str(ws), str(path), *extra)
                 cli("count", "-w", str(ws), "--per-tree")
                 wall = time.perf_counter() - t0
                 s = score(pd.read_parquet(ws / "count" / "per_tree.parquet"), truth)
-                s.update(sensor=sensor, seed=seed, mode="stages", seconds=round(wall, 1))
+                s.update(sensor=sensor, seed=seed, mode="stages" + (", spacing given" if extra else ""),
+                         seconds=round(wall, 1))
                 res.append(s)
                 if a.oracle:
                     o = score(oracle_count(path, tmp / f"or_{sensor}_{seed}"), truth)

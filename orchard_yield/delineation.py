@@ -219,6 +219,27 @@ def merge_candidates(s: np.ndarray, w: np.ndarray, spacing: float) -> tuple[np.n
     return np.array(pos), np.array(wt), np.array(cnt, np.int64)
 
 
+def strong(w: np.ndarray) -> np.ndarray:
+    """Trunk candidates with at least half the median weight: the ones that set the spacing."""
+    w = np.asarray(w, float)
+    return w >= 0.5 * float(np.median(w)) if len(w) else np.zeros(0, bool)
+
+
+def fits_comb(pos: np.ndarray, w: np.ndarray, spacing: float) -> np.ndarray:
+    """Weak candidates off the comb of the strong ones (strong + k·spacing, within 0.3 spacing) are not
+    trees: a stray trunk-labelled branch between two trees. Strong candidates always stay."""
+    st = strong(w)
+    keep = st.copy()
+    if not st.any():
+        return np.ones(len(pos), bool)
+    ref = pos[st]
+    for i in np.flatnonzero(~st):
+        d = (pos[i] - ref) / spacing
+        near = np.abs(d) <= 3.5
+        keep[i] = bool(near.any() and np.min(np.abs(d[near] - np.round(d[near]))) * spacing <= 0.3 * spacing)
+    return keep
+
+
 def row_tree_positions(
     trunk_s: np.ndarray, trunk_w: np.ndarray, veg_s: np.ndarray, veg_w: np.ndarray, spacing: float,
     s_lo: float, s_hi: float,
@@ -230,6 +251,8 @@ def row_tree_positions(
     hi = max(s_hi, float(trunk_s.max(initial=s_hi))) + spacing
     prof, p0 = _profile(veg_s, veg_w, lo, hi)
     pos, wt, cnt = merge_candidates(trunk_s, trunk_w, spacing)
+    keep = fits_comb(pos, wt, spacing)
+    pos, wt, cnt = pos[keep], wt[keep], cnt[keep]
     src = np.where(cnt > 1, "trunks_merged", "trunk").astype(object)
     if len(pos) == 0:  # no trunk: canopy density peaks at the spacing
         pk, _ = find_peaks(prof, distance=max(1, int(0.7 * spacing / DENSITY_BIN)), height=0.2 * max(prof.max(), 1e-9))
@@ -285,7 +308,8 @@ def delineate(
     across = max_across or _max_across(model, veg_xy)
     # block-wide spacing: trunk gaps pooled over the rows, else the canopy's periodicity
     per_row = []
-    gaps = []
+    gaps: list[np.ndarray] = []
+    row_gaps: list[np.ndarray] = []
     vk, vs, vd = model.nearest(veg_xy)
     tk, ts, td = model.nearest(trunk_xy)
     td_signed = np.array([model.rows[k].local(trunk_xy[i : i + 1])[1][0] for i, k in enumerate(tk)]) if len(
@@ -294,9 +318,12 @@ def delineate(
         tm = (tk == ri) & (td <= min(across, 0.75))
         vm = (vk == ri) & (vd <= across)
         per_row.append((tm, vm))
+        g = np.zeros(0)
         if tm.sum() >= 2:
-            pos, _, _ = merge_candidates(ts[tm], trunk_points[tm], 0.3 / MERGE_FRACTION)
-            gaps.append(np.diff(pos))
+            pos, wt, _ = merge_candidates(ts[tm], trunk_points[tm], 0.3 / MERGE_FRACTION)
+            g = np.diff(pos[strong(wt)])
+            gaps.append(g)
+        row_gaps.append(g)
     spacing = tree_spacing
     how = "given"
     if spacing is None:
@@ -317,7 +344,11 @@ def delineate(
     row_spacing_of = {}
     for ri, line in enumerate(model.rows):
         tm, vm = per_row[ri]
-        pos, src, wt = row_tree_positions(ts[tm], trunk_points[tm], vs[vm], veg_w[vm], spacing,
+        sp = spacing
+        if tree_spacing is None and len(row_gaps[ri]) >= 3:  # a row with enough trunks keeps its own spacing
+            own = spacing_from_gaps(row_gaps[ri])
+            sp = own if own and 0.7 * spacing <= own <= 1.4 * spacing else spacing
+        pos, src, wt = row_tree_positions(ts[tm], trunk_points[tm], vs[vm], veg_w[vm], sp,
                                           line.s_min, line.s_max)  # fmt: skip
         if len(pos) >= 2:
             row_spacing_of[line.row] = float(np.median(np.diff(pos)))

@@ -33,12 +33,13 @@ def _seeds(seed: int, split: str, index: int, sensor: str) -> tuple[np.random.Se
 
 
 def tile_scene(seed: int, split: str = "train", index: int = 0, sensor: str = "TLS", n_trees: int | None = None,
-               context_rows: int | None = None, ground_margin: float = 1.0) -> Scene:
+               context_rows: int | None = None, ground_margin: float = 1.0, tree_spacing: float | None = None) -> Scene:
     """The scene of one tile (context rows by default for the UAV, whose obliques they occlude)."""
     scene_ss, _ = _seeds(seed, split, index, sensor)
     if context_rows is None:
         context_rows = 1 if sensor.upper() == "UAV" else 0
-    return build_scene(scene_ss, n_trees=n_trees, context_rows=context_rows, ground_margin=ground_margin)
+    return build_scene(scene_ss, n_trees=n_trees, context_rows=context_rows, ground_margin=ground_margin,
+                       tree_spacing=tree_spacing)
 
 
 def trees_table(scene: Scene, cloud: PointCloud) -> pd.DataFrame:
@@ -61,12 +62,13 @@ def trees_table(scene: Scene, cloud: PointCloud) -> pd.DataFrame:
 
 
 def generate_tile(seed: int, sensor: str = "TLS", n_points: int = 300_000, split: str = "train", index: int = 0,
-                  randomize: bool = False, n_trees: int | None = None) -> tuple[PointCloud, pd.DataFrame]:
+                  randomize: bool = False, n_trees: int | None = None,
+                  tree_spacing: float | None = None) -> tuple[PointCloud, pd.DataFrame]:
     """One synthetic tile: (cloud with training-id fields semantic/instance/tree, trees table)."""
     sensor = sensor.upper()
     if sensor not in SENSOR_NAMES:
         raise InputError(f"unknown sensor '{sensor}'", f"use one of {', '.join(SENSOR_NAMES)}")
-    scene = tile_scene(seed, split, index, sensor, n_trees=n_trees)
+    scene = tile_scene(seed, split, index, sensor, n_trees=n_trees, tree_spacing=tree_spacing)
     _, sensor_ss = _seeds(seed, split, index, sensor)
     rng = np.random.default_rng(sensor_ss)
     if randomize:

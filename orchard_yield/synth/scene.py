@@ -393,10 +393,10 @@ def _trellis(mb: _MeshBuilder, rng: np.random.Generator, g: dict, pole_xs: list[
 
 # ----------------------------------------------------------------------------- scene
 def build_scene(seed: int | np.random.SeedSequence, n_trees: int | None = None, context_rows: int = 0,
-                ground_margin: float = 1.0) -> Scene:
+                ground_margin: float = 1.0, tree_spacing: float | None = None) -> Scene:
     """A randomised orchard row segment of ``n_trees`` trees (3-5 when None) along x.
 
-    ``context_rows`` adds that many neighbouring rows on each side (for rendered images; the
+    ``tree_spacing`` (m) replaces the drawn in-row spacing (0.7–1.2 m); ``context_rows`` adds that many neighbouring rows on each side (for rendered images; the
     tile's labels and trees stay those of the central row); ``ground_margin`` extends the ground
     beyond the tile (m)."""
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
@@ -406,6 +406,8 @@ def build_scene(seed: int | np.random.SeedSequence, n_trees: int | None = None, 
     if n_trees is None:
         n_trees = int(rng.integers(3, 6))
     spacing = rng.uniform(0.7, 1.2)
+    if tree_spacing is not None:  # drawn anyway: the rest of the scene stays the same for a seed
+        spacing = float(tree_spacing)
     g = {
         "slope_x": rng.normal(0, 0.04),
         "slope_y": rng.normal(0, 0.03),
