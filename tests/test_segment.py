@@ -108,6 +108,65 @@ def test_stitched_equals_untiled_through_the_stage(segmented, tmp_path) -> None:
     ).read_bytes()
 
 
+def test_tile_borders_through_trees_give_the_per_tree_counts_of_no_border(segmented, tmp_path) -> None:
+    """2 m tiles put a border through every tree (trees at x = 1..5, rows at y = 0 and 2); one 50 m tile
+    cuts nothing: the per-tree counts, positions and rows are the same."""
+    from orchard_yield.count import run_count
+
+    ws, cloud, path = segmented
+    ws1 = tmp_path / "whole"
+    run_segment(ws1, SegmentOptions(), cloud=path, tile_options=TileOptions(tile_size=50.0, overlap=0.5),
+                predictor=OraclePredictor())  # fmt: skip
+    tables = []
+    for w in (ws, ws1):
+        run_count(w)
+        tables.append(pd.read_csv(w / "count" / "per_tree.csv"))
+    a, b = tables
+    assert len(a) == 10 and a["row"].nunique() == 2
+    for col in ("tree_id", "row", "n_fruits", "n_fruits_low", "n_fruits_high", "tree_source"):
+        assert a[col].tolist() == b[col].tolist(), col
+    assert np.allclose(a[["x", "y"]], b[["x", "y"]], atol=1e-6)
+    assert (a["n_fruits"] == 10).all()  # every apple of the scene on its own tree
+    for name in ("trees.parquet", "rows.parquet"):
+        assert (ws / "segment" / name).read_bytes() == (ws1 / "segment" / name).read_bytes()
+
+
+def test_tree_map_fixes_the_trees_and_their_ids(segmented, tmp_path) -> None:
+    from orchard_yield.count import run_count
+
+    ws, cloud, path = segmented
+    off = np.array([360000.0, 5600010.0])
+    ids = [501, 502, 503, 504, 505, 601, 602, 603, 604, 605]
+    xy = [(x, y) for y in (0.0, 2.0) for x in (1.0, 2.0, 3.0, 4.0, 5.0)]
+    tm = tmp_path / "trees.csv"
+    tm.write_text("x,y,tree_id\n" + "".join(f"{x + off[0] + 0.03},{y + off[1] - 0.02},{i}\n" for (x, y), i in zip(xy, ids)))
+    w = tmp_path / "mapped"
+    run_segment(w, SegmentOptions(tree_map=str(tm)), cloud=path, tile_options=TILES, predictor=OraclePredictor())
+    run_count(w)
+    pt = pd.read_csv(w / "count" / "per_tree.csv")
+    assert sorted(pt["tree_id"]) == ids and (pt["tree_source"] == "map").all()
+    assert (pt["n_fruits"] == 10).all()
+    lab = read_cloud(w / "segment" / "labeled.ply").fields["tree"]
+    assert set(np.unique(lab[lab > 0]).tolist()) == set(ids)  # the labeled cloud carries the map's ids
+    m = json.loads((w / "segment" / "manifest.json").read_text())
+    assert "tree_map" in m["inputs"]
+
+
+def test_bad_tree_map_is_one_line_exit_2(segmented, tmp_path) -> None:
+    from conftest import run_cli
+
+    ws, *_ = segmented
+    before = (ws / "segment" / "manifest.json").read_bytes()
+    for text, msg in (("x,y,tree_id\n1,2,7\n3,4,7\n", "duplicate tree_id 7"), ("x,y\n0,0\n", "none of its 1 trees")):
+        bad = tmp_path / "map.csv"
+        bad.write_text(text)
+        r = run_cli("segment", "-w", ws, "--tree-map", bad)
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = run_cli("segment", "-w", ws, "--tree-map", tmp_path / "nope.csv")
+    assert r.returncode == 2 and "does not exist" in r.stderr
+    assert (ws / "segment" / "manifest.json").read_bytes() == before
+
+
 def test_laz_and_instances_table(segmented) -> None:
     import laspy
 

@@ -60,6 +60,18 @@ def test_every_point_in_one_core_and_overlap_shared(tmp_path, cloud_file):
     assert all_hits.max() <= 4 and (all_hits > 1).mean() > 0.1
 
 
+@pytest.mark.parametrize("span, expect", [((10.0, 6.0), (1, 1)), ((19.9, 3.0), (1, 1)), ((20.1, 3.0), (2, 1)),
+                                          ((50.0, 33.0), (4, 3))])  # fmt: skip
+def test_grid_is_centred_and_a_cloud_that_fits_is_one_tile(span, expect):
+    from orchard_yield.tiling import plan_grid
+
+    lo = np.array([-3.3, 5_620_000.7])  # anywhere: the old grid at multiples of 8 m cut a 6 m cloud here in 4
+    g = plan_grid(lo, lo + span, TileOptions())
+    assert (g.nx, g.ny) == expect
+    centre = g.origin + np.array([g.nx, g.ny]) * g.tile_size / 2
+    assert np.allclose(centre, lo + np.array(span) / 2)
+
+
 def test_rerun_is_skipped_and_option_change_reruns(tmp_path, cloud_file):
     ws = tmp_path / "ws"
     r1 = run_cli("tile", cloud_file, "-w", ws, "--tile-size", "6")
