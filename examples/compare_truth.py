@@ -79,10 +79,19 @@ def main(ws: Path) -> None:
             "kg found": round(float(found["yield_kg"]), 1) if found is not None else 0.0,
         })  # fmt: skip
     print(pd.DataFrame(rows).to_string(index=False))
-    extra = len(pt) - len(match)
-    rows_found = pt["row"].nunique() if len(pt) else 0
-    print(f"\ntrees: {len(match)} of {len(truth)} true trees found, {extra} extra; {rows_found} row(s) found "
-          f"(the example has 1); trunk positions mapped with the photos' GPS (scale {s:.3f})")  # fmt: skip
+    # the photos also see the neighbouring rows and the row's continuation (trees without truth): compare
+    # inside the labelled trees' strip (their row ± 1 m, first to last trunk ± half a spacing)
+    u = (tb[-1, :2] - tb[0, :2]) / np.linalg.norm(tb[-1, :2] - tb[0, :2])
+    rel = pt[["x", "y"]].to_numpy(float) - tb[0, :2] if len(pt) else np.zeros((0, 2))
+    along, across = rel @ u, rel @ np.array([-u[1], u[0]])
+    length = float((tb[-1, :2] - tb[0, :2]) @ u)
+    inside = (along >= -spacing / 2) & (along <= length + spacing / 2) & (np.abs(across) <= 1.0)
+    rows_in = pt.loc[inside, "row"].nunique() if len(pt) else 0
+    print(f"\nin the labelled strip: {int(inside.sum())} trees in {rows_in} row(s) found, the example has "
+          f"{len(truth)} in 1; {len(match)} of them matched a true trunk within half a spacing")
+    print(f"whole cloud: {len(pt)} trees in {pt['row'].nunique() if len(pt) else 0} rows (the photos see the "
+          f"neighbouring rows and the row's continuation, which have no truth); true trunks mapped into the "
+          f"cloud with the photos' GPS (similarity scale {s:.3f})")  # fmt: skip
 
 
 if __name__ == "__main__":

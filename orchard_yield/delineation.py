@@ -242,9 +242,11 @@ def fits_comb(pos: np.ndarray, w: np.ndarray, spacing: float) -> np.ndarray:
 
 def row_tree_positions(
     trunk_s: np.ndarray, trunk_w: np.ndarray, veg_s: np.ndarray, veg_w: np.ndarray, spacing: float,
-    s_lo: float, s_hi: float,
+    s_lo: float, s_hi: float, tops: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-    """Tree positions along one row: (s, source, trunk weight) — see the module docstring."""
+    """Tree positions along one row: (s, source, trunk weight) — see the module docstring. ``tops``
+    (crown tops along the row, :func:`crown_tops`) place trees that no trunk shows: a tree filled in by
+    the spacing moves to a crown top within 0.35 spacing, and a row without trunks starts from them."""
     from scipy.signal import find_peaks
 
     lo = min(s_lo, float(trunk_s.min(initial=s_lo))) - spacing
@@ -254,7 +256,10 @@ def row_tree_positions(
     keep = fits_comb(pos, wt, spacing)
     pos, wt, cnt = pos[keep], wt[keep], cnt[keep]
     src = np.where(cnt > 1, "trunks_merged", "trunk").astype(object)
-    if len(pos) == 0:  # no trunk: canopy density peaks at the spacing
+    if len(pos) == 0 and tops is not None and len(tops) >= 2:  # no trunk: the crowns' tops
+        pos, wt = np.asarray(tops, float), np.zeros(len(tops))
+        src = np.full(len(pos), "canopy", dtype=object)
+    if len(pos) == 0:  # no trunk, no tops: canopy density peaks at the spacing
         pk, _ = find_peaks(prof, distance=max(1, int(0.7 * spacing / DENSITY_BIN)), height=0.2 * max(prof.max(), 1e-9))
         if len(pk) == 0:
             if prof.max() <= 0:
@@ -278,26 +283,61 @@ def row_tree_positions(
         new_w.append(np.array([wb]))
     pos, src, wt = np.concatenate(new_s), np.concatenate(new_src), np.concatenate(new_w)
     # the row's ends: continue by the spacing while the tree matter does
+    def snap(x: float) -> float:  # to a crown top near the spacing's guess: no drift along a long row end
+        if tops is None or not len(tops):
+            return x
+        j = int(np.argmin(np.abs(tops - x)))
+        return float(tops[j]) if abs(tops[j] - x) <= 0.35 * spacing else x
+
     ext_lo, ext_hi = [], []
-    x = pos[0] - spacing
+    x = snap(pos[0] - spacing)
     while x >= s_lo - 0.25 * spacing and _has_matter(prof, p0, np.array([x]), 0.4)[0]:
         ext_lo.append(x)
-        x -= spacing
-    x = pos[-1] + spacing
+        x = snap(x - spacing)
+    x = snap(pos[-1] + spacing)
     while x <= s_hi + 0.25 * spacing and _has_matter(prof, p0, np.array([x]), 0.4)[0]:
         ext_hi.append(x)
-        x += spacing
+        x = snap(x + spacing)
     pos = np.r_[ext_lo[::-1], pos, ext_hi]
     src = np.r_[np.full(len(ext_lo), "spacing", dtype=object), src, np.full(len(ext_hi), "spacing", dtype=object)]
     wt = np.r_[np.zeros(len(ext_lo)), wt, np.zeros(len(ext_hi))]
+    if tops is not None and len(tops):
+        for i in np.flatnonzero(src == "spacing"):
+            pos[i] = snap(pos[i])
+        order = np.argsort(pos, kind="stable")
+        pos, src, wt = pos[order], src[order], wt[order]
     return pos, src, wt
+
+
+def crown_tops(s: np.ndarray, top: np.ndarray, spacing: float, bin_m: float = 0.05) -> np.ndarray:
+    """Along-row positions of crown tops (a central leader is the tree's highest point): peaks of the
+    row's height profile (highest point per 5 cm, smoothed over 10 cm), at least half a spacing apart
+    and 5 cm above their surroundings."""
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.signal import find_peaks
+
+    ok = np.isfinite(top)
+    if ok.sum() < 10:
+        return np.zeros(0)
+    s, top = s[ok], top[ok]
+    lo = float(s.min())
+    b = ((s - lo) / bin_m).astype(np.int64)
+    prof = np.full(int(b.max()) + 1, -np.inf)
+    np.maximum.at(prof, b, top)
+    fill = np.isfinite(prof)
+    prof[~fill] = float(prof[fill].min())
+    sm = gaussian_filter1d(prof, 2.0)
+    pk, _ = find_peaks(sm, distance=max(1, int(0.5 * spacing / bin_m)), prominence=0.05)
+    return lo + (pk + 0.5) * bin_m
 
 
 def delineate(
     trunk_xy: np.ndarray, trunk_points: np.ndarray, veg_xy: np.ndarray, veg_w: np.ndarray | None = None,
     tree_spacing: float | None = None, row_spacing: float | None = None, max_across: float | None = None,
+    veg_top: np.ndarray | None = None,
 ) -> Delineation:  # fmt: skip
-    """Rows and tree positions from trunk instances (base XY, point counts) and tree matter positions."""
+    """Rows and tree positions from trunk instances (base XY, point counts) and tree matter positions
+    (``veg_top``: the highest point per position, for the crowns' tops)."""
     trunk_xy = np.asarray(trunk_xy, dtype=np.float64).reshape(-1, 2)
     trunk_points = np.asarray(trunk_points, dtype=np.float64).reshape(-1)
     veg_xy = np.asarray(veg_xy, dtype=np.float64).reshape(-1, 2)
@@ -348,8 +388,9 @@ def delineate(
         if tree_spacing is None and len(row_gaps[ri]) >= 3:  # a row with enough trunks keeps its own spacing
             own = spacing_from_gaps(row_gaps[ri])
             sp = own if own and 0.7 * spacing <= own <= 1.4 * spacing else spacing
+        top = None if veg_top is None else crown_tops(vs[vm], np.asarray(veg_top)[vm], sp)
         pos, src, wt = row_tree_positions(ts[tm], trunk_points[tm], vs[vm], veg_w[vm], sp,
-                                          line.s_min, line.s_max)  # fmt: skip
+                                          line.s_min, line.s_max, top)  # fmt: skip
         if len(pos) >= 2:
             row_spacing_of[line.row] = float(np.median(np.diff(pos)))
         rows.append(np.full(len(pos), line.row, np.int32))
@@ -519,6 +560,14 @@ class CloudTrees:
     base_z: np.ndarray  # (t,) absolute trunk base z per tree (NaN without a trunk)
 
 
+def _voxel_top(ij: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(unique voxel XY indices, points per voxel, highest z per voxel) of one chunk."""
+    u, inv, c = np.unique(ij, axis=0, return_inverse=True, return_counts=True)
+    top = np.full(len(u), -np.inf)
+    np.maximum.at(top, inv.reshape(-1), z)
+    return u, c.astype(np.float64), top
+
+
 def _instance_groups(inst: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     order = np.argsort(inst, kind="stable")
     u, start = np.unique(inst[order], return_index=True)
@@ -528,11 +577,13 @@ def _instance_groups(inst: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
 def delineate_cloud(
     semantic, instance, xyz, n: int, chunk: int = 2_000_000, tree_spacing: float | None = None,
     row_spacing: float | None = None, tree_map: tuple[np.ndarray, np.ndarray] | None = None,
+    learnt_tree=None, vote_below: float = 0.8,
 ) -> CloudTrees:  # fmt: skip
     """Delineate the trees of a stitched labeled cloud (per-point arrays or memmaps of ``n``).
 
-    ``tree_map`` is (absolute XY, IDs) from :func:`read_tree_map`. Reads the arrays in chunks: memory is
-    the fruit and trunk points plus one canopy voxel per 10 cm."""
+    ``tree_map`` is (absolute XY, IDs) from :func:`read_tree_map`. ``learnt_tree`` (per point, the
+    network's stitched tree clusters) votes for fruit near a cell border (:func:`vote`). Reads the
+    arrays in chunks: memory is the fruit and trunk points plus one canopy voxel per 10 cm."""
     from .labels import APPLE, CANOPY, TRUNK
 
     sel_idx, vox = [], []
@@ -548,13 +599,15 @@ def delineate_cloud(
         sel_idx.append(np.flatnonzero(th) + s)
         cm = ok & (sem == CANOPY)
         if cm.any():
-            vox.append(np.floor((x[cm, :2] - frame) / VEG_VOXEL).astype(np.int64))
+            vox.append(_voxel_top(np.floor((x[cm, :2] - frame) / VEG_VOXEL).astype(np.int64), x[cm, 2]))
     frame = np.zeros(2) if frame is None else frame
     idx = np.concatenate(sel_idx) if sel_idx else np.zeros(0, np.int64)
     p_xyz = np.asarray(xyz[idx]) if len(idx) else np.zeros((0, 3))
     p_sem = np.asarray(semantic[idx]) if len(idx) else np.zeros(0, np.int32)
     p_inst = np.asarray(instance[idx]).astype(np.int64) if len(idx) else np.zeros(0, np.int64)
+    p_learnt = np.asarray(learnt_tree[idx]).astype(np.int64) if learnt_tree is not None and len(idx) else None
     ids, groups = _instance_groups(p_inst) if len(idx) else (np.zeros(0, np.int64), [])
+    apple_learnt = []
     trunk_xy, trunk_n, trunk_z, trunk_ids, apple_xy, apple_ids = [], [], [], [], [], []
     for iid, g in zip(ids.tolist(), groups):
         pts = p_xyz[g]
@@ -568,25 +621,36 @@ def delineate_cloud(
         else:
             apple_xy.append(pts[:, :2].mean(axis=0) - frame)
             apple_ids.append(iid)
+            if p_learnt is not None:
+                lt = p_learnt[g][p_learnt[g] > 0]
+                apple_learnt.append(int(np.bincount(lt).argmax()) if len(lt) else 0)
     trunk_xy = np.array(trunk_xy).reshape(-1, 2)
     apple_xy = np.array(apple_xy).reshape(-1, 2)
     if vox:
-        u, c = np.unique(np.concatenate(vox), axis=0, return_counts=True)
-        veg_xy, veg_w = (u + 0.5) * VEG_VOXEL, c.astype(np.float64)
+        ij = np.concatenate([v[0] for v in vox])
+        u, inv = np.unique(ij, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        veg_w = np.bincount(inv, weights=np.concatenate([v[1] for v in vox]), minlength=len(u))
+        veg_top = np.full(len(u), -np.inf)
+        np.maximum.at(veg_top, inv, np.concatenate([v[2] for v in vox]))
+        veg_xy = (u + 0.5) * VEG_VOXEL
     else:
-        veg_xy, veg_w = np.zeros((0, 2)), np.zeros(0)
+        veg_xy, veg_w, veg_top = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
     # fruit is tree matter too (a canopy voxel's worth each)
     veg_xy = np.r_[veg_xy, apple_xy]
     veg_w = np.r_[veg_w, np.full(len(apple_xy), float(np.median(veg_w)) if len(veg_w) else 1.0)]
+    veg_top = np.r_[veg_top, np.full(len(apple_xy), -np.inf)]
     if tree_map is not None:
         d = delineate_from_map(tree_map[0] - frame, tree_map[1], veg_xy, row_spacing)
     else:
-        d = delineate(trunk_xy, np.array(trunk_n), veg_xy, veg_w, tree_spacing, row_spacing)
+        d = delineate(trunk_xy, np.array(trunk_n), veg_xy, veg_w, tree_spacing, row_spacing, veg_top=veg_top)
     d.frame = frame
     # trunks and fruit → trees
     inst_tree: dict[int, tuple[int, float, float, int]] = {}
     for xy, iids in ((trunk_xy, trunk_ids), (apple_xy, apple_ids)):
         tid, p, bd, other = d.assign(xy)
+        if iids is apple_ids and p_learnt is not None and len(iids):
+            tid, p, other = vote(tid, p, other, np.array(apple_learnt), vote_below)
         for k, iid in enumerate(iids):
             inst_tree[int(iid)] = (int(tid[k]), float(p[k]), float(bd[k]), int(other[k]))
     base_z = np.full(d.n, np.nan)
@@ -602,6 +666,31 @@ def delineate_cloud(
                              if t > 0], minlength=d.n) if (tid > 0).any() else np.zeros(d.n)  # fmt: skip
         d.trunk_points = counts.astype(np.int64)
     return CloudTrees(d, inst_tree, base_z)
+
+
+def vote(tid: np.ndarray, p: np.ndarray, other: np.ndarray, learnt: np.ndarray, below: float = 0.8):
+    """The network's tree clusters as a vote for fruit near a cell border (p < ``below``).
+
+    A learnt cluster speaks for the delineated tree that most of its confident fruit (p ≥ ``below``)
+    are on. An uncertain fruit whose cluster speaks for the tree across its border moves there; its
+    confidence becomes the cluster's agreement (the fraction of its confident fruit on that tree),
+    and the tree it left becomes ``other``. Fruit without a cluster, or clusters without confident
+    fruit, keep the partition's answer."""
+    tid, p, other = tid.copy(), p.copy(), other.copy()
+    conf = (p >= below) & (learnt > 0) & (tid > 0)
+    if not conf.any():
+        return tid, p, other
+    pairs, cnt = np.unique(np.stack([learnt[conf], tid[conf]], 1), axis=0, return_counts=True)
+    best: dict[int, tuple[int, int, int]] = {}  # cluster → (tree, votes, total)
+    for (c, t), k in zip(pairs.tolist(), cnt.tolist()):
+        b = best.get(c, (0, 0, 0))
+        best[c] = (t, k, b[2] + k) if k > b[1] else (b[0], b[1], b[2] + k)
+    for i in np.flatnonzero(~conf & (learnt > 0) & (tid > 0) & (other > 0)):
+        b = best.get(int(learnt[i]))
+        if b and b[0] == other[i] and b[1] / b[2] > 0.5:
+            tid[i], other[i] = other[i], tid[i]
+            p[i] = max(0.5, b[1] / b[2])
+    return tid, p, other
 
 
 def write_tree_field(tree_out, semantic, instance, n: int, instance_tree: dict, chunk: int = 2_000_000) -> None:

@@ -60,13 +60,15 @@ class SegmentOptions(BaseModel):
     tree_spacing: float | None = Field(None, gt=0.2, le=20, description="in-row tree spacing (m); estimated when None")
     row_spacing: float | None = Field(None, gt=0.5, le=50, description="distance between rows (m); estimated when None")
     tree_map: str | None = Field(None, description="grower's tree map (CSV x,y[,tree_id] or GeoJSON), hashed as an input")
+    tree_vote: bool = Field(True, description="the network's tree clusters vote for fruit near a tree border")
     chunk_points: int = Field(2_000_000, ge=1000, description="rows per chunk when writing outputs")
 
     def key_options(self, device: str) -> dict[str, Any]:
         """The options that decide the output bytes (the model file is an input, hashed)."""
         return {"device": device, "threads": self.threads, "min_overlap": self.min_overlap,
                 "min_shared_points": self.min_shared_points, "preview_points": self.preview_points,
-                "tree_spacing": self.tree_spacing, "row_spacing": self.row_spacing}  # fmt: skip
+                "tree_spacing": self.tree_spacing, "row_spacing": self.row_spacing,
+                "tree_vote": self.tree_vote}  # fmt: skip
 
 
 # ============================================================================ predictors
@@ -549,7 +551,7 @@ def write_delineation(d: Path, semantic, instance, tree_out, xyz, n: int, opts: 
 
     opts = opts or SegmentOptions()
     ct = delineate_cloud(semantic, instance, xyz, n, opts.chunk_points, opts.tree_spacing, opts.row_spacing,
-                         tree_map)  # fmt: skip
+                         tree_map, learnt_tree=tree_out if opts.tree_vote else None)  # fmt: skip
     write_tree_field(tree_out, semantic, instance, n, ct.instance_tree, opts.chunk_points)
     trees_df, rows_df = ct.delineation.tables()
     trees_df.insert(4, "z", ct.base_z)
