@@ -243,6 +243,9 @@ def segment(
     tree_map: Annotated[
         Path | None, typer.Option(help="Grower's tree map: CSV x,y[,tree_id] or GeoJSON points (cloud coordinates).")
     ] = None,
+    tree_vote: Annotated[
+        bool, typer.Option("--tree-vote/--no-tree-vote", help="The network's tree clusters vote near tree borders.")
+    ] = True,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
@@ -255,7 +258,7 @@ def segment(
     try:
         opts = SegmentOptions(model=str(model) if model else None, workers=workers, threads=threads, device=device,
                               tree_spacing=tree_spacing, row_spacing=row_spacing,
-                              tree_map=str(tree_map) if tree_map else None)  # fmt: skip
+                              tree_map=str(tree_map) if tree_map else None, tree_vote=tree_vote)  # fmt: skip
     except ValidationError as exc:
         err = exc.errors()[0]
         _fail(f"--{err['loc'][0]}: {err['msg']} (got {err.get('input')!r})", 2)
