@@ -25,6 +25,9 @@ def _as_field(values: np.ndarray, n: int, name: str) -> np.ndarray:
             return arr.astype(np.int32)
         return arr if arr.dtype == np.float64 else arr.astype(np.float32)  # float64 keeps e.g. GPS time
     if np.issubdtype(arr.dtype, np.integer) or arr.dtype == np.bool_:
+        if arr.dtype.itemsize >= 4 and arr.dtype != np.int32 and arr.size:
+            if int(arr.max()) >= 2**31 or int(arr.min()) < -(2**31):  # uint32/64-bit ids: no silent wrap
+                return arr.astype(np.float64)
         return arr.astype(np.int32)
     raise InputError(f"field '{name}' has unsupported dtype {arr.dtype}")
 

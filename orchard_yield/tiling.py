@@ -106,24 +106,23 @@ def _spill_dtype(fields: list[str], has_rgb: bool) -> np.dtype:
 
 
 def _scan_las_header(path: Path) -> dict | None:
-    """LAS/LAZ headers hold count and bounds, and LAS coordinates cannot be NaN: no decompression pass."""
+    """LAS/LAZ headers hold count and bounds, and LAS coordinates cannot be NaN: no decompression pass.
+    The fields are the ones ``io.las.iter_las`` yields for this point format (same helper)."""
     import laspy
 
-    from .io.las import _STANDARD, las_point_count
+    from .io.las import check_scales, las_fields, las_point_count
 
     n = las_point_count(path)
     with laspy.open(path) as r:
         h = r.header
+        check_scales(path, h)
         lo, hi = np.asarray(h.mins, float), np.asarray(h.maxs, float)
         dims = set(h.point_format.dimension_names)
-        extra = [d for d in h.point_format.extra_dimension_names if d not in _STANDARD]
-        floats = sorted(d for d in extra if np.issubdtype(h.point_format.dimension_by_name(d).dtype, np.floating))
+        layout, floats = las_fields(h.point_format)
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi >= lo)):
         return None
-    if "semantic" not in extra and "classification" in dims:
-        extra = extra + ["classification"]
-    return {"points": n, "non_finite": 0, "min": lo.tolist(), "max": hi.tolist(), "fields": extra,
-            "float_fields": floats, "has_rgb": {"red", "green", "blue"} <= dims, "from_header": True}  # fmt: skip
+    return {"points": n, "non_finite": 0, "min": lo.tolist(), "max": hi.tolist(), "fields": [f for f, _, _ in layout],
+            "float_fields": sorted(floats), "has_rgb": {"red", "green", "blue"} <= dims, "from_header": True}  # fmt: skip
 
 
 def _scan(path: Path, chunk: int) -> dict:

@@ -190,6 +190,93 @@ def zero_byte_laz(d: Path) -> Path:
     return p
 
 
+def write_laspy(path: Path, xyz: np.ndarray, point_format: int = 6, scales=(0.001, 0.001, 0.001),
+                offsets=None, classification: np.ndarray | None = None, extra: dict | None = None,
+                rgb: bool = False, version: str | None = None) -> Path:
+    """A LAS/LAZ written by laspy itself (not by orchard-yield), as other software writes them."""
+    import laspy
+
+    h = laspy.LasHeader(point_format=point_format, version=version or ("1.4" if point_format >= 6 else "1.2"))
+    h.scales = np.asarray(scales, float)
+    h.offsets = np.floor(xyz.min(axis=0)) if offsets is None else np.asarray(offsets, float)
+    extra = extra or {}
+    params = []
+    for name, (arr, kw) in extra.items():
+        params.append(laspy.ExtraBytesParams(name=name, type=kw.get("type", arr.dtype), scales=kw.get("scales"),
+                                             offsets=kw.get("offsets")))  # fmt: skip
+    if params:
+        h.add_extra_dims(params)
+    las = laspy.LasData(h)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if classification is not None:
+        las.classification = classification
+    if rgb:
+        rng = np.random.default_rng(4)
+        c = rng.integers(0, 65536, (len(xyz), 3))
+        las.red, las.green, las.blue = c[:, 0], c[:, 1], c[:, 2]
+    for name, (arr, _) in extra.items():
+        las[name] = arr
+    las.write(path)
+    return path
+
+
+def _orchard_xyz(n: int = 3000, seed: int = 0, base=(361234.0, 5621987.0, 112.0)) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.random((n, 3)) * [6.0, 4.0, 3.0] + np.asarray(base)
+
+
+def las14_format(fmt: int, ext: str = "laz"):
+    """LAS 1.4 point format ``fmt`` (6-10) with classification all zero, as TLS/MLS exports come."""
+
+    def build(d: Path) -> Path:
+        xyz = _orchard_xyz(3000, seed=fmt)
+        return write_laspy(d / f"las14_fmt{fmt}.{ext}", xyz, fmt, rgb=fmt in (7, 8, 10),
+                           classification=np.zeros(len(xyz), np.uint8))  # fmt: skip
+
+    return build
+
+
+def las_classification_half_zero(d: Path) -> Path:
+    """Classes only in the second half of the points: chunks read one by one differ (the KeyError of #17)."""
+    xyz = _orchard_xyz(4000, seed=7)
+    cls = np.zeros(len(xyz), np.uint8)
+    cls[2000:] = 2
+    return write_laspy(d / "half_classified.laz", xyz, 6, classification=cls)
+
+
+def las_extra_bytes(d: Path) -> Path:
+    """Extra bytes of every kind: a 3-float array, a scaled uint16, a uint64 id above 2**31, a float64."""
+    xyz = _orchard_xyz(3000, seed=8)
+    n = len(xyz)
+    extra = {"normal": (np.tile(np.float32([0, 0, 1]), (n, 1)), {"type": "3f4"}),
+             "amplitude": (np.full(n, 7.3), {"type": np.uint16, "scales": np.array([0.1]), "offsets": np.array([5.0])}),
+             "gps_id": (np.full(n, 2**40 + 3, np.uint64), {}),
+             "Deviation": (np.linspace(0, 1, n), {"type": np.float64})}  # fmt: skip
+    return write_laspy(d / "extra_bytes.laz", xyz, 7, extra=extra, rgb=True)
+
+
+def las_huge_coordinates(d: Path) -> Path:
+    """Geocentric (ECEF) coordinates, millions of metres on every axis, 1 mm scale."""
+    return write_laspy(d / "huge_coords.laz", _orchard_xyz(3000, 9, (4_190_321.0, 171_234.0, 4_780_456.0)), 6)
+
+
+def las_odd_scales(d: Path) -> Path:
+    """Scales that are no power of ten and differ per axis, and a non-round offset."""
+    return write_laspy(d / "odd_scales.las", _orchard_xyz(3000, 10), 1, scales=(0.00025, 0.003, 0.0123),
+                       offsets=(361000.5, 5621000.25, 100.125))  # fmt: skip
+
+
+def las_zero_scale(d: Path) -> Path:
+    """A header whose X scale is 0 (every point would sit on the offset)."""
+    import struct
+
+    p = write_laspy(d / "zero_scale.las", _orchard_xyz(500, 11), 6)
+    raw = bytearray(p.read_bytes())
+    raw[131:139] = struct.pack("<d", 0.0)  # X scale factor
+    p.write_bytes(bytes(raw))
+    return p
+
+
 # ----------------------------------------------------------------------------- degenerate coordinates
 def all_nan(d: Path) -> Path:
     p = d / "all_nan.ply"
@@ -252,6 +339,7 @@ CLOUD_CASES: dict[str, tuple[Callable[[Path], Path], str]] = {
     "zero_byte_laz": (zero_byte_laz, "empty"),
     "all_nan_inf": (all_nan, "NaN/inf"),
     "coords_1e12": (coords_1e12, "coordinates look wrong"),
+    "las_zero_scale": (las_zero_scale, "scales"),
 }
 
 # valid but degenerate clouds: `tile` must succeed
@@ -259,6 +347,16 @@ DEGENERATE_CASES: dict[str, Callable[[Path], Path]] = {
     "all_one_voxel": all_one_voxel,
     "duplicate_points": duplicate_points,
     "one_point": one_point,
+}
+
+# LAS/LAZ as other software writes them (issue #17): `tile` must succeed and keep every field
+REAL_LAS_CASES: dict[str, Callable[[Path], Path]] = {
+    **{f"las14_fmt{f}": las14_format(f) for f in range(6, 11)},
+    "las14_fmt6_uncompressed": las14_format(6, "las"),
+    "classification_half_zero": las_classification_half_zero,
+    "extra_bytes": las_extra_bytes,
+    "huge_coordinates": las_huge_coordinates,
+    "odd_scales": las_odd_scales,
 }
 
 

@@ -176,3 +176,43 @@ def test_real_lidr_laz_with_extra_bytes():
     assert len(c) == 37657
     assert "treeID" in c.fields
     assert len(np.unique(c.fields["treeID"])) > 100
+
+
+def test_las14_extra_bytes_all_kinds_read_exactly(tmp_path):
+    """Array extra bytes split into _0.._2, scaled ones as floats, 64-bit ids kept (not wrapped)."""
+    import corpus
+    import laspy
+
+    p = corpus.las_extra_bytes(tmp_path)
+    c = read_cloud(p)
+    raw = laspy.read(p)
+    assert np.abs(c.absolute - np.stack([raw.x, raw.y, raw.z], axis=1)).max() < 1e-9
+    assert np.array_equal(c.fields["normal_2"], np.ones(len(c)))
+    assert np.allclose(c.fields["amplitude"], 7.3)
+    assert c.fields["gps_id"].dtype == np.float64 and c.fields["gps_id"][0] == 2**40 + 3
+    assert np.allclose(c.fields["Deviation"], np.linspace(0, 1, len(c)), atol=1e-6)
+    assert np.array_equal(c.fields["classification"], np.zeros(len(c)))
+    assert c.rgb is not None and c.rgb.max() > 200  # 16-bit colours scaled to 8 bits
+
+
+def test_las_fields_same_in_every_chunk(tmp_path):
+    """The field set is decided per file, not per chunk (#17: an all-zero chunk lost `classification`)."""
+    import corpus
+
+    p = corpus.las_classification_half_zero(tmp_path)
+    chunks = list(iter_cloud(p, chunk_points=1000))
+    assert [sorted(ch.fields) for ch in chunks] == [["classification"]] * 4
+    assert chunks[0].fields["classification"].max() == 0 and chunks[-1].fields["classification"].min() == 2
+
+
+@pytest.mark.parametrize("case", ["huge_coordinates", "odd_scales"])
+def test_huge_coordinates_and_odd_scales_to_the_scale_step(tmp_path, case):
+    import corpus
+    import laspy
+
+    p = corpus.REAL_LAS_CASES[case](tmp_path)
+    c = read_cloud(p)
+    raw = laspy.read(p)
+    want = np.stack([raw.x, raw.y, raw.z], axis=1)
+    assert np.abs(c.absolute - want).max() < 1e-6
+    assert np.abs(c.xyz).max() < 1e4  # local coordinates stay small: float32 keeps millimetres

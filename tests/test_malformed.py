@@ -285,3 +285,29 @@ def test_from_absolute_with_some_inf_rows_keeps_the_finite_ones():
     xyz[0] = [np.nan, np.inf, -np.inf]
     c = PointCloud.from_absolute(xyz)
     assert np.isfinite(c.absolute[1:]).all()
+
+
+@pytest.mark.parametrize("case", sorted(corpus.REAL_LAS_CASES))
+def test_real_world_las_variants_tile_with_their_fields(case, bad_dir, tmp_path):
+    """LAS 1.4 formats 6-10, all-zero classification, extra bytes, huge coordinates, odd scales (#17):
+    `tile` succeeds, read in small chunks, and every point keeps its fields and coordinates."""
+    from orchard_yield.io import read_cloud
+    from orchard_yield.tiling import load_tile
+
+    p = corpus.REAL_LAS_CASES[case](bad_dir)
+    ws = tmp_path / "ws"
+    code, out = _invoke("tile", p, "-w", ws, *TILE, "--chunk-points", "1000")
+    assert code == 0, (case, out)
+    info = json.loads((ws / "tile" / "cloud.json").read_text())
+    src = read_cloud(p)
+    assert info["points"] == len(src) and "classification" in info["fields"]
+    assert set(info["fields"]) == set(src.fields)
+    got_xyz = np.zeros((len(src), 3))
+    got_cls = np.full(len(src), -1)
+    for f in sorted((ws / "tile" / "tiles").glob("*.npz")):
+        t = load_tile(f)
+        core = t["border_distance"] >= 0
+        got_xyz[t["point_index"][core]] = (t["xyz"] + t["offset"])[core]
+        got_cls[t["point_index"][core]] = t["field_classification"][core]
+    assert np.abs(got_xyz - src.absolute).max() < 1e-6
+    assert np.array_equal(got_cls, src.fields["classification"])

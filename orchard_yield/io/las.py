@@ -134,7 +134,41 @@ def _check_chunk_table(path: Path, start: int, n_points: int) -> None:
             raise bad
 
 
-def _points_to_cloud(points, offset: np.ndarray, extra_names: list[str], has_rgb: bool) -> PointCloud:
+def las_fields(point_format) -> tuple[list[tuple[str, str, int | None]], list[str]]:
+    """The fields a LAS/LAZ point format yields, decided once per file (every chunk has the same ones):
+    ([(field name, LAS dimension, component or None)], [names of float fields]).
+
+    Extra bytes become fields; an array extra byte (e.g. ``normal`` of 3 floats) becomes ``normal_0`` …;
+    scaled extra bytes and integers that may not fit int32 (uint32, 64-bit) are float fields. The ASPRS
+    ``classification`` is a field whenever there is no ``semantic`` extra byte, also when all zero."""
+    layout: list[tuple[str, str, int | None]] = []
+    floats: list[str] = []
+    extra = [d for d in point_format.extra_dimension_names if d not in _STANDARD]
+    for name in extra:
+        dim = point_format.dimension_by_name(name)
+        comps = int(getattr(dim, "num_elements", 1) or 1)
+        dt = np.dtype(dim.dtype).base if dim.dtype is not None else np.dtype("u1")
+        is_float = (dt.kind == "f" or getattr(dim, "is_scaled", False)
+                    or (dt.kind in "iu" and (dt.itemsize > 4 or dt == np.uint32)))  # fmt: skip
+        for k in range(comps) if comps > 1 else [None]:
+            fname = name if k is None else f"{name}_{k}"
+            layout.append((fname, name, k))
+            if is_float:
+                floats.append(fname)
+    if "semantic" not in extra and "classification" in set(point_format.dimension_names):
+        layout.append(("classification", "classification", None))
+    return layout, floats
+
+
+def check_scales(path: Path, header) -> None:
+    """Scales and offsets must be finite and scales non-zero (a zero scale puts every point at the offset)."""
+    sc, off = np.asarray(header.scales, float), np.asarray(header.offsets, float)
+    if not (np.all(np.isfinite(sc)) and np.all(sc != 0) and np.all(np.isfinite(off))):
+        raise InputError(f"{path} has unusable coordinate scales {sc.tolist()} / offsets {off.tolist()} in its header",
+                         "export the cloud again")  # fmt: skip
+
+
+def _points_to_cloud(points, offset: np.ndarray, layout: list[tuple[str, str, int | None]], has_rgb: bool) -> PointCloud:
     xyz = np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)], axis=1)
     rgb = None
     if has_rgb:
@@ -142,10 +176,10 @@ def _points_to_cloud(points, offset: np.ndarray, extra_names: list[str], has_rgb
         if cols.size and cols.max() > 255:
             cols = cols >> 8
         rgb = cols.astype(np.uint8)
-    fields = {name: np.asarray(points[name]) for name in extra_names}
-    cls = np.asarray(points.classification)
-    if "semantic" not in fields and cls.size and cls.any():
-        fields["classification"] = cls.astype(np.int32)
+    fields = {}
+    for name, dim, k in layout:
+        arr = np.asarray(points[dim])
+        fields[name] = arr if k is None else arr[:, k]
     return PointCloud(xyz - offset, offset, rgb, fields)
 
 
@@ -160,14 +194,15 @@ def iter_las(path: str | os.PathLike, chunk_points: int = 2_000_000) -> Iterator
     try:
         with laspy.open(path, laz_backend=backend) as reader:
             hdr = reader.header
+            check_scales(path, hdr)
             offset = np.where(np.abs(hdr.mins) > 1000.0, np.floor(hdr.mins), 0.0).astype(np.float64)
             dims = set(hdr.point_format.dimension_names)
             has_rgb = {"red", "green", "blue"} <= dims
-            extra = [d for d in hdr.point_format.extra_dimension_names if d not in _STANDARD]
+            layout, _ = las_fields(hdr.point_format)
             seen = 0
             for points in reader.chunk_iterator(chunk_points):
                 seen += len(points)
-                yield _points_to_cloud(points, offset, extra, has_rgb)
+                yield _points_to_cloud(points, offset, layout, has_rgb)
     except InputError:
         raise
     except Exception as exc:
