@@ -29,7 +29,7 @@ from .labels import APPLE, CANOPY, TRUNK
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: CRS in Parquet metadata and summary.json; GeoPackage/GeoJSON
 DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh as measured for apples
 
 
@@ -523,16 +523,23 @@ def run_count(
             per_tree, fruits, summary = count_trees(pts, opts, cal_path)
         d = run.dir
         outs: dict[str, Path] = {}
+        from .io import gis
+        from .io.crs import describe, read_crs
+
+        crs = read_crs(labeled)  # the input cloud's CRS, carried by tile → segment (io/crs.py)
+        summary["crs"] = None if crs is None else {k: crs[k] for k in ("name", "epsg", "source")}
+        summary["crs_note"] = describe(crs) if crs else gis.NO_CRS_NOTE
         with run.timed("write"):
             if opts.per_tree:
-                write_table(per_tree, d / "per_tree.parquet")
+                gis.write_parquet(per_tree, d / "per_tree.parquet", crs)
                 write_table(per_tree, d / "per_tree.csv")
                 outs.update(per_tree=d / "per_tree.parquet", per_tree_csv=d / "per_tree.csv")
             else:
                 for stale in ("per_tree.parquet", "per_tree.csv"):
                     (d / stale).unlink(missing_ok=True)
-            write_table(fruits, d / "fruits.parquet")
+            gis.write_parquet(fruits, d / "fruits.parquet", crs)
             write_table(fruits, d / "fruits.csv")
+            outs.update(gis.export_count(d, per_tree if opts.per_tree else None, fruits, summary, crs))
             atomic_write_json(d / "summary.json", summary)
         outs.update(fruits=d / "fruits.parquet", fruits_csv=d / "fruits.csv", summary=d / "summary.json")
         run.counts.update(trees=summary["trees"], fruits=summary["fruits"], orphans=summary["orphans"],

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from .tiling import TileOptions
 
 STAGE = "segment"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: the CRS in labeled.ply/.laz and instances.parquet; header from io.las
 UNIT_FIELDS = ("point_index", "border_distance", "semantic", "confidence", "instance", "tree")
 PHASES = ("load", "voxelize", "network", "clustering", "stitching", "write")
 
@@ -226,14 +226,12 @@ class _PlyStream:
 
     _PLY = {"f8": "double", "f4": "float", "i4": "int", "u1": "uchar"}
 
-    def __init__(self, fh, n: int, desc: list[tuple[str, str]]) -> None:
+    def __init__(self, fh, n: int, desc: list[tuple[str, str]], crs: dict | None = None) -> None:
+        from .io.crs import ply_comments
+
         self.dtype = np.dtype([(a, "<" + t) for a, t in desc])
-        lines = [
-            "ply",
-            "format binary_little_endian 1.0",
-            "comment orchard-yield segment",
-            f"element vertex {n}",
-        ]
+        lines = ["ply", "format binary_little_endian 1.0", "comment orchard-yield segment"]
+        lines += [f"comment {c}" for c in ply_comments(crs)] + [f"element vertex {n}"]
         lines += [f"property {self._PLY[t]} {a}" for a, t in desc] + ["end_header"]
         fh.write(("\n".join(lines) + "\n").encode("ascii"))
         self.fh = fh
@@ -263,23 +261,12 @@ def instance_colors(ids: np.ndarray) -> np.ndarray:
     return rgb
 
 
-def _las_header(lo: np.ndarray, hi: np.ndarray, has_rgb: bool):
-    """LAS 1.4 point format 7 header as ``io.las.write_las`` makes it (0.1 mm, labels as extra bytes)."""
-    import datetime
+def _las_header(lo: np.ndarray, hi: np.ndarray, crs: dict | None = None):
+    """The header ``io.las.write_las`` makes (0.1 mm, labels as extra bytes, the input's CRS)."""
+    from .io.las import make_header
 
-    import laspy
-
-    header = laspy.LasHeader(point_format=7, version="1.4")
-    header.offsets = np.floor(lo)
-    header.scales = np.array([0.0001] * 3)
-    if np.any((hi - header.offsets) / header.scales > 2**31 - 1):
-        header.scales = np.array([0.001] * 3)
-    header.creation_date = datetime.date(2000, 1, 1)  # fixed: same inputs give the same bytes
-    header.add_extra_dims([laspy.ExtraBytesParams(name="semantic", type=np.int32),
-                           laspy.ExtraBytesParams(name="instance", type=np.int32),
-                           laspy.ExtraBytesParams(name="tree", type=np.int32),
-                           laspy.ExtraBytesParams(name="confidence", type=np.float32)])  # fmt: skip
-    return header
+    return make_header(lo, hi, [("semantic", np.int32), ("instance", np.int32), ("tree", np.int32),
+                                ("confidence", np.float32)], crs)  # fmt: skip
 
 
 def _chunks(n: int, size: int) -> Iterator[tuple[int, int]]:
@@ -498,7 +485,7 @@ def run_segment(
         run.timings["stitching"] = time.perf_counter() - t0
         with run.timed("write"):
             t0 = time.perf_counter()
-            outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts)
+            outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts, cloud_info.get("crs"))
             phase["write"] += time.perf_counter() - t0
         elapsed = time.perf_counter() - t_start
         pts_s = n_points / elapsed if elapsed > 0 else float("inf")
@@ -569,7 +556,7 @@ def _run_pool(workers, threads, todo, tile_files, units, metas, predictor, done)
 
 
 def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarray, rgb_mm: np.ndarray | None,
-                   opts: SegmentOptions) -> dict[str, Any]:  # fmt: skip
+                   opts: SegmentOptions, crs: dict | None = None) -> dict[str, Any]:  # fmt: skip
     """labeled.ply / .laz, previews and instances.parquet, streamed from the memmaps in chunks."""
     import laspy
 
@@ -597,7 +584,7 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
             is not None else []) + [("semantic", "i4"), ("instance", "i4"), ("tree", "i4"), ("confidence", "f4")]  # fmt: skip
     pdesc = [("x", "f8"), ("y", "f8"), ("z", "f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
              ("semantic", "i4"), ("instance", "i4"), ("tree", "i4")]  # fmt: skip
-    header = _las_header(lo, hi, rgb_mm is not None)
+    header = _las_header(lo, hi, crs)
     lut = np.ones(256, dtype=np.uint8)
     for k, v in LAS_CLASSIFICATION.items():
         lut[k] = v
@@ -610,8 +597,8 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
           atomic_path(paths["preview_semantic"]) as t_ps, atomic_path(paths["preview_instances"]) as t_pi,
           open(t_ply, "wb") as f_ply, open(t_ps, "wb") as f_ps, open(t_pi, "wb") as f_pi,
           laspy.open(t_laz, mode="w", header=header, do_compress=True) as w_laz):  # fmt: skip
-        ply = _PlyStream(f_ply, n, desc)
-        ps, pi = _PlyStream(f_ps, n_prev, pdesc), _PlyStream(f_pi, n_prev, pdesc)
+        ply = _PlyStream(f_ply, n, desc, crs)
+        ps, pi = _PlyStream(f_ps, n_prev, pdesc, crs), _PlyStream(f_pi, n_prev, pdesc, crs)
         for s, e in _chunks(n, chunk):
             cols = {"semantic": np.asarray(out["semantic"][s:e]), "instance": np.asarray(out["instance"][s:e]),
                     "tree": np.asarray(out["tree"][s:e]), "confidence": np.asarray(out["confidence"][s:e])}  # fmt: skip
@@ -651,6 +638,7 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
                          cat["semantic"].astype(np.int32), cat["tree"].astype(np.int32),
                          cat["confidence"].astype(np.float32), lambda rows: np.asarray(xyz_mm[rows]))  # fmt: skip
     paths["instances"] = d / "instances.parquet"
-    with atomic_path(paths["instances"]) as tmp:
-        df.to_parquet(tmp, index=False)
+    from .io.gis import write_parquet
+
+    write_parquet(df, paths["instances"], crs)
     return {**paths, "_table": df}

@@ -219,36 +219,41 @@ def read_las(path: str | os.PathLike) -> PointCloud:
     return chunks[0] if len(chunks) == 1 else PointCloud.concatenate(chunks)
 
 
-def _make_header(cloud: PointCloud, compress: bool):
+def make_header(lo: np.ndarray, hi: np.ndarray, extras: list[tuple[str, type]], crs: dict | None = None):
+    """The LAS 1.4 point format 7 header of every LAS/LAZ orchard-yield writes: offsets at the floor of
+    ``lo``, 0.1 mm scale (1 mm when the span would overflow int32), ``extras`` as extra bytes, the CRS as
+    a WKT VLR, a fixed creation date (same inputs, same bytes)."""
+    import datetime
+
     laspy = _laspy()
     header = laspy.LasHeader(point_format=7, version="1.4")
-    if len(cloud):
-        lo = cloud.absolute.min(axis=0)
-        header.offsets = np.floor(lo)
-    else:
-        header.offsets = np.floor(cloud.offset)
+    header.offsets = np.floor(np.asarray(lo, np.float64))
     header.scales = np.array([0.0001, 0.0001, 0.0001])  # 0.1 mm
-    extras = []
-    for name, arr in cloud.fields.items():
-        if name == "classification":
-            continue
-        dtype = np.int32 if np.issubdtype(arr.dtype, np.integer) else np.float32
-        extras.append(laspy.ExtraBytesParams(name=name, type=dtype))
+    if np.any((np.asarray(hi, np.float64) - header.offsets) / header.scales > 2**31 - 1):
+        header.scales = np.array([0.001, 0.001, 0.001])
+    header.creation_date = datetime.date(2000, 1, 1)
     if extras:
-        header.add_extra_dims(extras)
+        header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=dt) for name, dt in extras])
+    from .crs import add_to_las_header
+
+    add_to_las_header(header, crs)
     return header
 
 
-def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_000_000) -> None:
-    """Write ``cloud`` atomically as LAS or LAZ (by extension), absolute coordinates at 0.1 mm."""
+def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_000_000, crs: dict | None = None) -> None:
+    """Write ``cloud`` atomically as LAS or LAZ (by extension), absolute coordinates at 0.1 mm, ``crs``
+    (an ``io.crs`` record) as a WKT VLR."""
     laspy = _laspy()
     path = Path(path)
     compress = path.suffix.lower() == ".laz"
-    header = _make_header(cloud, compress)
     absolute = cloud.absolute
-    span = absolute.max(axis=0) - header.offsets if len(cloud) else np.zeros(3)
-    if np.any(span / header.scales > 2**31 - 1):
-        header.scales = np.array([0.001, 0.001, 0.001])
+    if len(cloud):
+        lo, hi = absolute.min(axis=0), absolute.max(axis=0)
+    else:
+        lo = hi = cloud.offset
+    extras = [(name, np.int32 if np.issubdtype(arr.dtype, np.integer) else arr.dtype.type)
+              for name, arr in cloud.fields.items() if name != "classification"]  # fmt: skip
+    header = make_header(lo, hi, extras, crs)
     sem = cloud.fields.get("semantic")
     with atomic_path(path, suffix=path.suffix) as tmp:
         with laspy.open(tmp, mode="w", header=header, do_compress=compress) as writer:

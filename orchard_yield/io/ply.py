@@ -263,8 +263,9 @@ def write_ply(
     field_dtypes: dict[str, str] | None = None,
     fields: list[str] | None = None,
     comments: list[str] | None = None,
+    crs: dict | None = None,
 ) -> None:
-    """Write ``cloud`` atomically as PLY with absolute coordinates.
+    """Write ``cloud`` atomically as PLY with absolute coordinates (``crs``: a ``comment crs_wkt`` line).
 
     ``coord_dtype`` "f8" (double, keeps UTM to sub-mm) or "f4"; ``field_dtypes`` overrides the
     dtype of named fields (HOPS stores labels as double); ``fields`` selects and orders fields."""
@@ -289,7 +290,9 @@ def write_ply(
     for k in names:
         rec[k] = cloud.fields[k]
     lines = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0"]
-    lines += [f"comment {c}" for c in (comments or [])]
+    from .crs import ply_comments
+
+    lines += [f"comment {c}" for c in (comments or []) + ply_comments(crs)]
     lines.append(f"element vertex {n}")
     lines += [f"property {_NP_TO_PLY[t]} {a}" for a, t in desc]
     lines.append("end_header")

@@ -173,6 +173,19 @@ def gps_local(photos, crs: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     return {n: local[i] for i, (n, _) in enumerate(named)}, origin
 
 
+def crs_of(georef: dict[str, Any]) -> dict[str, Any] | None:
+    """The CRS record (io.crs) of a georeferenced model: WGS 84 / UTM zone, or the local ENU frame at the
+    origin; None for a model levelled without GPS (local coordinates)."""
+    from ..io import crs
+
+    o = georef.get("origin")
+    if not o:
+        return None
+    if o["crs"] == "utm":
+        return crs.utm(o["zone"], o["hemisphere"])
+    return crs.enu(o["lat"], o["lon"], o["alt"])
+
+
 def align_to_gps(
     rec, photos, crs: str = "enu", max_error: float = 5.0, seed: int = 0, sensor: str = "ugv"
 ) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from . import sfm
 from .images import PhotoSet, scan_photos
 
 STAGE = "reconstruct"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: CRS in report.json, cloud.ply and cloud.laz
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "stages" / "reconstruct.yaml"
 
 # parameters per COLMAP camera model (the ones worth offering)
@@ -368,11 +368,13 @@ def run_reconstruct(
             run.timings.update({f"dense_{k}": v for k, v in dinfo.get("timings", {}).items()})
         if cloud is None:
             cloud = sparse_cloud(rec, offset)
+        crs = georef.crs_of(gr)
+        report["crs"] = crs
         with run.timed("write"):
             from ..io import write_cloud
 
-            write_cloud(run.dir / "cloud.ply", cloud)
-            write_cloud(run.dir / "cloud.laz", cloud)
+            write_cloud(run.dir / "cloud.ply", cloud, crs=crs)
+            write_cloud(run.dir / "cloud.laz", cloud, crs=crs)
         report["cloud_points"] = len(cloud)
         report["offset"] = offset.tolist()
         report["timings_s"] = {k: round(v, 3) for k, v in run.timings.items()}
