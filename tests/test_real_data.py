@@ -16,6 +16,10 @@ from conftest import SHARED, run_cli, shared_path
 CLOUDS = SHARED / "data" / "clouds"
 LAS14 = ["spanner/ALS_Clip.laz", "spanner/MLS_Clip.laz", "spanner/TLS_Clip.laz", "spanner/UAS_Clip.laz",
          "lidR/dbh.laz"]  # fmt: skip
+# the CRS each file's header declares (name part), None: no CRS (the TLS WKT VLR is an empty string)
+CRS_NAME = {"spanner/ALS_Clip.laz": "UTM zone 12N", "spanner/UAS_Clip.laz": "UTM zone 12N", "spanner/MLS_Clip.laz": None,
+            "spanner/TLS_Clip.laz": None, "lidR/dbh.laz": None, "lidR/MixedConifer.laz": "UTM zone 12N",
+            "lidR/Megaplot.laz": "UTM zone 17N", "lidR/Topography.laz": "MTM zone 7"}  # fmt: skip
 ALL = sorted(str(p.relative_to(CLOUDS)) for p in CLOUDS.glob("*/*.laz")) if CLOUDS.exists() else LAS14
 
 
@@ -29,7 +33,7 @@ def _subsample(src: Path, dst: Path, step: int) -> Path:
     return dst
 
 
-def _check_run(cloud: Path, ws: Path, timeout: float = 600) -> dict:
+def _check_run(cloud: Path, ws: Path, timeout: float = 600, crs_name: str | None = "?") -> dict:
     r = run_cli("run", cloud, "-w", ws, timeout=timeout)
     out = r.stdout + r.stderr
     assert "internal error" not in out and "Traceback" not in out, out[-3000:]
@@ -38,6 +42,11 @@ def _check_run(cloud: Path, ws: Path, timeout: float = 600) -> dict:
     info = json.loads((ws / "tile" / "cloud.json").read_text())
     assert summary["points"] == info["points"]
     assert (ws / "report" / "report.html").is_file()
+    if crs_name != "?":
+        crs = info["crs"]
+        assert (crs is None) if crs_name is None else (crs_name in crs["name"]), crs
+        assert (summary["crs"] is None) == (crs_name is None)
+        assert (ws / "count" / "count.gpkg").is_file()
     return {"summary": summary, "cloud": info}
 
 
@@ -47,15 +56,15 @@ def test_las14_real_clouds_run_subsampled(name, tmp_path):
     import laspy
 
     n = laspy.open(src).header.point_count
-    cloud = _subsample(src, tmp_path / src.name, max(1, n // 20_000))
-    res = _check_run(cloud, tmp_path / "ws")
+    cloud = _subsample(src, tmp_path / src.name, max(1, n // 10_000))
+    res = _check_run(cloud, tmp_path / "ws", crs_name=CRS_NAME[name])
     assert res["cloud"]["points"] == laspy.open(cloud).header.point_count
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ALL)
 def test_every_real_cloud_runs_whole(name, tmp_path):
-    _check_run(shared_path("data", "clouds", *name.split("/")), tmp_path / "ws")
+    _check_run(shared_path("data", "clouds", *name.split("/")), tmp_path / "ws", crs_name=CRS_NAME.get(name, "?"))
 
 
 @pytest.mark.slow
