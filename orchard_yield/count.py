@@ -29,7 +29,7 @@ from .labels import APPLE, CANOPY, TRUNK
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "2"  # 2: CRS in Parquet metadata and summary.json; GeoPackage/GeoJSON
+CODE_VERSION = "2"  # 2: CRS in Parquet metadata and summary.json (+ metric); GeoPackage/GeoJSON
 DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh as measured for apples
 
 
@@ -524,11 +524,17 @@ def run_count(
         d = run.dir
         outs: dict[str, Path] = {}
         from .io import gis
-        from .io.crs import describe, read_crs
+        from .io.crs import describe, read_crs, read_scale
 
-        crs = read_crs(labeled)  # the input cloud's CRS, carried by tile → segment (io/crs.py)
+        crs = read_crs(labeled)  # the input cloud's CRS and scale, carried by tile → segment (io/crs.py)
         summary["crs"] = None if crs is None else {k: crs[k] for k in ("name", "epsg", "source")}
         summary["crs_note"] = describe(crs) if crs else gis.NO_CRS_NOTE
+        scale = read_scale(labeled) or {"metric": True, "note": None}  # no record: a scan, metric
+        summary["metric"], summary["metric_note"] = bool(scale["metric"]), scale.get("note")
+        if not summary["metric"]:
+            from .progress import warn
+
+            warn(f"count: the cloud is NOT metric ({scale.get('note') or 'unscaled'}): diameters and kg are wrong")
         with run.timed("write"):
             if opts.per_tree:
                 gis.write_parquet(per_tree, d / "per_tree.parquet", crs)

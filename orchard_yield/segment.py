@@ -226,12 +226,13 @@ class _PlyStream:
 
     _PLY = {"f8": "double", "f4": "float", "i4": "int", "u1": "uchar"}
 
-    def __init__(self, fh, n: int, desc: list[tuple[str, str]], crs: dict | None = None) -> None:
-        from .io.crs import ply_comments
+    def __init__(self, fh, n: int, desc: list[tuple[str, str]], crs: dict | None = None,
+                 scale: dict | None = None) -> None:  # fmt: skip
+        from .io.crs import ply_comments, scale_ply_comments
 
         self.dtype = np.dtype([(a, "<" + t) for a, t in desc])
         lines = ["ply", "format binary_little_endian 1.0", "comment orchard-yield segment"]
-        lines += [f"comment {c}" for c in ply_comments(crs)] + [f"element vertex {n}"]
+        lines += [f"comment {c}" for c in ply_comments(crs) + scale_ply_comments(scale)] + [f"element vertex {n}"]
         lines += [f"property {self._PLY[t]} {a}" for a, t in desc] + ["end_header"]
         fh.write(("\n".join(lines) + "\n").encode("ascii"))
         self.fh = fh
@@ -261,12 +262,12 @@ def instance_colors(ids: np.ndarray) -> np.ndarray:
     return rgb
 
 
-def _las_header(lo: np.ndarray, hi: np.ndarray, crs: dict | None = None):
-    """The header ``io.las.write_las`` makes (0.1 mm, labels as extra bytes, the input's CRS)."""
+def _las_header(lo: np.ndarray, hi: np.ndarray, crs: dict | None = None, scale: dict | None = None):
+    """The header ``io.las.write_las`` makes (0.1 mm, labels as extra bytes, the input's CRS and scale)."""
     from .io.las import make_header
 
     return make_header(lo, hi, [("semantic", np.int32), ("instance", np.int32), ("tree", np.int32),
-                                ("confidence", np.float32)], crs)  # fmt: skip
+                                ("confidence", np.float32)], crs, scale)  # fmt: skip
 
 
 def _chunks(n: int, size: int) -> Iterator[tuple[int, int]]:
@@ -485,7 +486,8 @@ def run_segment(
         run.timings["stitching"] = time.perf_counter() - t0
         with run.timed("write"):
             t0 = time.perf_counter()
-            outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts, cloud_info.get("crs"))
+            outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts, cloud_info.get("crs"),
+                                     cloud_info.get("scale"))  # fmt: skip
             phase["write"] += time.perf_counter() - t0
         elapsed = time.perf_counter() - t_start
         pts_s = n_points / elapsed if elapsed > 0 else float("inf")
@@ -556,7 +558,7 @@ def _run_pool(workers, threads, todo, tile_files, units, metas, predictor, done)
 
 
 def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarray, rgb_mm: np.ndarray | None,
-                   opts: SegmentOptions, crs: dict | None = None) -> dict[str, Any]:  # fmt: skip
+                   opts: SegmentOptions, crs: dict | None = None, scale: dict | None = None) -> dict[str, Any]:  # fmt: skip
     """labeled.ply / .laz, previews and instances.parquet, streamed from the memmaps in chunks."""
     import laspy
 
@@ -584,7 +586,7 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
             is not None else []) + [("semantic", "i4"), ("instance", "i4"), ("tree", "i4"), ("confidence", "f4")]  # fmt: skip
     pdesc = [("x", "f8"), ("y", "f8"), ("z", "f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
              ("semantic", "i4"), ("instance", "i4"), ("tree", "i4")]  # fmt: skip
-    header = _las_header(lo, hi, crs)
+    header = _las_header(lo, hi, crs, scale)
     lut = np.ones(256, dtype=np.uint8)
     for k, v in LAS_CLASSIFICATION.items():
         lut[k] = v
@@ -597,7 +599,7 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
           atomic_path(paths["preview_semantic"]) as t_ps, atomic_path(paths["preview_instances"]) as t_pi,
           open(t_ply, "wb") as f_ply, open(t_ps, "wb") as f_ps, open(t_pi, "wb") as f_pi,
           laspy.open(t_laz, mode="w", header=header, do_compress=True) as w_laz):  # fmt: skip
-        ply = _PlyStream(f_ply, n, desc, crs)
+        ply = _PlyStream(f_ply, n, desc, crs, scale)
         ps, pi = _PlyStream(f_ps, n_prev, pdesc, crs), _PlyStream(f_pi, n_prev, pdesc, crs)
         for s, e in _chunks(n, chunk):
             cols = {"semantic": np.asarray(out["semantic"][s:e]), "instance": np.asarray(out["instance"][s:e]),

@@ -21,7 +21,7 @@ from .voxel import voxel_coords, voxelize_coords
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "tile"
-CODE_VERSION = "2"  # 2: cloud.json records the input CRS
+CODE_VERSION = "2"  # 2: cloud.json records the input CRS and scale record
 INDEX_COLUMNS = ("tile_id", "i", "j", "xmin", "ymin", "xmax", "ymax", "zmin", "zmax", "points", "core_points",
                  "voxels", "file")  # fmt: skip
 
@@ -255,7 +255,7 @@ def run_tile(
     import pandas as pd
 
     from .io import point_count
-    from .io.crs import read_crs
+    from .io.crs import read_crs, read_scale
     from .progress import bar, info, warn
 
     opts = opts or TileOptions()
@@ -321,7 +321,7 @@ def run_tile(
         cloud_info = {"source": str(cloud.absolute()), "points": scan["points"], "non_finite": scan["non_finite"],
                       "min": scan["min"], "max": scan["max"], "fields": scan["fields"], "has_rgb": scan["has_rgb"],
                       "voxel_origin": vox_origin.tolist(), "grid_origin": origin.tolist(), "nx": nx, "ny": ny,
-                      **asdict(opts), "crs": read_crs(cloud)}  # fmt: skip
+                      **asdict(opts), "crs": read_crs(cloud), "scale": read_scale(cloud)}  # fmt: skip
         atomic_write_json(run.dir / "cloud.json", cloud_info)
         run.counts.update(points=scan["points"], dropped_non_finite=scan["non_finite"], tiles=len(rows),
                           voxels=int(df["voxels"].sum()) if len(df) else 0)  # fmt: skip

@@ -29,17 +29,19 @@ def _utm32() -> dict:
 
 @pytest.fixture(scope="module")
 def counted(tmp_path_factory):
-    """{"utm": WS, "none": WS}: the same scene with and without a CRS, tiled, segmented and counted."""
+    """{"utm": WS, "none": WS, "not_metric": WS}: the same scene with and without a CRS, and as an unscaled
+    reconstruction would come, tiled, segmented and counted."""
     from orchard_yield.count import run_count
     from orchard_yield.segment import SegmentOptions, run_segment
     from orchard_yield.tiling import TileOptions
 
     out = {}
     scene = make_scene()
-    for name, crs in (("utm", _utm32()), ("none", None)):
+    unscaled = {"metric": False, "method": "levelled by the ground plane", "note": "test: NOT metric"}
+    for name, crs, scale in (("utm", _utm32(), None), ("none", None, None), ("not_metric", None, unscaled)):
         d = tmp_path_factory.mktemp(name)
-        path = d / "scan.laz"
-        write_cloud(path, PointCloud(scene.xyz + UTM, np.zeros(3), scene.rgb), crs=crs)
+        path = d / ("scan.laz" if name != "not_metric" else "cloud.ply")
+        write_cloud(path, PointCloud(scene.xyz + UTM, np.zeros(3), scene.rgb), crs=crs, scale=scale)
         ws = d / "ws"
         run_segment(ws, SegmentOptions(), cloud=path, tile_options=TileOptions(tile_size=2.0, overlap=0.5,
                     voxel_size=0.02), predictor=OraclePredictor())  # fmt: skip
@@ -170,3 +172,16 @@ def test_local_enu_frame_matches_pycolmap_and_geojson_is_lon_lat(tmp_path):
     assert np.abs(back.geometry.x - per_tree["x"]).max() < 0.02  # 7 decimals of a degree: ~1 cm
     gp = pyogrio.read_dataframe(tmp_path / "count.gpkg", layer="trees")
     assert gp.crs == C.to_pyproj(rec) and np.allclose(gp.geometry.x, per_tree["x"])
+
+
+def test_not_metric_reconstruction_is_said_by_count(counted):
+    from orchard_yield.io.crs import read_scale
+
+    ws = counted["not_metric"]
+    assert json.loads((ws / "tile" / "cloud.json").read_text())["scale"]["metric"] is False
+    assert read_scale(ws / "segment" / "labeled.ply")["metric"] is False
+    assert read_scale(ws / "segment" / "labeled.laz")["metric"] is False
+    s = json.loads((ws / "count" / "summary.json").read_text())
+    assert s["metric"] is False and s["metric_note"] == "test: NOT metric"
+    s = json.loads((counted["utm"] / "count" / "summary.json").read_text())
+    assert s["metric"] is True and s["metric_note"] is None

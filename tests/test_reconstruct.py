@@ -235,3 +235,100 @@ def test_real_photos_sceaux(tmp_path):
     run_reconstruct(SHARED / "sceaux_castle" / "images", tmp_path / "ws", opts)
     rep = _report(tmp_path / "ws")
     assert rep["sparse"]["registered_images"] >= 10 and rep["matching"]["cameras"] == 1
+
+
+def _gps_photos(truth: dict, noise: float = 0.0, stated: float | None = None, seed: int = 0):
+    from orchard_yield.reconstruct.images import Photo
+
+    names = sorted(truth)
+    enu = np.array([truth[n] for n in names]) + np.random.default_rng(seed).normal(0, noise, (len(names), 3))
+    lla = pycolmap.GPSTransform().enu_to_ellipsoid(enu, 44.5, 11.3, 40.0)
+    return [Photo(n, Path(n), "", W, H, tuple(lla[k]), stated, None if stated is None else "test")
+            for k, n in enumerate(names)]  # fmt: skip
+
+
+@pytest.mark.parametrize("noise, stated, metric", [(0.0, None, True), (0.01, 0.02, True), (4.0, None, False),
+                                                   (0.0, 10.0, False)])  # fmt: skip
+def test_gps_trust_decides_metric(uav, noise, stated, metric):
+    """GPS fixes the scale only when its error (residual, or the receiver's stated error) is small against
+    the spread of the camera centres (about 6 × 4.4 m here): 4 m noise, or a phone's stated 10 m, is not."""
+    root, ws, _ = uav
+    from orchard_yield.reconstruct.georef import align_to_gps
+
+    truth = json.loads((root / "truth" / "uav" / "centres.json").read_text())["centres"]
+    rec = pycolmap.Reconstruction(str(ws / "reconstruct" / "sparse"))
+    info = align_to_gps(rec, _gps_photos(truth, noise, stated), "enu", max_error=20.0)
+    t = info["trust"]
+    assert info["metric"] is metric and t["scale_trusted"] is metric, t
+    assert 1.5 < t["camera_spread_m"] < 4.5
+    if metric:
+        assert t["scale_uncertainty"] < 0.05 and abs(_scale_vs_truth(rec, truth) - 1) < 0.01
+    else:
+        assert "cannot fix the scale" in t["reason"] and t["scale_uncertainty"] > 0.05
+    if stated is not None:
+        assert t["gps_stated_error_m"] == stated and t["gps_stated_error_images"] == len(truth)
+
+
+def _scale_vs_truth(rec, truth) -> float:
+    """Scale of the (aligned) model's camera centres against the true ones: 1 when metric."""
+    from orchard_yield.reconstruct.testscene import umeyama
+
+    est = {rec.images[i].name: rec.images[i].projection_center() for i in rec.reg_image_ids()}
+    names = sorted(set(est) & set(truth))
+    return umeyama(np.array([est[n] for n in names]), np.array([truth[n] for n in names]))[0]
+
+
+def test_stated_gps_error_from_exif_xmp_and_sidecar(tmp_path, uav):
+    from PIL import Image
+
+    from orchard_yield.reconstruct.images import scan_photos
+
+    src = uav[0] / "images" / "uav"
+    for k in range(4):
+        shutil.copy(src / f"uav_00{k}.jpg", tmp_path / f"p{k}.jpg")
+    gps = {1: "N", 2: (44.0, 30.0, 1.0), 3: "E", 4: (11.0, 18.0, 0.5), 6: 40.0}
+    with Image.open(tmp_path / "p0.jpg") as im:  # a phone: EXIF GPSHPositioningError
+        ex = im.getexif()
+        ex.get_ifd(0x8825).update({**gps, 31: 12.0})
+        im.save(tmp_path / "p0.jpg", exif=ex)
+    xmp = (b'<x:xmpmeta xmlns:x="adobe:ns:meta/"><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
+           b'<rdf:Description xmlns:drone-dji="http://www.dji.com/drone-dji/1.0/" drone-dji:RtkFlag="50" '
+           b'drone-dji:RtkStdLon="0.021" drone-dji:RtkStdLat="0.034"/></rdf:RDF></x:xmpmeta>')  # fmt: skip
+    with Image.open(tmp_path / "p1.jpg") as im:  # a DJI RTK drone: XMP standard deviations
+        ex = im.getexif()
+        ex.get_ifd(0x8825).update(gps)
+        im.save(tmp_path / "p1.jpg", exif=ex, xmp=xmp)
+    (tmp_path / "gps.csv").write_text("name,lat,lon,alt,h_error\np2.jpg,50.1,6.9,160,3.5\np3.jpg,50.1,6.9,160,\n")
+    ps = {p.name: p for p in scan_photos(tmp_path).photos}
+    assert (ps["p0.jpg"].gps_error, ps["p0.jpg"].gps_error_source) == (12.0, "EXIF GPSHPositioningError")
+    assert ps["p1.jpg"].gps_error == pytest.approx(0.034) and "RtkStdLat" in ps["p1.jpg"].gps_error_source
+    assert ps["p2.jpg"].gps_error == 3.5 and ps["p3.jpg"].gps_error is None and ps["p3.jpg"].gps is not None
+
+
+def test_stage_with_coarse_gps_is_not_metric_and_says_scale_from(uav, tmp_path):
+    """A camera path small against the GPS error: levelled instead, report and cloud files say NOT metric
+    (test_crs_gis: count shows it), no CRS; with --scale-from the model is scaled and metric."""
+    from orchard_yield.io.crs import read_crs, read_scale
+
+    root, ws, _ = uav
+    images = tmp_path / "images"
+    shutil.copytree(root / "images" / "uav", images)
+    truth = json.loads((root / "truth" / "uav" / "centres.json").read_text())["centres"]
+    rows = [f"{p.name},{float(p.gps[0])!r},{float(p.gps[1])!r},{float(p.gps[2])!r},8.0" for p in _gps_photos(truth, 0.5)]
+    (images / "gps.csv").write_text("name,lat,lon,alt,h_error\n" + "\n".join(rows) + "\n")
+    ws2 = tmp_path / "ws"
+    shutil.copytree(ws, ws2)  # features and mapping reused
+    run_reconstruct(images, ws2, ReconstructOptions.from_config(**FAST, dense=False))
+    rep = _report(ws2)
+    assert rep["metric"] is False and rep["georef"]["metric"] is False and rep["crs"] is None
+    assert rep["gps"]["trust"]["gps_stated_error_m"] == 8.0
+    assert any("--scale-from" in w and "NOT metric" in w for w in rep["warnings"])
+    st = ws2 / "reconstruct"
+    assert read_scale(st / "cloud.ply")["metric"] is False and read_scale(st / "cloud.laz")["metric"] is False
+    assert read_crs(st / "cloud.ply") is None
+    dist = float(np.linalg.norm(np.subtract(truth["uav_000.jpg"], truth["uav_009.jpg"])))
+    run_reconstruct(images, ws2, ReconstructOptions.from_config(**FAST, dense=False,
+                    scale_from=f"distance:uav_000.jpg,uav_009.jpg,{dist}"))  # fmt: skip
+    rep = _report(ws2)
+    assert rep["metric"] is True and "scale-from" in rep["georef"]["method"] and rep["crs"] is None
+    assert read_scale(st / "cloud.ply")["metric"] is True

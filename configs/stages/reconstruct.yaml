@@ -15,6 +15,7 @@ reconstruct:
   use_gps: true               # EXIF GPS → similarity alignment to local metric coordinates
   crs: enu                    # enu (origin at the first photo, recorded) | utm (offset recorded)
   gps_max_error: 5.0          # metres, RANSAC threshold of the GPS alignment
+  gps_max_scale_error: 0.05   # GPS sets the scale only when sure of it to 5 % (error / (camera spread × √n)); else NOT metric
   scale_from: null            # without GPS: height:1.5 (camera height, m) or distance:A.jpg,B.jpg,2.0
   dense: true                 # dense cloud (CPU StereoSGBM, or CUDA patch-match when pycolmap has CUDA)
   dense_max_image_size: 640

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 PLY_KEY = "orchard_yield_crs"  # our PLY files: one header line `comment orchard_yield_crs {record as JSON}`
+SCALE_KEY = "orchard_yield_scale"  # PLY comment / LAS VLR user id: {"metric": bool, "method", "note"} JSON
 PARQUET_KEY = b"orchard_yield:crs"  # Parquet schema metadata: the record as JSON ("null" when unknown)
 
 
@@ -146,3 +147,58 @@ def describe(rec: dict[str, Any] | None) -> str:
     if not rec:
         return "no CRS (local coordinates)"
     return f"EPSG:{rec['epsg']} {rec['name']}" if rec.get("epsg") else rec["name"]
+
+
+# ----------------------------------------------------------------------------- scale ("is this metric?")
+# A reconstruction without a trusted scale is not metric; LiDAR clouds carry no record (metric by nature).
+def scale_ply_comments(scale: dict[str, Any] | None) -> list[str]:
+    import json
+
+    return [f"{SCALE_KEY} {json.dumps(scale, sort_keys=True)}"] if scale else []
+
+
+def ply_comment_scale(comments: list[str]) -> dict[str, Any] | None:
+    import json
+
+    for c in comments:
+        if c.startswith(SCALE_KEY + " "):
+            try:
+                rec = json.loads(c[len(SCALE_KEY) + 1 :])
+                return rec if isinstance(rec, dict) and isinstance(rec.get("metric"), bool) else None
+            except ValueError:
+                return None
+    return None
+
+
+def add_scale_to_las_header(header, scale: dict[str, Any] | None) -> None:
+    import json
+
+    if scale:
+        from laspy import VLR
+
+        header.vlrs.append(VLR(user_id="orchard_yield", record_id=1, description=SCALE_KEY,
+                               record_data=json.dumps(scale, sort_keys=True).encode()))  # fmt: skip
+
+
+def read_scale(path: str | os.PathLike) -> dict[str, Any] | None:
+    """The scale record of a cloud written by orchard-yield (None: no record, e.g. a laser scan)."""
+    import json
+
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext == ".ply":
+        from .ply import read_header
+
+        return ply_comment_scale(read_header(path).comments)
+    if ext in (".las", ".laz"):
+        import laspy
+
+        with laspy.open(path) as r:
+            for v in r.header.vlrs:
+                if getattr(v, "user_id", "") == "orchard_yield" and getattr(v, "record_id", 0) == 1:
+                    try:
+                        rec = json.loads(bytes(v.record_data))
+                    except ValueError:
+                        return None
+                    return rec if isinstance(rec, dict) and isinstance(rec.get("metric"), bool) else None
+    return None

@@ -219,7 +219,8 @@ def read_las(path: str | os.PathLike) -> PointCloud:
     return chunks[0] if len(chunks) == 1 else PointCloud.concatenate(chunks)
 
 
-def make_header(lo: np.ndarray, hi: np.ndarray, extras: list[tuple[str, type]], crs: dict | None = None):
+def make_header(lo: np.ndarray, hi: np.ndarray, extras: list[tuple[str, type]], crs: dict | None = None,
+                scale: dict | None = None):
     """The LAS 1.4 point format 7 header of every LAS/LAZ orchard-yield writes: offsets at the floor of
     ``lo``, 0.1 mm scale (1 mm when the span would overflow int32), ``extras`` as extra bytes, the CRS as
     a WKT VLR, a fixed creation date (same inputs, same bytes)."""
@@ -234,15 +235,17 @@ def make_header(lo: np.ndarray, hi: np.ndarray, extras: list[tuple[str, type]], 
     header.creation_date = datetime.date(2000, 1, 1)
     if extras:
         header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=dt) for name, dt in extras])
-    from .crs import add_to_las_header
+    from .crs import add_scale_to_las_header, add_to_las_header
 
     add_to_las_header(header, crs)
+    add_scale_to_las_header(header, scale)
     return header
 
 
-def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_000_000, crs: dict | None = None) -> None:
+def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_000_000, crs: dict | None = None,
+              scale: dict | None = None) -> None:  # fmt: skip
     """Write ``cloud`` atomically as LAS or LAZ (by extension), absolute coordinates at 0.1 mm, ``crs``
-    (an ``io.crs`` record) as a WKT VLR."""
+    (an ``io.crs`` record) as a WKT VLR, ``scale`` (is it metric?) as an orchard_yield VLR."""
     laspy = _laspy()
     path = Path(path)
     compress = path.suffix.lower() == ".laz"
@@ -253,7 +256,7 @@ def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_
         lo = hi = cloud.offset
     extras = [(name, np.int32 if np.issubdtype(arr.dtype, np.integer) else arr.dtype.type)
               for name, arr in cloud.fields.items() if name != "classification"]  # fmt: skip
-    header = make_header(lo, hi, extras, crs)
+    header = make_header(lo, hi, extras, crs, scale)
     sem = cloud.fields.get("semantic")
     with atomic_path(path, suffix=path.suffix) as tmp:
         with laspy.open(tmp, mode="w", header=header, do_compress=compress) as writer:

@@ -264,6 +264,7 @@ def write_ply(
     fields: list[str] | None = None,
     comments: list[str] | None = None,
     crs: dict | None = None,
+    scale: dict | None = None,
 ) -> None:
     """Write ``cloud`` atomically as PLY with absolute coordinates (``crs``: a ``comment crs_wkt`` line).
 
@@ -290,9 +291,9 @@ def write_ply(
     for k in names:
         rec[k] = cloud.fields[k]
     lines = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0"]
-    from .crs import ply_comments
+    from .crs import ply_comments, scale_ply_comments
 
-    lines += [f"comment {c}" for c in (comments or []) + ply_comments(crs)]
+    lines += [f"comment {c}" for c in (comments or []) + ply_comments(crs) + scale_ply_comments(scale)]
     lines.append(f"element vertex {n}")
     lines += [f"property {_NP_TO_PLY[t]} {a}" for a, t in desc]
     lines.append("end_header")

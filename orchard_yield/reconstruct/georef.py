@@ -186,10 +186,38 @@ def crs_of(georef: dict[str, Any]) -> dict[str, Any] | None:
     return crs.enu(o["lat"], o["lon"], o["alt"])
 
 
+def gps_trust(photos, names: list[str], centres: np.ndarray, residuals: np.ndarray,
+              max_scale_error: float) -> dict[str, Any]:
+    """Can these GPS positions fix the model's scale? The relative scale error of a similarity fit to n
+    positions with error σ spread over S (RMS distance of the aligned camera centres from their mean) is
+    about σ / (S √n); σ is the larger of the residual RMS and the receivers' stated error (a phone's
+    error is mostly a slowly drifting bias the residual cannot see). Trusted when ≤ ``max_scale_error``."""
+    spread = float(np.sqrt(np.mean(np.sum((centres - centres.mean(axis=0)) ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(residuals**2)))
+    used = set(names)
+    stated = [(p.gps_error, p.gps_error_source) for p in photos if p.name in used and p.gps_error is not None]
+    stated_m = float(np.median([e for e, _ in stated])) if stated else None
+    sigma = max(rms, stated_m or 0.0)
+    u = sigma / (spread * math.sqrt(len(names))) if spread > 0 else math.inf
+    out: dict[str, Any] = {"camera_spread_m": spread, "gps_residual_rms_m": rms, "gps_stated_error_m": stated_m,
+                           "gps_stated_error_source": sorted({s for _, s in stated}) or None,
+                           "gps_stated_error_images": len(stated), "scale_uncertainty": u,
+                           "max_scale_error": max_scale_error, "scale_trusted": bool(u <= max_scale_error)}  # fmt: skip
+    if not out["scale_trusted"]:
+        why = (f"stated error {stated_m:.1f} m, " if stated_m is not None else "") + f"residual {rms:.2f} m"
+        out["reason"] = (f"the GPS cannot fix the scale ({why} against cameras spread over {spread:.2f} m: scale "
+                         f"uncertain by ~{100 * min(u, 99):.0f} %)")  # fmt: skip
+    return out
+
+
 def align_to_gps(
-    rec, photos, crs: str = "enu", max_error: float = 5.0, seed: int = 0, sensor: str = "ugv"
+    rec, photos, crs: str = "enu", max_error: float = 5.0, seed: int = 0, sensor: str = "ugv",
+    max_scale_error: float = 0.05,
 ) -> dict[str, Any]:
-    """Similarity alignment of the model to GPS positions (RANSAC); fixes roll with the ground on a line."""
+    """Similarity alignment of the model to GPS positions (RANSAC); fixes roll with the ground on a line.
+
+    ``trust`` in the result says whether the GPS fixed the scale (``gps_trust``); when it did not,
+    ``metric`` is False and the caller levels/scales the model another way."""
     import pycolmap
 
     local, origin = gps_local(photos, crs)
@@ -208,8 +236,10 @@ def align_to_gps(
     rec.transform(sim)
     after = _centres(rec)
     res = np.array([np.linalg.norm(after[n] - local[n]) for n in names])
-    out: dict[str, Any] = {"method": "gps", "metric": True, "scale": float(sim.scale), "origin": origin,
-                           "gps_images": len(names), "gps_residual_median_m": float(np.median(res))}  # fmt: skip
+    trust = gps_trust(photos, names, np.array([after[n] for n in names]), res, max_scale_error)
+    out: dict[str, Any] = {"method": "gps", "metric": trust["scale_trusted"], "scale": float(sim.scale),
+                           "origin": origin, "gps_images": len(names), "gps_residual_median_m": float(np.median(res)),
+                           "trust": trust}  # fmt: skip
     # collinear positions (a straight UGV row, one flight line) leave the roll about the line free;
     # (near-)collinear: the RMS distance from the best line is under 1 m (GPS noise) or 5 % of its length
     c = tgt - tgt.mean(axis=0)

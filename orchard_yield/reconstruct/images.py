@@ -5,7 +5,9 @@ about duplicates, so every photo is checked here before any SfM work."""
 
 from __future__ import annotations
 
+import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +27,8 @@ class Photo:
     width: int
     height: int
     gps: tuple[float, float, float] | None = None  # (lat, lon, alt) WGS84 degrees, metres
+    gps_error: float | None = None  # the receiver's stated horizontal error, metres (None: not stated)
+    gps_error_source: str | None = None  # EXIF GPSHPositioningError, DJI XMP RtkStdLat/Lon, ...
 
 
 @dataclass
@@ -75,8 +79,52 @@ def read_gps(img) -> tuple[float, float, float] | None:
     return (lat, lon, alt)
 
 
-def read_gps_sidecar(path: Path) -> dict[str, tuple[float, float, float]]:
-    """``name,lat,lon,alt`` rows (header required) of a GPS sidecar CSV; {} when absent."""
+# horizontal accuracy fields in XMP, as OpenDroneMap reads them: DJI RTK standard deviations (m) and the
+# MicaSense/Sentera camera's stated accuracy (m)
+_XMP_ERRORS = (("drone-dji:RtkStdLat", "drone-dji:RtkStdLon"), ("Camera:GPSXYAccuracy",), ("GPSXYAccuracy",))
+
+
+def _xmp_value(xmp: str, key: str) -> float | None:
+    # an attribute (key="1.2") or an element (<key>1.2</key>): a regex, since PIL's getxmp needs defusedxml
+    m = re.search(rf'{re.escape(key)}\s*=\s*"([^"]*)"', xmp) or re.search(rf"<{re.escape(key)}>([^<]*)<", xmp)
+    if not m:
+        return None
+    try:
+        v = float(m.group(1).strip())
+    except ValueError:
+        return None
+    return v if math.isfinite(v) and v >= 0 else None
+
+
+def read_gps_error(img, path: Path | None = None) -> tuple[float | None, str | None]:
+    """(stated horizontal GPS error in metres, where it was read) from EXIF GPSHPositioningError or the
+    XMP accuracy fields of DJI (RTK) and multispectral cameras; (None, None) when the photo states none."""
+    try:
+        gps = img.getexif().get_ifd(0x8825)
+        if gps and 31 in gps:
+            v = _rational(gps[31])
+            if math.isfinite(v) and v >= 0:
+                return v, "EXIF GPSHPositioningError"
+    except Exception:  # noqa: BLE001 - malformed EXIF means "not stated"
+        pass
+    xmp = None
+    if path is not None:
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 18)  # XMP sits in an APP1 segment near the start of a JPEG
+        a, b = head.find(b"<x:xmpmeta"), head.find(b"</x:xmpmeta>")
+        if a >= 0 and b > a:
+            xmp = head[a:b].decode("utf-8", errors="replace")
+    if xmp:
+        for keys in _XMP_ERRORS:
+            vals = [_xmp_value(xmp, k) for k in keys]
+            if all(v is not None for v in vals):
+                return max(vals), "XMP " + "/".join(keys)
+    return None, None
+
+
+def read_gps_sidecar(path: Path) -> dict[str, tuple[tuple[float, float, float], float | None]]:
+    """``name,lat,lon,alt[,h_error]`` rows (header required) of a GPS sidecar CSV; {} when absent.
+    ``h_error``: the stated horizontal error in metres (optional)."""
     import csv
 
     if not path.exists():
@@ -85,19 +133,26 @@ def read_gps_sidecar(path: Path) -> dict[str, tuple[float, float, float]]:
     with open(path, newline="") as fh:
         for k, row in enumerate(csv.DictReader(fh)):
             try:
-                out[row["name"].strip()] = (float(row["lat"]), float(row["lon"]), float(row.get("alt") or 0.0))
+                err = row.get("h_error")
+                out[row["name"].strip()] = ((float(row["lat"]), float(row["lon"]), float(row.get("alt") or 0.0)),
+                                            float(err) if err not in (None, "") else None)  # fmt: skip
             except (KeyError, TypeError, ValueError):
-                raise InputError(f"{path} row {k + 2} is not name,lat,lon,alt", "fix or remove the GPS file") from None
+                raise InputError(f"{path} row {k + 2} is not name,lat,lon,alt[,h_error]",
+                                 "fix or remove the GPS file") from None  # fmt: skip
     return out
 
 
-def check_photo(path: Path) -> tuple[int, int, tuple[float, float, float] | None]:
-    """Decode the whole image (a truncated or corrupt file raises ``ValueError`` with the reason)."""
+def check_photo(path: Path) -> tuple[int, int, tuple[float, float, float] | None, tuple[float | None, str | None]]:
+    """Decode the whole image (a truncated or corrupt file raises ``ValueError`` with the reason):
+    (width, height, GPS or None, (stated GPS error, its source))."""
     from PIL import Image, UnidentifiedImageError
 
+    err: tuple[float | None, str | None] = (None, None)
     try:
         with Image.open(path) as img:
             gps = read_gps(img)
+            if gps is not None:
+                err = read_gps_error(img, path)
             img.load()  # full decode: PIL raises on truncated data (LOAD_TRUNCATED_IMAGES is off)
             w, h = img.size
     except UnidentifiedImageError:
@@ -107,7 +162,7 @@ def check_photo(path: Path) -> tuple[int, int, tuple[float, float, float] | None
         raise ValueError("corrupt or truncated: " + msg.split("\n")[0][:80]) from None
     if min(w, h) < MIN_SIDE:
         raise ValueError(f"too small ({w}×{h} px)")
-    return w, h, gps
+    return w, h, gps, err
 
 
 def scan_photos(folder: str | os.PathLike, min_images: int = 3, hasher=None) -> PhotoSet:
@@ -131,7 +186,7 @@ def scan_photos(folder: str | os.PathLike, min_images: int = 3, hasher=None) -> 
             out.left_out.append({"name": p.name, "reason": "empty file (0 bytes)"})
             continue
         try:
-            w, h, gps = check_photo(p)
+            w, h, gps, (gerr, gsrc) = check_photo(p)
         except ValueError as exc:
             out.left_out.append({"name": p.name, "reason": str(exc)})
             continue
@@ -140,11 +195,12 @@ def scan_photos(folder: str | os.PathLike, min_images: int = 3, hasher=None) -> 
             out.left_out.append({"name": p.name, "reason": f"byte-identical copy of {seen[h_]}"})
             continue
         seen[h_] = p.name
-        out.photos.append(Photo(p.name, p, h_, w, h, gps))
+        out.photos.append(Photo(p.name, p, h_, w, h, gps, gerr, gsrc))
     sidecar = read_gps_sidecar(folder / GPS_SIDECAR)
     for ph in out.photos:
         if ph.gps is None and ph.name in sidecar:
-            ph.gps = sidecar[ph.name]
+            ph.gps, ph.gps_error = sidecar[ph.name]
+            ph.gps_error_source = None if ph.gps_error is None else f"{GPS_SIDECAR} h_error"
     if len(out.photos) < min_images:
         why = "; ".join(f"{r['name']}: {r['reason']}" for r in out.left_out[:5])
         raise InputError(

@@ -49,6 +49,7 @@ class ReconstructOptions(BaseModel):
     use_gps: bool = True
     crs: Literal["enu", "utm"] = "enu"
     gps_max_error: float = Field(5.0, gt=0)
+    gps_max_scale_error: float = Field(0.05, gt=0)  # GPS fixes the scale only when it is this sure of it
     scale_from: str | None = None  # height:H or distance:A.jpg,B.jpg,D (no GPS)
     dense: bool = True
     dense_max_image_size: int = Field(640, ge=64)
@@ -329,12 +330,26 @@ def run_reconstruct(
 
             offset = np.zeros(3)
             scale_spec = georef.parse_scale_from(opts.scale_from)
+            gr = None
             if gps_ok:
-                gr = georef.align_to_gps(rec, photos.photos, opts.crs, opts.gps_max_error, opts.seed, opts.sensor)
-                offset = np.asarray(gr["origin"]["offset"], float)
-                if opts.scale_from:
-                    report["warnings"].append("--scale-from ignored: the images carry GPS")
-            else:
+                gr = georef.align_to_gps(rec, photos.photos, opts.crs, opts.gps_max_error, opts.seed, opts.sensor,
+                                         opts.gps_max_scale_error)  # fmt: skip
+                if gr["metric"]:
+                    offset = np.asarray(gr["origin"]["offset"], float)
+                    if opts.scale_from:
+                        report["warnings"].append("--scale-from ignored: the images carry GPS")
+                else:  # GPS too coarse for this camera path: levelled (and scaled) as without GPS, no CRS
+                    report["gps"] = gr
+                    why = gr["trust"]["reason"]
+                    gr = georef.level_with_ground(rec, opts.seed, opts.sensor)
+                    gr["gps_not_used"] = why
+                    if scale_spec:
+                        gr.update(georef.apply_scale(rec, scale_spec))
+                        gr["warning"] = f"{why}; scaled by --scale-from instead (local coordinates, no CRS)"
+                    else:
+                        gr["warning"] = (f"{why}: the model is NOT metric — sizes and kilograms are wrong; give "
+                                         "--scale-from height:H (camera height, m) or distance:A.jpg,B.jpg,D (m)")  # fmt: skip
+            if gr is None:
                 gr = georef.level_with_ground(rec, opts.seed, opts.sensor)
                 if scale_spec:
                     gr.update(georef.apply_scale(rec, scale_spec))
@@ -370,18 +385,21 @@ def run_reconstruct(
             cloud = sparse_cloud(rec, offset)
         crs = georef.crs_of(gr)
         report["crs"] = crs
+        scale = {"metric": bool(gr.get("metric")), "method": gr.get("method"), "note": gr.get("warning")
+                 if not gr.get("metric") else None, "source": "reconstruct"}  # fmt: skip
+        report["metric"] = scale["metric"]
         with run.timed("write"):
             from ..io import write_cloud
 
-            write_cloud(run.dir / "cloud.ply", cloud, crs=crs)
-            write_cloud(run.dir / "cloud.laz", cloud, crs=crs)
+            write_cloud(run.dir / "cloud.ply", cloud, crs=crs, scale=scale)
+            write_cloud(run.dir / "cloud.laz", cloud, crs=crs, scale=scale)
         report["cloud_points"] = len(cloud)
         report["offset"] = offset.tolist()
         report["timings_s"] = {k: round(v, 3) for k, v in run.timings.items()}
         atomic_write_json(run.dir / "report.json", report)
         run.counts.update(images=len(photos.photos), registered=len(registered), sparse_points=rec.num_points3D(),
                           cloud_points=len(cloud), left_out=len(report["left_out"]))  # fmt: skip
-        run.extra.update(georef=gr.get("method"), matcher=method, mapper=opts.mapper, offset=offset.tolist(),
+        run.extra.update(georef=gr.get("method"), metric=scale["metric"], matcher=method, mapper=opts.mapper, offset=offset.tolist(),
                          extraction=report["extraction"], matching=report["matching"],
                          mapping_reused=bool(report.get("mapping_reused")),
                          left_out=[r["name"] for r in report["left_out"]])  # fmt: skip
