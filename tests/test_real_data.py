@@ -92,3 +92,7 @@ def test_real_photo_sets_run(name, tmp_path):
         return
     rep = json.loads((tmp_path / "ws" / "reconstruct" / "report.json").read_text())
     assert rep["sparse"]["registered_images"] >= 0.7 * rep["usable"]
+    # neither set can be scaled: sceaux has no GPS, monstree's phone GPS (stated 6-16 m) spans a 2 m path
+    assert rep["metric"] is False and any("NOT metric" in w and "--scale-from" in w for w in rep["warnings"])
+    summary = json.loads((tmp_path / "ws" / "count" / "summary.json").read_text())
+    assert summary["metric"] is False
