@@ -89,7 +89,16 @@ def _write(gdf, path: Path, layer: str, driver: str, options: dict[str, str]) ->
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*'crs' was not provided")  # on purpose: said in the file
-        gdf.to_file(path, layer=layer, driver=driver, engine="pyogrio", layer_options=options)
+        try:
+            gdf.to_file(path, layer=layer, driver=driver, engine="pyogrio", layer_options=options)
+        except Exception as exc:  # GDAL reports a full disk as its own error types: make it the OSError it is
+            import errno
+            import shutil
+
+            msg = str(exc).lower()
+            if "disk is full" in msg or "no space" in msg or shutil.disk_usage(path.parent).free < (1 << 20):
+                raise OSError(errno.ENOSPC, "No space left on device", str(path)) from None
+            raise
 
 
 def export_count(d: Path, per_tree, fruits, summary: dict[str, Any], crs: dict[str, Any] | None) -> dict[str, Path]:

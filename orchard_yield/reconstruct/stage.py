@@ -16,7 +16,7 @@ from ..errors import InputError, ProcessingError
 from ..fsutil import atomic_write_json, hash_json
 from ..workspace import Plan, StageRun, Workspace, run_stage
 from . import sfm
-from .images import PhotoSet, scan_photos
+from .images import GPS_SIDECAR, PhotoSet, scan_photos
 
 STAGE = "reconstruct"
 CODE_VERSION = "2"  # 2: CRS in report.json, cloud.ply and cloud.laz
@@ -410,5 +410,8 @@ def run_reconstruct(
             outs[f"sparse:{f.stem}"] = f
         return outs
 
-    return run_stage(ws, STAGE, {"images": [p.path for p in photos.photos]}, opts.key_options(), body,
+    inputs: dict[str, Any] = {"images": [p.path for p in photos.photos]}
+    if (photos.folder / GPS_SIDECAR).is_file():  # GPS (and its stated error) from the sidecar: a changed one reruns
+        inputs["gps"] = photos.folder / GPS_SIDECAR
+    return run_stage(ws, STAGE, inputs, opts.key_options(), body,
                      CODE_VERSION, force=force, dry_run=dry_run)  # fmt: skip
