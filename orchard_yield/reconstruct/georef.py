@@ -190,8 +190,9 @@ def gps_trust(photos, names: list[str], centres: np.ndarray, residuals: np.ndarr
               max_scale_error: float) -> dict[str, Any]:
     """Can these GPS positions fix the model's scale? The relative scale error of a similarity fit to n
     positions with error σ spread over S (RMS distance of the aligned camera centres from their mean) is
-    about σ / (S √n); σ is the larger of the residual RMS and the receivers' stated error (a phone's
-    error is mostly a slowly drifting bias the residual cannot see). Trusted when ≤ ``max_scale_error``."""
+    about σ / (S √n); σ is the larger of the residual RMS and the receivers' stated error: the residual
+    alone can look small when the noise exceeds the camera path, because the fit then shrinks the model
+    (issue #17: 2.5 m residual, scale 0.41 for phones stating 6-16 m). Trusted when ≤ ``max_scale_error``."""
     spread = float(np.sqrt(np.mean(np.sum((centres - centres.mean(axis=0)) ** 2, axis=1))))
     rms = float(np.sqrt(np.mean(residuals**2)))
     used = set(names)
