@@ -89,6 +89,8 @@ def _write(gdf, path: Path, layer: str, driver: str, options: dict[str, str]) ->
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*'crs' was not provided")  # on purpose: said in the file
+        # GDAL's own notes while a write fails (e.g. a half-written GeoPackage on a full disk): the error says it
+        warnings.filterwarnings("ignore", category=RuntimeWarning, module=r"pyogrio\.")
         try:
             gdf.to_file(path, layer=layer, driver=driver, engine="pyogrio", layer_options=options)
         except Exception as exc:  # GDAL reports a full disk as its own error types: make it the OSError it is
