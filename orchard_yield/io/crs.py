@@ -53,6 +53,7 @@ def las_header_crs(header, path: str | os.PathLike = "") -> dict[str, Any] | Non
     kinds = {type(v) for v in vlrs}
     if not kinds & {GeoKeyDirectoryVlr, WktCoordinateSystemVlr}:
         return None
+    _pyproj()  # a missing pyproj is an installation fault, not "no CRS"
     try:
         crs = header.parse_crs()
     except Exception:  # pyproj raises CRSError and others for damaged WKT / keys
