@@ -303,7 +303,7 @@ def report(
 # ----------------------------------------------------------------------------- reconstruct
 @app.command()
 def reconstruct(
-    images: Annotated[Path, typer.Argument(help="Folder of overlapping photos (JPG/PNG/TIFF) of one block.")],
+    images: Annotated[Path, typer.Argument(help="Folder of overlapping photos (JPG/PNG/TIFF) of one block, or a video.")],
     workspace: Workspace,
     sensor: Annotated[str | None, typer.Option(help="uav (flight) or ugv (ground robot sequence).")] = None,
     camera_params: Annotated[
@@ -321,6 +321,7 @@ def reconstruct(
     crs: Annotated[str | None, typer.Option(help="enu (local, origin recorded) or utm.")] = None,
     config: Annotated[Path | None, typer.Option(help="YAML with reconstruct options (default: the shipped one).")] = None,
     threads: Annotated[int | None, typer.Option(help="CPU threads (default: all cores).")] = None,
+    fps: Annotated[float | None, typer.Option(help="A video: frames kept per second (the sharpest of each).")] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
@@ -330,7 +331,8 @@ def reconstruct(
     params = run_cli(parse_camera_params, camera_params)
     opts = run_cli(ReconstructOptions.from_config, config, sensor=sensor, camera_params=params,
                    camera_model=camera_model, scale_from=scale_from, matcher=matcher, mapper=mapper,
-                   max_image_size=max_image_size, dense=dense, use_gps=gps, crs=crs, threads=threads)  # fmt: skip
+                   max_image_size=max_image_size, dense=dense, use_gps=gps, crs=crs, threads=threads,
+                   video_fps=fps)  # fmt: skip
     run_cli(run_reconstruct, images, workspace, opts, force=force, dry_run=dry_run)
 
 

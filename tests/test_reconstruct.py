@@ -332,3 +332,41 @@ def test_stage_with_coarse_gps_is_not_metric_and_says_scale_from(uav, tmp_path):
     rep = _report(ws2)
     assert rep["metric"] is True and "scale-from" in rep["georef"]["method"] and rep["crs"] is None
     assert read_scale(st / "cloud.ply")["metric"] is True
+
+
+def test_video_sharpest_frame_per_slot_blurred_dropped_then_resumes(tmp_path):
+    """A drone video (6 fps, 3 frames per view: soft, sharp, soft; one slot all out of focus) at 2 fps: the
+    sharp frame of each slot is kept, the blurred slot dropped and said, the frames reconstruct as a sequence.
+
+    (A UGV drive rendered the same way splits into two models after the video round trip: issue #17's
+    "UGV drives stay one model", not done here.)"""
+    import cv2
+
+    render_views(tmp_path, "uav", 10, W, H, seed=0)
+    frames = [cv2.imread(str(p)) for p in sorted((tmp_path / "images" / "uav").glob("*.jpg"))]
+    video = tmp_path / "flight.avi"  # Motion-JPEG: MPEG-4 part 2 at OpenCV's default bit rate smears the texture
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 6, (W, H))
+    for k, img in enumerate(frames):
+        soft = cv2.GaussianBlur(img, (0, 0), 1.5)
+        for fr in (soft, img, soft):
+            w.write(fr)
+        if k == 3:  # the drone shook: a whole slot out of focus
+            for _ in range(3):
+                w.write(cv2.GaussianBlur(img, (0, 0), 4.0))
+    w.release()
+    ws = tmp_path / "ws"
+    opts = ReconstructOptions.from_config(**FAST, dense=False, use_gps=False, video_fps=2.0)
+    run_reconstruct(video, ws, opts)
+    rep = _report(ws)
+    v = rep["video"]
+    assert (v["source_frames"], v["slots"], v["kept"]) == (33, 11, 10)
+    assert [d["frame"] for d in v["dropped"]] == [12]  # the sharpest of the blurred slot 12-14, still blurred
+    assert any("blurred" in r["reason"] for r in rep["left_out"])
+    kept = json.loads(next((ws / "reconstruct" / "frames").glob("*.json")).read_text())["frames"]
+    assert [fr["frame"] % 3 for fr in kept] == [1] * 10  # the sharp middle frame of each slot
+    assert rep["matching"]["method"] == "sequential" and rep["sparse"]["registered_images"] >= 9
+    # resumable like photos: nothing redone
+    stamp = next((ws / "reconstruct" / "frames").glob("*.json")).stat().st_mtime_ns
+    plan = run_reconstruct(video, ws, opts)
+    assert not plan.run
+    assert next((ws / "reconstruct" / "frames").glob("*.json")).stat().st_mtime_ns == stamp

@@ -19,7 +19,7 @@ from . import sfm
 from .images import GPS_SIDECAR, PhotoSet, scan_photos
 
 STAGE = "reconstruct"
-CODE_VERSION = "2"  # 2: CRS in report.json, cloud.ply and cloud.laz
+CODE_VERSION = "2"  # 2: CRS in report.json, cloud.ply and cloud.laz; GPS trust; video input
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "stages" / "reconstruct.yaml"
 
 # parameters per COLMAP camera model (the ones worth offering)
@@ -51,6 +51,8 @@ class ReconstructOptions(BaseModel):
     gps_max_error: float = Field(5.0, gt=0)
     gps_max_scale_error: float = Field(0.05, gt=0)  # GPS fixes the scale only when it is this sure of it
     scale_from: str | None = None  # height:H or distance:A.jpg,B.jpg,D (no GPS)
+    video_fps: float = Field(2.0, gt=0)  # a video: frames per second kept (the sharpest of each slot)
+    video_min_sharpness: float = Field(0.5, ge=0)  # a video: drop frames below this × the median sharpness
     dense: bool = True
     dense_max_image_size: int = Field(640, ge=64)
     dense_neighbours: int = Field(2, ge=1, le=6)
@@ -132,10 +134,12 @@ def parse_camera_params(text: str | None) -> list[float] | None:
         raise InputError(f"--camera-params {text!r} is not a list of numbers", "e.g. --camera-params 1000,1000,320,240") from None
 
 
-def choose_matcher(opts: ReconstructOptions, photos: PhotoSet) -> tuple[str, str]:
-    """(method, why): sequential for UGV sequences, spatial with GPS, exhaustive for small sets."""
+def choose_matcher(opts: ReconstructOptions, photos: PhotoSet, video: bool = False) -> tuple[str, str]:
+    """(method, why): sequential for UGV sequences and videos, spatial with GPS, exhaustive for small sets."""
     if opts.matcher != "auto":
         return opts.matcher, "chosen with --matcher"
+    if video:
+        return "sequential", "video frames"
     n = len(photos.photos)
     gps = opts.use_gps and photos.with_gps >= max(3, int(0.8 * n))
     if opts.sensor == "ugv":
@@ -248,6 +252,21 @@ def run_reconstruct(
     opts = options or ReconstructOptions.from_config()
     ws = Workspace(workspace)
     t0 = time.perf_counter()
+    from .video import frames_done, is_video
+
+    video: Path | None = Path(images_dir) if is_video(Path(images_dir)) else None
+    video_info: dict[str, Any] | None = None
+    if video is not None:  # frames once per (video, fps, sharpness) in WS/reconstruct/frames/, then as photos
+        from .video import extract_frames
+
+        vhash, frames_root = ws.file_hash(video), ws.root / STAGE / "frames"
+        if dry_run and not frames_done(frames_root, vhash, opts.video_fps, opts.video_min_sharpness):
+            return run_stage(ws, STAGE, {"video": video}, opts.key_options(), lambda run: {}, CODE_VERSION,
+                             force=force, dry_run=True)  # fmt: skip
+        info(f"reconstruct: frames of {video.name} at {opts.video_fps:g} fps")
+        images_dir, video_info = extract_frames(video, frames_root, opts.video_fps, opts.video_min_sharpness, vhash)
+        for r in video_info["dropped"]:
+            warn(f"left out {r['name']} (t = {r['time_s']} s): {r['reason']}")
     photos = scan_photos(images_dir, opts.min_images, hasher=ws.file_hash)
     t_scan = time.perf_counter() - t0
     for r in photos.left_out:
@@ -268,10 +287,13 @@ def run_reconstruct(
         log = run.dir / "pycolmap.log"
         report: dict[str, Any] = {"images": len(photos.photos) + len(photos.left_out), "usable": len(photos.photos),
                                   "left_out": list(photos.left_out), "warnings": []}  # fmt: skip
+        if video_info is not None:
+            report["video"] = {k: v for k, v in video_info.items() if k != "frames"}
+            report["left_out"] += [{"name": r["name"], "reason": r["reason"]} for r in video_info["dropped"]]
         with run.timed("extract"):
             report["extraction"] = _extract(run, photos, opts, db, log)
         gps_ok = opts.use_gps and photos.with_gps >= 3
-        method, why = choose_matcher(opts, photos)
+        method, why = choose_matcher(opts, photos, video is not None)
         if method == "spatial" or gps_ok:
             priors = {p.name: list(p.gps) for p in photos.photos if p.gps is not None}
             sfm.run_step("pose_priors", log, opts.step_timeout_s, database=str(db), priors=priors)
@@ -410,8 +432,8 @@ def run_reconstruct(
             outs[f"sparse:{f.stem}"] = f
         return outs
 
-    inputs: dict[str, Any] = {"images": [p.path for p in photos.photos]}
-    if (photos.folder / GPS_SIDECAR).is_file():  # GPS (and its stated error) from the sidecar: a changed one reruns
+    inputs: dict[str, Any] = {"images": [p.path for p in photos.photos]} if video is None else {"video": video}
+    if video is None and (photos.folder / GPS_SIDECAR).is_file():  # GPS (and its stated error) from the sidecar: a changed one reruns
         inputs["gps"] = photos.folder / GPS_SIDECAR
     return run_stage(ws, STAGE, inputs, opts.key_options(), body,
                      CODE_VERSION, force=force, dry_run=dry_run)  # fmt: skip
