@@ -32,6 +32,7 @@ SOURCES = ("trunk", "trunks_merged", "spacing", "canopy", "map")
 MERGE_FRACTION = 0.6  # trunk candidates closer than this × spacing are one tree
 DENSITY_BIN = 0.1  # m, along-row canopy profile bin
 DEFAULT_SPACING = 1.0  # m, only when nothing tells the spacing (one tree, no periodicity)
+VEG_VOXEL = 0.1  # m, canopy positions are counted per voxel of this edge (bounded memory, density kept)
 
 
 @dataclass
@@ -158,6 +159,30 @@ def spacing_from_gaps(gaps: np.ndarray) -> float | None:
             break
         s0 = float(np.median(g[ok] / k[ok]))
     return s0
+
+
+def comb_spacing(gaps: np.ndarray, weights: np.ndarray | None = None, min_fit: float = 0.8) -> float | None:
+    """The largest in-row spacing S (0.4–4 m) of which at least ``min_fit`` of the (weighted) gaps are
+    whole multiples (within 0.15 S, at least 10 cm): trunks seen only at every k-th tree give gaps of
+    k·S, crown tops give gaps of S, and a larger S would not explain the short ones. None when no S
+    explains enough of them (a plain search: 361 candidates × the gaps)."""
+    g = np.asarray(gaps, float)
+    w = np.ones(len(g)) if weights is None else np.asarray(weights, float)
+    ok = (g >= 0.3) & (g <= 12.0)
+    g, w = g[ok], w[ok]
+    if len(g) < 2:
+        return None
+    cand = np.round(np.arange(4.0, 0.399, -0.01), 2)
+    k = np.maximum(1, np.round(g[None] / cand[:, None]))
+    tol = np.maximum(0.15 * cand[:, None], 0.1)
+    hit = np.abs(g[None] - k * cand[:, None]) <= tol
+    fit = (hit * w[None]).sum(1) / w.sum()
+    good = np.flatnonzero(fit >= min_fit)
+    if len(good) == 0:
+        return None
+    # refine: the mean of the explained gaps divided by their multiples
+    m = hit[good[0]]
+    return float(np.average(g[m] / k[good[0]][m], weights=w[m]))
 
 
 def spacing_from_profile(prof: np.ndarray, bin_m: float = DENSITY_BIN) -> float | None:
@@ -309,11 +334,11 @@ def row_tree_positions(
     return pos, src, wt
 
 
-def crown_tops(s: np.ndarray, top: np.ndarray, spacing: float, bin_m: float = 0.05) -> np.ndarray:
+def crown_tops(s: np.ndarray, top: np.ndarray, spacing: float, bin_m: float = VEG_VOXEL) -> np.ndarray:
     """Along-row positions of crown tops (a central leader is the tree's highest point): peaks of the
-    row's height profile (highest point per 5 cm, smoothed over 10 cm), at least half a spacing apart
-    and 5 cm above their surroundings."""
-    from scipy.ndimage import gaussian_filter1d
+    row's height profile (highest point per bin, gaps bridged by their neighbours, smoothed over two
+    bins), at least half a spacing apart and 5 cm above their surroundings."""
+    from scipy.ndimage import gaussian_filter1d, maximum_filter1d
     from scipy.signal import find_peaks
 
     ok = np.isfinite(top)
@@ -325,8 +350,9 @@ def crown_tops(s: np.ndarray, top: np.ndarray, spacing: float, bin_m: float = 0.
     prof = np.full(int(b.max()) + 1, -np.inf)
     np.maximum.at(prof, b, top)
     fill = np.isfinite(prof)
-    prof[~fill] = float(prof[fill].min())
-    sm = gaussian_filter1d(prof, 2.0)
+    bridged = maximum_filter1d(np.where(fill, prof, -1e9), 3)
+    prof = np.where(fill, prof, np.where(bridged > -1e9, bridged, float(prof[fill].min())))
+    sm = gaussian_filter1d(prof, 2.0 * 0.05 / bin_m)
     pk, _ = find_peaks(sm, distance=max(1, int(0.5 * spacing / bin_m)), prominence=0.05)
     return lo + (pk + 0.5) * bin_m
 
@@ -367,8 +393,7 @@ def delineate(
     spacing = tree_spacing
     how = "given"
     if spacing is None:
-        spacing = spacing_from_gaps(np.concatenate(gaps)) if gaps else None
-        how = "trunk gaps"
+        spacing, how = _reconcile_spacing(gaps, per_row, vs, veg_top, model)
     if spacing is None:
         cands = []
         for ri, line in enumerate(model.rows):
@@ -389,8 +414,13 @@ def delineate(
             own = spacing_from_gaps(row_gaps[ri])
             sp = own if own and 0.7 * spacing <= own <= 1.4 * spacing else spacing
         top = None if veg_top is None else crown_tops(vs[vm], np.asarray(veg_top)[vm], sp)
-        pos, src, wt = row_tree_positions(ts[tm], trunk_points[tm], vs[vm], veg_w[vm], sp,
-                                          line.s_min, line.s_max, top)  # fmt: skip
+        t_s, t_w = ts[tm], trunk_points[tm]
+        n_strong = int(strong(merge_candidates(t_s, t_w, 0.3 / MERGE_FRACTION)[1]).sum()) if len(t_s) else 0
+        if top is not None and len(top) >= 3 and n_strong < 0.6 * len(top) and _regular(top, sp):
+            # trunks hidden (nadir views): the regular crown tops are the trees, stray "trunks" (poles,
+            # branches between two trees) would shift the whole row by half a spacing
+            t_s, t_w = np.zeros(0), np.zeros(0)
+        pos, src, wt = row_tree_positions(t_s, t_w, vs[vm], veg_w[vm], sp, line.s_min, line.s_max, top)
         if len(pos) >= 2:
             row_spacing_of[line.row] = float(np.median(np.diff(pos)))
         rows.append(np.full(len(pos), line.row, np.int32))
@@ -408,6 +438,47 @@ def delineate(
                     float(spacing), tree_spacing is not None, float(across),
                     {"tree_spacing_from": how, "row_tree_spacing": row_spacing_of})  # fmt: skip
     return d
+
+
+def _regular(tops: np.ndarray, spacing: float) -> bool:
+    """Most gaps between neighbouring crown tops are whole multiples of the spacing (± 0.2 spacing)."""
+    g = np.diff(np.sort(tops))
+    k = np.maximum(1, np.round(g / spacing))
+    return bool(np.mean(np.abs(g - k * spacing) <= 0.2 * spacing) >= 0.75) if len(g) else False
+
+
+def _reconcile_spacing(gaps, per_row, vs, veg_top, model) -> tuple[float | None, str]:
+    """Block spacing from the trunks' gaps or the crown tops' gaps: the tops when they are regular and
+    the trunks are few (fewer than 0.6 strong trunks per crown top: nadir views hide trunks, so their
+    gaps are multiples of the spacing), else the trunks."""
+    tg = np.concatenate(gaps) if gaps else np.zeros(0)
+    s_trunk = (comb_spacing(tg) or spacing_from_gaps(tg)) if len(tg) else None
+    n_tops, top_g = 0, []
+    if veg_top is not None:
+        for ri in range(len(model.rows)):
+            vm = per_row[ri][1]
+            t = crown_tops(vs[vm], np.asarray(veg_top)[vm], 0.8)
+            n_tops += len(t)
+            top_g.append(np.diff(t))
+    cg = np.concatenate(top_g) if top_g else np.zeros(0)
+    s_top = comb_spacing(cg) if len(cg) else None
+    n_trunks = sum(len(g) + 1 for g in gaps)
+    if s_top is not None and (s_trunk is None or n_trunks < 0.6 * n_tops):
+        return s_top, "crown tops"
+    if s_top is not None and s_trunk is not None:
+        r = s_trunk / s_top
+        both = np.r_[tg, cg]
+        if abs(r - round(r)) > 0.2 and _fit(both, s_top) > _fit(both, s_trunk):
+            return s_top, "crown tops"  # the trunks' gaps fit no multiple of the regular crowns
+    return s_trunk, "trunk gaps"
+
+
+def _fit(gaps: np.ndarray, spacing: float) -> float:
+    g = gaps[(gaps >= 0.3) & (gaps <= 12.0)]
+    if not len(g):
+        return 0.0
+    k = np.maximum(1, np.round(g / spacing))
+    return float(np.mean(np.abs(g - k * spacing) <= max(0.15 * spacing, 0.1)))
 
 
 def _at_trunks(line: RowLine, pos: np.ndarray, src: np.ndarray, ts: np.ndarray, td: np.ndarray, tw: np.ndarray,
@@ -547,7 +618,6 @@ def read_tree_map(path, cloud_lo: np.ndarray, cloud_hi: np.ndarray) -> tuple[np.
 
 
 # ============================================================================ the stitched cloud
-VEG_VOXEL = 0.1  # m, canopy positions are counted per voxel of this edge (bounded memory, density kept)
 BASE_BAND = 0.05  # m, a trunk's base: centroid of its points within this of its 2nd z percentile
 
 
