@@ -102,12 +102,11 @@ class TileGrid:
 def plan_grid(lo: np.ndarray, hi: np.ndarray, opts: TileOptions) -> TileGrid:
     """The tile grid of a cloud with XY bounds ``lo``..``hi``: as few tiles as cover it, centred on it.
 
-    A cloud that fits in one tile and its buffer (span ≤ tile_size + overlap) is one tile: no grid
-    line cuts it. Otherwise the grid is centred on the cloud (the old grid at multiples of the tile
+    A cloud that fits in one tile's core is one tile: no grid line cuts it; every point stays in the
+    core of exactly one tile. The grid is centred on the cloud (the old grid at multiples of the tile
     size cut a cloud around the origin into four even when it was smaller than one tile)."""
     span = np.maximum(np.asarray(hi[:2], float) - np.asarray(lo[:2], float), 0.0)
-    n = np.where(span <= opts.tile_size + opts.overlap, 1, np.ceil(span / opts.tile_size - 1e-9)).astype(np.int64)
-    n = np.maximum(n, 1)
+    n = np.maximum(np.ceil(span / opts.tile_size - 1e-9), 1).astype(np.int64)
     origin = np.asarray(lo[:2], float) - (n * opts.tile_size - span) / 2
     return TileGrid(origin, opts.tile_size, opts.overlap, int(n[0]), int(n[1]))
 

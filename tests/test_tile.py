@@ -60,7 +60,7 @@ def test_every_point_in_one_core_and_overlap_shared(tmp_path, cloud_file):
     assert all_hits.max() <= 4 and (all_hits > 1).mean() > 0.1
 
 
-@pytest.mark.parametrize("span, expect", [((10.0, 6.0), (1, 1)), ((19.9, 3.0), (1, 1)), ((20.1, 3.0), (2, 1)),
+@pytest.mark.parametrize("span, expect", [((10.0, 6.0), (1, 1)), ((15.9, 3.0), (1, 1)), ((16.1, 3.0), (2, 1)),
                                           ((50.0, 33.0), (4, 3))])  # fmt: skip
 def test_grid_is_centred_and_a_cloud_that_fits_is_one_tile(span, expect):
     from orchard_yield.tiling import plan_grid
