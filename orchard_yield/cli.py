@@ -117,8 +117,15 @@ def synth(
     split: Annotated[str, typer.Option(help="Split folder: train, val or test.")] = "train",
     points: Annotated[int, typer.Option(help="Points per tile.")] = 300_000,
     random: Annotated[
-        bool, typer.Option("--random", help="Domain randomisation: sensor noise, density, colour and viewpoints.")
+        bool, typer.Option("--random", help="Draw every scene and sensor effect from --ranges (docs/synth.md).")
     ] = False,
+    ranges: Annotated[
+        str | None, typer.Option(help="Ranges for --random: train (default), shifted, or a YAML path.")
+    ] = None,
+    random_sensor: Annotated[
+        bool, typer.Option("--random-sensor", help="Default scenes, widened sensor noise/density (the 0.1.0 --random).")
+    ] = False,
+    no_color: Annotated[bool, typer.Option("--no-color", help="Write tiles without red/green/blue.")] = False,
     images: Annotated[
         bool, typer.Option("--images", help="Also render UAV and UGV images of tile 0 with COLMAP truth.")
     ] = False,
@@ -130,13 +137,16 @@ def synth(
     """Generate labeled synthetic orchards in the HOPS layout (plus *.trees.csv ground truth)."""
     from .synth.generate import generate
 
+    if ranges is not None and not random:
+        _fail("--ranges needs --random", 2)
+
     def _progress(done: int, total: int) -> None:
         typer.echo(f"tile {done}/{total} written", err=True)
 
     paths = run_cli(
-        generate, out, sensor=sensor, tiles=tiles, seed=seed, split=split, n_points=points, randomize=random,
+        generate, out, sensor=sensor, tiles=tiles, seed=seed, split=split, n_points=points, randomize=random_sensor,
         images=images, preview=preview, n_images=n_images, image_size=(image_width, image_height),
-        progress=_progress,
+        progress=_progress, ranges=(ranges or "train") if random else None, color=not no_color,
     )  # fmt: skip
     typer.echo(f"{len(paths)} tile(s) in {out / split / sensor.upper()}")
 

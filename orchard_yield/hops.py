@@ -44,7 +44,8 @@ def read_tile(path: str | os.PathLike) -> PointCloud:
     """Load a HOPS tile in file order with training labels.
 
     Fields: ``semantic`` (training ids 0..5), ``instance`` (fruit/trunk id, 0 none), ``tree``
-    (tree id from ``instance_h``, 0 none), ``semantic_raw`` (the file's raw ids)."""
+    (tree id from ``instance_h``, 0 none), ``semantic_raw`` (the file's raw ids), and ``intensity``
+    (float) when the file has it. A tile without red/green/blue reads with ``rgb`` None."""
     from .io import read_cloud
 
     cloud = read_cloud(path)
@@ -61,12 +62,15 @@ def read_tile(path: str | os.PathLike) -> PointCloud:
     inst = np.where(np.isin(sem, (3, 4)), inst, 0).astype(np.int32)
     tree = np.where(np.isin(sem, (3, 4)), tree, 0).astype(np.int32)
     fields = {"semantic": sem, "instance": inst, "tree": tree, "semantic_raw": np.rint(raw).astype(np.int32)}
+    if "intensity" in cloud.fields:
+        fields["intensity"] = np.asarray(cloud.fields["intensity"], dtype=np.float32)
     return PointCloud(cloud.xyz, cloud.offset, cloud.rgb, fields)
 
 
-def write_tile(path: str | os.PathLike, cloud: PointCloud) -> None:
+def write_tile(path: str | os.PathLike, cloud: PointCloud, color: bool = True) -> None:
     """Write a tile exactly in the HOPS layout from a cloud with training-id fields
-    ``semantic``, ``instance`` and ``tree`` (float xyz, uchar rgb, four double label fields)."""
+    ``semantic``, ``instance`` and ``tree`` (float xyz, uchar rgb, four double label fields), plus
+    a float ``intensity`` after the labels when the cloud has one; ``color=False`` leaves out rgb."""
     from .io.ply import write_ply
 
     for f in ("semantic", "instance", "tree"):
@@ -81,6 +85,10 @@ def write_tile(path: str | os.PathLike, cloud: PointCloud) -> None:
         "semantic_h": np.where(is_tree, 2, 1).astype(np.int32),
         "instance_h": np.where(is_tree, cloud.fields["tree"], 0).astype(np.int32),
     }
-    rgb = cloud.rgb if cloud.rgb is not None else cloud.colors
+    names = list(HOPS_FIELDS)
+    if "intensity" in cloud.fields:
+        fields["intensity"] = np.asarray(cloud.fields["intensity"], dtype=np.float32)
+        names.append("intensity")
+    rgb = (cloud.rgb if cloud.rgb is not None else cloud.colors) if color else None
     out = PointCloud(cloud.xyz, cloud.offset, rgb, fields)
-    write_ply(path, out, coord_dtype="f4", field_dtypes={k: "f8" for k in HOPS_FIELDS}, fields=list(HOPS_FIELDS))
+    write_ply(path, out, coord_dtype="f4", field_dtypes={k: "f8" for k in HOPS_FIELDS}, fields=names)

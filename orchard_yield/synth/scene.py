@@ -169,12 +169,12 @@ def ground_height(g: dict, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     for amp, kx, ky, ph in g["modes"]:
         z = z + amp * np.sin(kx * x + ky * y + ph)
     # the tree strip is slightly raised (a ridge), as in many planted rows
-    return z + g["ridge"] * np.exp(-((row_distance(y) / 0.5) ** 2))
+    return z + g["ridge"] * np.exp(-((row_distance(y, g.get("row_spacing", ROW_SPACING)) / 0.5) ** 2))
 
 
-def row_distance(y: np.ndarray) -> np.ndarray:
-    """Distance across to the nearest tree row (rows at y = 0, +-3.2 m, ...)."""
-    return np.abs(np.mod(np.asarray(y) + ROW_SPACING / 2, ROW_SPACING) - ROW_SPACING / 2)
+def row_distance(y: np.ndarray, spacing: float = ROW_SPACING) -> np.ndarray:
+    """Distance across to the nearest tree row (rows at y = 0, +-``spacing``, ...)."""
+    return np.abs(np.mod(np.asarray(y) + spacing / 2, spacing) - spacing / 2)
 
 
 def _ground(mb: _MeshBuilder, rng: np.random.Generator, g: dict, x0, x1, y0, y1, tex_seed: int) -> None:
@@ -190,7 +190,7 @@ def _ground(mb: _MeshBuilder, rng: np.random.Generator, g: dict, x0, x1, y0, y1,
     tris = np.concatenate([np.stack([a, a + 1, a + nx_ + 1], -1), np.stack([a, a + nx_ + 1, a + nx_], -1)])
     # soil strip under the trees, grass in the alley, mixed by a noise field
     n = fbm(verts * np.array([1.0, 1.0, 0.0]), 0.6, tex_seed + 11, octaves=3)
-    grassiness = np.clip((row_distance(verts[:, 1]) - g["strip"]) / 0.35 + (n - 0.5) * 1.6 + g["grass_bias"], 0, 1)
+    grassiness = np.clip((row_distance(verts[:, 1], g.get("row_spacing", ROW_SPACING)) - g["strip"]) / 0.35 + (n - 0.5) * 1.6 + g["grass_bias"], 0, 1)
     col = (1 - grassiness)[:, None] * g["soil"] + grassiness[:, None] * g["grass"]
     mb.add(verts, tris, col, GROUND, material=MAT_GROUND)
 
@@ -201,7 +201,7 @@ def _grass_tufts(mb: _MeshBuilder, rng: np.random.Generator, g: dict, x0, x1, y0
         return
     x = rng.uniform(x0, x1, n)
     y = rng.uniform(y0, y1, n)
-    keep = row_distance(y) > g["strip"] + rng.uniform(-0.2, 0.2, n)
+    keep = row_distance(y, g.get("row_spacing", ROW_SPACING)) > g["strip"] + rng.uniform(-0.2, 0.2, n)
     x, y = x[keep], y[keep]
     n = len(x)
     base = np.stack([x, y, ground_height(g, x, y)], -1)

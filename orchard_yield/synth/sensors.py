@@ -36,6 +36,7 @@ class Hits:
     ray: np.ndarray  # (N,) index of the ray that produced the hit
     dirs: np.ndarray  # (N, 3) unit ray directions
     n_rays: int = 0  # rays cast to get these hits
+    group: np.ndarray | None = None  # (N,) scan position / frame / camera of each hit (after _merge)
 
 
 def cast(scene: Scene, origins: np.ndarray, dirs: np.ndarray, in_box: bool = True) -> Hits:
@@ -116,6 +117,14 @@ def surface_color(scene: Scene, h: Hits, shadows: bool = True) -> np.ndarray:
             p = h.xyz[sel]
             tex[sel] = 1 + amp * 2 * (fbm(p, scale, scene.texture_seed + 97 * m, octaves=3) - 0.5)
     col = col * tex[:, None]
+    lt = scene.params.get("light")
+    if lt is not None:  # randomised scenes: their own sun, ambient and direct light, shadow depth, tint
+        sun = np.asarray(lt["sun"], dtype=np.float64)
+        lam = np.abs(h.normal @ sun)
+        light = lt["ambient"] + lt["direct"] * lam
+        if shadows and len(h.xyz):
+            light = np.where(occluded(scene, h.xyz, h.normal, direction=sun), light - lt["shadow"] * lt["direct"] * lam, light)
+        return np.clip(col * light[:, None] * np.asarray(lt["tint"])[None], 0, 1)
     lam = np.abs(h.normal @ SUN)
     light = 0.6 + 0.6 * lam
     if shadows and len(h.xyz):
@@ -146,6 +155,12 @@ def _in_box(scene: Scene, xyz: np.ndarray) -> np.ndarray:
             & (xyz[:, 2] >= b[4]) & (xyz[:, 2] <= b[5]))  # fmt: skip
 
 
+def _alley(scene: Scene) -> float:
+    """Sensor distance from the row relative to the default 3.2 m rows (1.0 for default scenes)."""
+    rs = scene.params.get("row_spacing")
+    return 1.0 if rs is None else float(rs) / 3.2
+
+
 def _rand(rng: np.random.Generator, randomize: bool, lo: float, hi: float, default: float) -> float:
     return float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if randomize else default
 
@@ -156,7 +171,7 @@ def _tls(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
     n_pos = int(rng.integers(2, 7)) if randomize else int(rng.integers(3, 5))
     xs = np.linspace(b[0] - 0.5, b[1] + 0.5, n_pos) + rng.normal(0, 0.3, n_pos)
     side = np.where(np.arange(n_pos) % 2 == 0, 1.0, -1.0) * rng.choice([-1.0, 1.0])
-    ys = side * rng.uniform(1.1, 1.6, n_pos)
+    ys = side * rng.uniform(1.1, 1.6, n_pos) * _alley(scene)
     zs = scene.ground_z(xs, ys) + rng.uniform(1.3, 1.8, n_pos)
     per = n_rays // n_pos
     # regular angular grid (azimuth x elevation -70..+80 degrees), jittered start per scan
@@ -184,6 +199,7 @@ def _merge(hs: list[Hits]) -> Hits:
         np.concatenate([h.tri for h in hs]), np.concatenate([h.uv for h in hs]),
         np.concatenate([h.t for h in hs]), np.concatenate([h.ray + o for h, o in zip(hs, off)]),
         np.concatenate([h.dirs for h in hs]), sum(h.n_rays for h in hs),
+        np.concatenate([np.full(len(h.t), i) for i, h in enumerate(hs)]),
     )  # fmt: skip
 
 
@@ -219,7 +235,8 @@ def _multiview(scene: Scene, rng: np.random.Generator, hits: list[Hits], cams: n
 
 
 def _subset(h: Hits, sel: np.ndarray) -> Hits:
-    return Hits(h.xyz[sel], h.normal[sel], h.tri[sel], h.uv[sel], h.t[sel], h.ray[sel], h.dirs[sel], h.n_rays)
+    return Hits(h.xyz[sel], h.normal[sel], h.tri[sel], h.uv[sel], h.t[sel], h.ray[sel], h.dirs[sel], h.n_rays,
+                None if h.group is None else h.group[sel])
 
 
 def _uav(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
@@ -253,7 +270,7 @@ def _uav(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
 def _ugv(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
     b = scene.box
     side = float(rng.choice([-1.0, 1.0]))
-    dist = rng.uniform(0.9, 1.4)
+    dist = rng.uniform(0.9, 1.4) * _alley(scene)
     height = rng.uniform(0.6, 1.2)
     pitch = np.radians(rng.uniform(-12, 10))
     step = rng.uniform(0.15, 0.35)
@@ -300,7 +317,7 @@ def _sfm(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
     for sgn in (-1.0, 1.0):
         for z in (0.8, 2.0):
             for x in np.arange(b[0] - 0.5, b[1] + 0.6, 0.5):
-                cams.append([x, sgn * rng.uniform(1.2, 1.6), z])
+                cams.append([x, sgn * rng.uniform(1.2, 1.6) * _alley(scene), z])
                 targets.append([x + rng.normal(0, 0.2), 0.0, z * 0.8 + 0.3])
     cams = np.array(cams)
     cams[:, 2] += scene.ground_z(cams[:, 0], cams[:, 1])
@@ -324,9 +341,15 @@ _PROFILES = {"TLS": _tls, "UAV": _uav, "UGV": _ugv, "SFM": _sfm}
 _HIT_RATE = {"TLS": 0.3, "UAV": 0.3, "UGV": 0.4, "SFM": 0.15}
 
 
-def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator, randomize: bool = False) -> PointCloud:
+def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator, randomize: bool = False,
+             effects: dict | None = None, intensity: dict | None = None) -> PointCloud:
     """Point cloud of ``scene`` as ``sensor`` sees it, about ``n_points`` points (exactly, when the
-    sensor yields enough), with fields semantic/instance/tree (training ids; void for outliers)."""
+    sensor yields enough), with fields semantic/instance/tree (training ids; void for outliers).
+
+    ``effects`` (randomised mode, see ranges.yaml ``sensor``): range_noise, mixed_pixels,
+    beam_divergence, drift, sfm_smear, sfm_holes; ``intensity`` (see ``lidar_intensity``) adds a
+    float ``intensity`` field in 0..1. Both draw from their own generator (``effects["rng"]``), so
+    the rest of the cloud is the one ``rng`` alone gives."""
     sensor = sensor.upper()
     if sensor not in _PROFILES:
         raise InputError(f"unknown sensor '{sensor}'", f"use one of {', '.join(SENSOR_NAMES)}")
@@ -343,6 +366,11 @@ def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator,
             break
         rays = int(max(rays, h.n_rays) * min(n_points * 1.08 / max(got, 1), 50.0))
     inside = _in_box(scene, h.xyz)
+    erng = None if effects is None else effects["rng"]
+    if effects is not None and sensor in ("SFM", "UAV") and effects["sfm_holes"] > 0 and inside.any():
+        # photogrammetric holes: blobs of surface (10-40 cm) where matching fails
+        hole = value_noise(h.xyz, erng.uniform(0.1, 0.4), scene.texture_seed + 313)
+        inside &= hole >= np.quantile(hole[inside], effects["sfm_holes"])
     h = _subset(h, inside)
     for k in ("gain", "range_sigma"):
         if isinstance(par.get(k), np.ndarray):
@@ -353,6 +381,11 @@ def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator,
         for k in ("gain", "range_sigma"):
             if isinstance(par.get(k), np.ndarray):
                 par[k] = par[k][pick]
+    if effects is not None and sensor in ("TLS", "UGV") and effects["mixed_pixels"] > 0:
+        h = mixed_pixels(scene, h, erng, effects["mixed_pixels"], effects["beam_divergence"] * 1e-3)
+    if effects is not None:
+        par["range_sigma"] = par["range_sigma"] * effects["range_noise"]
+        par["xyz_sigma"] = par["xyz_sigma"] * effects["range_noise"]
     col = surface_color(scene, h)
     sem = scene.tri_sem[h.tri].copy()
     inst = scene.tri_inst[h.tri].copy()
@@ -374,5 +407,100 @@ def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator,
         xyz[idx] += rng.normal(0, 0.03, (n_out, 3))
         col[idx] = np.clip(col[idx] * 0.6 + rng.uniform(0.3, 0.9, (n_out, 1)) * 0.4, 0, 1)
         sem[idx], inst[idx], tree[idx] = VOID, 0, 0
+    if effects is not None:
+        xyz = _drift(scene, h, xyz, sensor, effects["drift"], erng)
+        if sensor in ("SFM", "UAV") and effects["sfm_smear"] > 0:  # depth smear along the view ray
+            xyz += h.dirs * erng.laplace(0, effects["sfm_smear"], n)[:, None]
     rgb = np.clip(np.rint(col * 255), 0, 255).astype(np.uint8)
-    return PointCloud(xyz, np.zeros(3), rgb, {"semantic": sem, "instance": inst, "tree": tree})
+    fields = {"semantic": sem, "instance": inst, "tree": tree}
+    if intensity is not None:
+        fields["intensity"] = lidar_intensity(scene, h, intensity, sensor, intensity["rng"])
+    return PointCloud(xyz, np.zeros(3), rgb, fields)
+
+
+# ----------------------------------------------------------------------------- effects
+def mixed_pixels(scene: Scene, h: Hits, rng: np.random.Generator, p: float, divergence: float) -> Hits:
+    """Mixed pixels: where a beam footprint (``divergence`` rad) straddles two surfaces more than
+    3 cm apart in range, a share ``p`` of the returns lands between them, on the ray, at a random
+    mix of the two ranges; the point takes the labels of the surface it lies nearer to."""
+    from .scene import _frame
+
+    n = len(h.t)
+    if n == 0:
+        return h
+    origin = h.xyz - h.t[:, None] * h.dirs
+    u, w = _frame(h.dirs)
+    ang = rng.uniform(0, 2 * np.pi, n)
+    off = (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * w) * divergence
+    h2 = cast(scene, origin, h.dirs + off, in_box=False)
+    t2 = np.full(n, np.inf)
+    t2[h2.ray] = h2.t
+    j = np.full(n, -1)
+    j[h2.ray] = np.arange(len(h2.t))
+    mix = np.isfinite(t2) & (np.abs(t2 - h.t) > 0.03) & (rng.uniform(size=n) < p)
+    wgt = rng.uniform(size=n)
+    tn = np.where(mix, wgt * h.t + (1 - wgt) * np.where(np.isfinite(t2), t2, h.t), h.t)
+    other = mix & (wgt < 0.5)
+    out = _subset(h, np.arange(n))
+    out.xyz = origin + tn[:, None] * h.dirs
+    out.t = tn
+    out.tri[other] = h2.tri[j[other]]
+    out.normal[other] = h2.normal[j[other]]
+    out.uv[other] = h2.uv[j[other]]
+    return out
+
+
+def _drift(scene: Scene, h: Hits, xyz: np.ndarray, sensor: str, drift: float, rng: np.random.Generator) -> np.ndarray:
+    """Registration drift: each TLS scan shifted and turned on its own; UGV frames along a random
+    walk; photogrammetry (UAV, SFM) bent by a smooth field (metres ``drift``)."""
+    if drift <= 0 or len(xyz) == 0:
+        return xyz
+    grp = h.group if h.group is not None else np.zeros(len(xyz), int)
+    ng = int(grp.max()) + 1
+    if sensor == "TLS":
+        off = rng.normal(0, drift, (ng, 3))
+        yaw = rng.normal(0, drift / 3, ng)  # rad: ~drift at 3 m
+        c = xyz.mean(axis=0)
+        a = yaw[grp]
+        d = xyz - c
+        rot = np.column_stack([np.cos(a) * d[:, 0] - np.sin(a) * d[:, 1], np.sin(a) * d[:, 0] + np.cos(a) * d[:, 1], d[:, 2]])
+        return c + rot + off[grp]
+    if sensor == "UGV":
+        walk = np.cumsum(rng.normal(0, drift / np.sqrt(max(ng, 1)), (ng, 3)), axis=0)
+        return xyz + (walk - walk.mean(axis=0))[grp]
+    seed = scene.texture_seed + 577
+    disp = np.column_stack([2 * fbm(xyz, 3.0, seed + 17 * i, octaves=2) - 1 for i in range(3)])
+    return xyz + drift * disp
+
+
+def lidar_intensity(scene: Scene, h: Hits, par: dict, sensor: str, rng: np.random.Generator) -> np.ndarray:
+    """LiDAR return intensity (0..1, float32): reflectance of the hit material (``par["reflectance"]``;
+    ground blends soil and grass by the surface colour, with the material's texture) x
+    cos(incidence)^incidence_exponent x (1 + r / r0)^-range_exponent x (1 + noise N(0, 1)), clipped:
+    r0 = 5 m for ground sensors, 30 m for the UAV."""
+    from .orchards import MAT_NET
+    from .scene import MAT_APPLE, MAT_BARK, MAT_GRASS, MAT_GROUND, MAT_LEAF, MAT_POLE
+
+    ref = par["reflectance"]
+    n = len(h.t)
+    mat = scene.tri_material[h.tri]
+    rho = np.zeros(n)
+    for m, key in ((MAT_LEAF, "leaf"), (MAT_APPLE, "apple"), (MAT_BARK, "bark"), (MAT_POLE, "pole"),
+                   (MAT_GRASS, "grass"), (MAT_NET, "net")):  # fmt: skip
+        rho[mat == m] = ref[key]
+    g = mat == MAT_GROUND
+    if g.any():
+        tri = scene.triangles[h.tri[g]]
+        u, v = h.uv[g, 0:1], h.uv[g, 1:2]
+        col = (1 - u - v) * scene.vcolor[tri[:, 0]] + u * scene.vcolor[tri[:, 1]] + v * scene.vcolor[tri[:, 2]]
+        grass = np.clip((col[:, 1] - col[:, 0]) / 0.15, 0, 1)
+        rho[g] = (1 - grass) * ref["soil"] + grass * ref["grass"]
+    for m, (amp, scale) in MATERIALS.items():
+        sel = mat == m
+        if sel.any():
+            rho[sel] *= 1 + 0.5 * amp * 2 * (fbm(h.xyz[sel], scale, scene.texture_seed + 211 * m, octaves=2) - 0.5)
+    cos_i = np.abs(np.sum(h.normal * h.dirs, axis=1))
+    r0 = 30.0 if sensor == "UAV" else 5.0
+    val = rho * cos_i ** par["incidence_exponent"] * (1 + h.t / r0) ** (-par["range_exponent"])
+    val = val * (1 + rng.normal(0, par["noise"], n))
+    return np.clip(val, 0, 1).astype(np.float32)
