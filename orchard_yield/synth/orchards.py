@@ -79,13 +79,14 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, d: Drawer, tree: Tree, for
         n_sc = int(rng.integers(3, 6))
         ang = np.radians(float(d.uniform(f"scene.forms.{form}.scaffold_angle")))
         az0 = rng.uniform(0, 2 * np.pi)
+        hz = h - split - 0.2
         for j in range(n_sc):
             az = az0 + 2 * np.pi * j / n_sc + rng.normal(0, 0.25)
-            length = (h - split) / np.cos(ang)
-            dirv = np.array([np.sin(ang) * np.cos(az), np.sin(ang) * np.sin(az), np.cos(ang)])
-            sp = pts[-1][None] + (s * length)[:, None] * dirv[None]
+            # limbs leave at ``ang`` from vertical and turn upwards; crowns meet, not overlap
+            reach = min(np.tan(ang) * hz / 2, 0.45 * spacing) * rng.uniform(0.8, 1.0)
+            rad = reach * (1 - (1 - s) ** 2)
+            sp = np.column_stack([pts[-1, 0] + rad * np.cos(az), pts[-1, 1] + rad * np.sin(az), pts[-1, 2] + hz * s])
             sp[:, :2] += rng.normal(0, gnarl, (k, 2)) * s[:, None]
-            sp[:, 2] -= 0.15 * length * s**2  # limbs bend outwards under load
             v, t = tube(sp, r0 * 0.6 * (1 - 0.8 * s), sides=7)
             mb.add(v, t, wood, CANOPY, 0, 0, MAT_BARK)
             axes.append(sp)
@@ -114,7 +115,7 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, d: Drawer, tree: Tree, for
         else:
             out = np.arctan2(ax[-1, 1] - ax[0, 1], ax[-1, 0] - ax[0, 0])
             az = out + rng.normal(0, 0.9, n)
-            length = rng.uniform(0.25, 0.7, n)
+            length = rng.uniform(0.2, 0.5, n)
         length = np.clip(length, 0.1, None)
         droop = rng.uniform(0.0, 0.25, n) * length
         rise = rng.uniform(0.0, 0.3, n) * length

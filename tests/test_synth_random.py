@@ -1,0 +1,214 @@
+"""Randomised synthetic orchards (issue 16): draws within the ranges, reproducibility, fruitless
+trees and scenes, LiDAR intensity, colourless tiles, the shifted ranges, bad ranges files, and the
+default generator's bytes unchanged."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from orchard_yield.hops import read_tile
+from orchard_yield.labels import APPLE
+from orchard_yield.synth import generate
+from orchard_yield.synth.generate import generate_random_tile
+from orchard_yield.synth.ranges import load_ranges
+
+N = 4000
+
+
+@pytest.fixture(scope="module")
+def train_ranges():
+    return load_ranges("train")[1]
+
+
+def _spec(ranges: dict, path: str):
+    node = ranges
+    for k in path.split("."):
+        node = node[k]
+    return node
+
+
+def _check_draw(ranges: dict, path: str, value) -> None:
+    spec = _spec(ranges, path)
+    values = value if isinstance(value, list) and not (isinstance(spec, list) and isinstance(spec[0], list)) else [value]
+    if isinstance(spec, list) and isinstance(spec[0], list):  # RGB: one interval per channel
+        for v in (value if isinstance(value[0], list) else [value]):
+            assert all(lo <= x <= hi for x, (lo, hi) in zip(v, spec)), (path, v, spec)
+    elif isinstance(spec, list):
+        assert all(spec[0] <= v <= spec[1] for v in values), (path, value, spec)
+    elif isinstance(spec, dict):  # a category
+        assert all(v in spec and spec[v]["weight"] > 0 for v in values), (path, value)
+    else:  # a probability: the draw is a yes/no
+        assert all(isinstance(v, bool) for v in values), (path, value)
+
+
+def test_random_draws_within_ranges(tmp_path, train_ranges):
+    paths = generate(tmp_path, "TLS", tiles=3, seed=5, split="train", n_points=N, ranges="train")
+    forms = set()
+    for p in paths:
+        prm = json.loads(p.with_suffix(".params.json").read_text())
+        assert prm["ranges"] == "train" and prm["intensity"] and prm["color"]
+        draws = prm["draws"]
+        for key in ("scene.row_spacing", "scene.forms", "scene.ages", "scene.seasons", "fruit.varieties",
+                    "fruit.diameter_mm", "ground.types", "ground.slope_deg", "light.sun_elevation",
+                    "sensor.density", "sensor.range_noise", "intensity.range_exponent"):  # fmt: skip
+            assert key in draws, key
+        for path, v in draws.items():
+            _check_draw(train_ranges, path, v)
+        form = draws["scene.forms"]
+        forms.add(form)
+        assert train_ranges["scene"]["forms"][form]["tree_spacing"][0] <= prm["tree_spacing"]
+        c = read_tile(p)
+        assert c.fields["intensity"].dtype == np.float32 and 0 <= c.fields["intensity"].min()
+        assert c.fields["intensity"].max() <= 1
+        # the tile's width across the row follows the drawn row spacing
+        assert np.ptp(c.xyz[:, 1]) <= prm["row_spacing"] + 0.1  # + noise and drift
+        df = __import__("pandas").read_csv(p.with_suffix(".trees.csv"))
+        assert len(df) == prm["n_trees"] == len(prm["trees"])
+        d = df.mean_apple_diameter_m[df.apples_total > 0]
+        assert np.all(np.abs(1000 * d - draws["fruit.diameter_mm"]) < 8)  # per-tree mean near the orchard's
+    assert len(forms) >= 2  # several forms from a few seeds
+
+
+def test_random_same_seed_same_bytes(tmp_path):
+    a = generate(tmp_path / "a", "UGV", tiles=1, seed=2, n_points=N, ranges="train")[0]
+    b = generate(tmp_path / "b", "UGV", tiles=1, seed=2, n_points=N, ranges="train")[0]
+    assert a.read_bytes() == b.read_bytes()
+    assert a.with_suffix(".params.json").read_bytes() == b.with_suffix(".params.json").read_bytes()
+    c = generate(tmp_path / "c", "UGV", tiles=1, seed=3, n_points=N, ranges="train")[0]
+    assert c.read_bytes() != a.read_bytes()
+
+
+# the default (non-random) generator's bytes for seed 7, val, 3000 points, before issue 16's changes
+DEFAULT_SHA256 = {
+    "TLS": "fa3aac7199884cceb8b0aa390e090cab4c5a97663388c0b855b606ea4853485d",
+    "UAV": "83bd182df24c95f7fa6037155af5ecfb17f421504ce4cc0f945d766851687ea8",
+    "UGV": "346670c49ba639faeeda93dc94c5ebadc84a7b44b90fdeb96e8280e85c07ed27",
+    "SFM": "19795e11a95672506e9d20498e802e021ddc8622940a9702497389a543bcaeac",
+}
+
+
+@pytest.mark.parametrize("sensor", ["TLS", "UGV"])
+def test_default_generation_unchanged(tmp_path, sensor):
+    p = generate(tmp_path, sensor, tiles=1, seed=7, split="val", n_points=3000)[0]
+    assert hashlib.sha256(p.read_bytes()).hexdigest() == DEFAULT_SHA256[sensor]
+    assert not p.with_suffix(".params.json").exists()
+
+
+def _find_seed(ranges: dict, want, sensor="TLS", tries=40):
+    from orchard_yield.synth.generate import random_tile_scene
+
+    for seed in range(tries):
+        scene = random_tile_scene(seed, ranges, "train", 0, sensor)
+        if want(scene):
+            return seed, scene
+    raise AssertionError("no seed found")
+
+
+def test_fruitless_trees_and_scene(train_ranges):
+    r = json.loads(json.dumps(train_ranges))
+    r["fruit"]["p_fruitless_tree"] = 0.5
+    r["fruit"]["apples_per_tree"] = [60.0, 100.0]
+    r["scene"]["ages"] = {"mature": r["scene"]["ages"]["mature"]}
+    seed, scene = _find_seed(r, lambda s: any(t["fruitless"] for t in s.params["trees"])
+                             and not all(t["fruitless"] for t in s.params["trees"]))  # fmt: skip
+    cloud, df, prm = generate_random_tile(seed, r, "TLS", N)
+    bare = {t["tree_id"] for t in prm["trees"] if t["fruitless"]}
+    sem, tree = cloud.fields["semantic"], cloud.fields["tree"]
+    assert bare and not np.any(np.isin(tree[sem == APPLE], list(bare)))
+    assert np.any(sem == APPLE)  # the others carry fruit
+    assert all(row.apples_total == 0 for row in df.itertuples() if row.tree_id in bare)
+    r["fruit"]["p_fruitless_scene"] = 1.0
+    cloud, df, prm = generate_random_tile(0, r, "UAV", N)
+    assert prm["fruitless_scene"] and not np.any(cloud.fields["semantic"] == APPLE)
+    assert (df.apples_total == 0).all()
+
+
+def test_intensity_falls_with_range_on_a_flat_target():
+    """A flat wall seen square-on from 1..12 m: intensity decreases with range (noise off)."""
+    from orchard_yield.synth.scene import MAT_LEAF, Scene
+    from orchard_yield.synth.sensors import cast, lidar_intensity
+
+    v = np.array([[0, -20, -20], [0, 20, -20], [0, 20, 20], [0, -20, 20]], dtype=np.float32)
+    t = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.uint32)
+    scene = Scene(v, t, np.full((4, 3), 0.5, np.float32), np.full(2, 3), np.zeros(2, int), np.zeros(2, int),
+                  np.full(2, MAT_LEAF), np.zeros((0, 6)), [], np.array([-50, 50, -50, 50, -50, 50.0]), 1, {})  # fmt: skip
+    ranges = np.arange(1.0, 13.0)
+    h = cast(scene, np.column_stack([-ranges, np.zeros_like(ranges), np.zeros_like(ranges)]),
+             np.tile([1.0, 0.0, 0.0], (len(ranges), 1)), in_box=False)  # fmt: skip
+    assert np.allclose(h.t, ranges, atol=1e-4)
+    par = {"reflectance": dict.fromkeys(("leaf", "apple", "bark", "soil", "grass", "pole", "net"), 0.5), "range_exponent": 1.5, "incidence_exponent": 1.0, "noise": 0.0}
+    i = lidar_intensity(scene, h, par, "TLS", np.random.default_rng(0))
+    assert np.all(np.diff(i) < 0)
+    # texture modulates the reflectance by at most +-15 % (leaf amplitude 0.3): hand-computed model
+    model = 0.5 * (1 + ranges / 5.0) ** -1.5
+    assert np.all(np.abs(i / model - 1) <= 0.151)
+    # and a grazing view returns less than a square-on one at the same range
+    h2 = cast(scene, np.array([[-5.0, -5.0, 0.0]]), np.array([[1.0, 1.0, 0.0]]), in_box=False)
+    assert lidar_intensity(scene, h2, par, "TLS", np.random.default_rng(0))[0] < model[np.argmin(np.abs(ranges - h2.t[0]))]
+
+
+def test_no_color_tiles(tmp_path):
+    p = generate(tmp_path, "TLS", tiles=1, seed=1, n_points=N, ranges="train", color=False)[0]
+    head = p.read_bytes()[:600].decode("ascii", errors="replace")
+    assert "red" not in head and "property float intensity" in head
+    c = read_tile(p)
+    assert c.rgb is None and len(c) > 0 and "intensity" in c.fields
+
+
+def test_shifted_ranges_disjoint_from_training():
+    _, tr, _ = load_ranges("train")
+    _, sh, _ = load_ranges("shifted")
+    shared = {"light.sun_azimuth"}
+
+    def intervals(d, prefix=""):
+        for k, v in d.items():
+            p = f"{prefix}{k}"
+            if isinstance(v, dict):
+                yield from intervals(v, p + ".")
+            elif isinstance(v, list) and len(v) == 2 and all(isinstance(x, float | int) for x in v):
+                yield p, v
+            elif isinstance(v, list) and all(isinstance(x, list) for x in v):
+                for j, x in enumerate(v):
+                    yield f"{p}.{j}", x
+
+    ti = dict(intervals(tr))
+    n = 0
+    for p, (lo, hi) in intervals(sh):
+        if p in ti and p not in shared:
+            a, b = ti[p]
+            assert hi <= a or lo >= b, f"{p}: shifted [{lo}, {hi}] overlaps train [{a}, {b}]"
+            n += 1
+    assert n > 60
+    assert not set(sh["scene"]["seasons"]) & set(tr["scene"]["seasons"])
+    assert not set(sh["fruit"]["varieties"]) & set(tr["fruit"]["varieties"])
+
+
+def test_cli_random_and_bad_ranges(tmp_path):
+    from typer.testing import CliRunner
+
+    from orchard_yield.cli import app
+
+    r = CliRunner().invoke(app, ["synth", str(tmp_path), "--random", "--ranges", "shifted", "--split", "test",
+                                 "--sensor", "sfm", "--points", "3000", "--seed", "4"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    prm = json.loads((tmp_path / "test" / "SFM" / "synth_r-shifted_sfm_s4_0000.params.json").read_text())
+    assert prm["ranges"] == "shifted" and not prm["intensity"]  # SfM has no intensity
+    assert 4.2 <= prm["row_spacing"] <= 5.0
+    bad = tmp_path / "bad.yaml"
+    text = (load_ranges.__globals__["SHIPPED"]["train"]).read_text()
+    for broken, what in ((text.replace("row_spacing: [2.5, 4.2]", "row_spacing: [4.2, 2.5]"), "scene.row_spacing"),
+                         (text.replace("  p_hail_net: 0.25", "  p_hail_nets: 0.25"), "p_hail_net"),
+                         (text.replace("spindle:   {weight", "cone:   {weight"), "cone"),
+                         ("scene: [1, 2", "not valid YAML")):  # fmt: skip
+        bad.write_text(broken)
+        r = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), "--random", "--ranges", str(bad)])
+        assert r.exit_code == 2, r.output
+        lines = r.output.strip().splitlines()
+        assert len(lines) == 1 and what in lines[0] and "Traceback" not in r.output, r.output
+    assert not (tmp_path / "o").exists()
+    r = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), "--ranges", "shifted"])
+    assert r.exit_code == 2 and "--random" in r.output
