@@ -212,3 +212,29 @@ def test_cli_random_and_bad_ranges(tmp_path):
     assert not (tmp_path / "o").exists()
     r = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), "--ranges", "shifted"])
     assert r.exit_code == 2 and "--random" in r.output
+
+
+@pytest.mark.slow
+def test_build_script_data_part(tmp_path):
+    """scripts/build_models.sh data at SIZE=tiny for one sensor: every data set, fixed seeds, the
+    colourless copy equal to its colour tile but for the colour, and a rerun skips everything."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "SIZE": "tiny", "SENSORS": "UGV", "ROOT": str(tmp_path), "PY": sys.executable,
+           "PYTHONPATH": str(repo)}  # fmt: skip
+    subprocess.run(["bash", str(repo / "scripts" / "build_models.sh"), "data"], env=env, check=True,
+                   capture_output=True)  # fmt: skip
+    names = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*.ply"))
+    assert "random/train/UGV/synth_r-train_ugv_s1600_0000.ply" in names
+    assert "shifted/test/UGV/synth_r-shifted_ugv_s1630_0000.ply" in names
+    assert "shipped/train/UGV/synth_rand_ugv_s200_0000.ply" in names
+    a = read_tile(tmp_path / "nocolor/test/UGV/synth_r-train_ugv_s1620_0000.ply")
+    b = read_tile(tmp_path / "random/test/UGV/synth_r-train_ugv_s1620_0000.ply")
+    assert a.rgb is None and b.rgb is not None and np.array_equal(a.xyz, b.xyz)
+    again = subprocess.run(["bash", str(repo / "scripts" / "build_models.sh"), "data"], env=env, check=True,
+                           capture_output=True, text=True)  # fmt: skip
+    assert "tile(s) in" not in again.stdout and again.stdout.count("up to date") == len(names)

@@ -1,0 +1,147 @@
+#!/usr/bin/env bash
+# Rebuild every shipped model from the repository: data generation with fixed seeds, training,
+# tuning and evaluation (issue 16). Resumable: finished data sets and trained runs are skipped,
+# an interrupted training continues from its last.pt.
+#
+#   scripts/build_models.sh [data|shipped|random|colourless|eval|all]   (default: all)
+#
+# Environment:
+#   ROOT   data root (default data/synth-build); RUNS  run folder (default runs/build)
+#   SIZE   full (default) or tiny: 1 tile per sensor and split at 3000 points (a smoke test of
+#          the data part, seconds per tile; training a tiny set proves nothing)
+#   PY     python interpreter (default python); extra `train` options in TRAIN_OPTS (e.g. --epochs 1)
+#   SENSORS  subset of "TLS UAV UGV SFM" (smoke tests only; the shipped models use all four)
+#
+# Data sets (docs/synth.md), HOPS layout <root>/<split>/<SENSOR>/*.ply:
+#   $ROOT/shipped     the 0.1.0 default model's data (docs/model-card.md; its `--random` is now
+#                     `--random-sensor`)
+#   $ROOT/random      synth --random (ranges.yaml): train / val / test, every sensor, with intensity
+#   $ROOT/shifted     synth --random --ranges shifted: test only (the held-out ranges)
+#   $ROOT/nocolor     the TLS and UGV tiles of $ROOT/random/test again, without colour
+#                     (same seeds, same scenes): the colourless test
+# Models: $RUNS/shipped (the 0.1.0 default.pt recipe), $RUNS/random (issue 16 colour model,
+# configs/train/random_cpu.yaml), $RUNS/colourless (configs/train/colourless_cpu.yaml; skipped
+# until nn/ has `model.input_features`).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+ROOT=$(realpath -m "${ROOT:-data/synth-build}")
+RUNS=$(realpath -m "${RUNS:-runs/build}")
+SIZE=${SIZE:-full}
+PY=${PY:-python}
+TRAIN_OPTS=${TRAIN_OPTS:-}
+OY="$PY -m orchard_yield.cli"
+SENSORS=${SENSORS:-TLS UAV UGV SFM}  # a subset only to smoke-test the script
+WHAT=${1:-all}
+
+if [[ $SIZE == tiny ]]; then
+  scale() { echo 1; }
+  pts() { echo 3000; }
+elif [[ $SIZE == full ]]; then
+  scale() { echo "$1"; }
+  pts() { echo "$1"; }
+else
+  echo "SIZE must be full or tiny (got '$SIZE')" >&2
+  exit 2
+fi
+
+# gen ROOT SPLIT SENSOR TILES SEED POINTS [synth options...]: skipped when its last tile exists
+gen() {
+  local root=$1 split=$2 sensor=$3 tiles=$4 seed=$5 points=$6
+  shift 6
+  local s
+  s=$(echo "$sensor" | tr '[:upper:]' '[:lower:]')
+  local last
+  last=$(printf '%04d' $((tiles - 1)))
+  if compgen -G "$root/$split/$sensor/synth_*${s}_s${seed}_${last}.ply" >/dev/null; then
+    echo "up to date: $root/$split/$sensor seed $seed ($tiles tiles)"
+    return
+  fi
+  $OY synth "$root" --sensor "$sensor" --tiles "$tiles" --seed "$seed" --split "$split" --points "$points" "$@"
+}
+
+data_shipped() {  # docs/model-card.md, "Training data" (stage 1 + stage 2)
+  local r=$ROOT/shipped
+  gen "$r" train TLS "$(scale 20)" 100 "$(pts 100000)"
+  for s in $SENSORS; do gen "$r" train "$s" "$(scale 5)" 200 "$(pts 100000)" --random-sensor; done
+  gen "$r" val TLS "$(scale 4)" 300 "$(pts 100000)"
+  for s in $SENSORS; do gen "$r" test "$s" "$(scale 3)" 400 "$(pts 150000)"; done
+  for s in $SENSORS; do
+    [[ $s == TLS ]] && continue
+    gen "$r" train "$s" "$(scale 8)" 600 "$(pts 100000)" --random-sensor
+    gen "$r" train "$s" "$(scale 4)" 700 "$(pts 100000)"
+  done
+}
+
+data_random() {
+  for s in $SENSORS; do
+    gen "$ROOT/random" train "$s" "$(scale 40)" 1600 "$(pts 150000)" --random
+    gen "$ROOT/random" val "$s" "$(scale 3)" 1610 "$(pts 150000)" --random
+    gen "$ROOT/random" test "$s" "$(scale 6)" 1620 "$(pts 150000)" --random
+    gen "$ROOT/shifted" test "$s" "$(scale 6)" 1630 "$(pts 150000)" --random --ranges shifted
+  done
+  for s in $SENSORS; do
+    [[ $s == TLS || $s == UGV ]] || continue
+    gen "$ROOT/nocolor" test "$s" "$(scale 6)" 1620 "$(pts 150000)" --random --no-color
+  done
+}
+
+trained() { [[ -f $1/best.pt && -f $1/.done ]]; }
+
+train_run() {  # train_run DATA CONFIG OUT
+  local data=$1 cfg=$2 out=$3
+  if trained "$out"; then echo "up to date: $out"; return; fi
+  local resume=()
+  [[ -f $out/last.pt ]] && resume=(--resume)
+  # shellcheck disable=SC2086
+  $OY train --data "$data" --config "$cfg" --out "$out" "${resume[@]}" $TRAIN_OPTS
+  touch "$out/.done"
+}
+
+model_shipped() {  # stage 1, stage 2 (init: runs/default/best.pt, relative), tune
+  local r=$RUNS/shipped
+  mkdir -p "$r"
+  train_run "$ROOT/shipped" configs/train/default_cpu.yaml "$r/runs/default"
+  (cd "$r" && train_run "$ROOT/shipped" "$OLDPWD/configs/train/default_cpu_finetune.yaml" runs/default_ft)
+  [[ -f $r/default.pt ]] || $OY tune --data "$ROOT/shipped" --model "$r/runs/default_ft/best.pt" --out "$r/default.pt" --bn-tiles 40
+}
+
+model_random() {
+  train_run "$ROOT/random" configs/train/random_cpu.yaml "$RUNS/random"
+  [[ -f $RUNS/random/tuned.pt ]] || $OY tune --data "$ROOT/random" --model "$RUNS/random/best.pt" --out "$RUNS/random/tuned.pt" --bn-tiles 40
+}
+
+SKIPPED=0
+model_colourless() {
+  if ! $PY -c "import sys; from orchard_yield.nn.config import ModelConfig; sys.exit('input_features' not in ModelConfig.model_fields)"; then
+    echo "skipped: the colourless model needs model.input_features in orchard_yield/nn/config.py (issue 16)" >&2
+    SKIPPED=1
+    return
+  fi
+  train_run "$ROOT/random" configs/train/colourless_cpu.yaml "$RUNS/colourless"
+  [[ -f $RUNS/colourless/tuned.pt ]] || $OY tune --data "$ROOT/random" --model "$RUNS/colourless/best.pt" --out "$RUNS/colourless/tuned.pt" --bn-tiles 40
+}
+
+evaluate_all() {  # in-distribution, shifted and colourless test sets, per model present
+  for m in "$RUNS/shipped/default.pt" "$RUNS/random/tuned.pt" "$RUNS/colourless/tuned.pt"; do
+    [[ -f $m ]] || continue
+    local name
+    name=$(basename "$(dirname "$m")")
+    for set in random shifted nocolor; do
+      local out=$RUNS/eval/$name/$set
+      [[ -f $out/evaluation.json ]] && continue
+      $OY evaluate --data "$ROOT/$set" --split test --model "$m" --out "$out"
+    done
+  done
+}
+
+case $WHAT in
+  data) data_shipped; data_random ;;
+  shipped) data_shipped; model_shipped ;;
+  random) data_random; model_random ;;
+  colourless) data_random; model_colourless ;;
+  eval) evaluate_all ;;
+  all) data_shipped; data_random; model_shipped; model_random; model_colourless; evaluate_all ;;
+  *) echo "usage: $0 [data|shipped|random|colourless|eval|all]" >&2; exit 2 ;;
+esac
+if [[ $SKIPPED == 1 ]]; then exit 3; fi
