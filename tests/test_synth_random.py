@@ -238,3 +238,37 @@ def test_build_script_data_part(tmp_path):
     again = subprocess.run(["bash", str(repo / "scripts" / "build_models.sh"), "data"], env=env, check=True,
                            capture_output=True, text=True)  # fmt: skip
     assert "tile(s) in" not in again.stdout and again.stdout.count("up to date") == len(names)
+
+
+def test_docs_table_current():
+    from pathlib import Path
+
+    from orchard_yield.synth.ranges import ranges_table
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "synth.md").read_text()
+    assert ranges_table() in doc, "docs/synth.md: paste `python -m orchard_yield.synth.ranges`"
+
+
+def test_mixed_pixels_between_surfaces_at_edges():
+    """A wall edge 1 m in front of a back wall: with p = 1 the returns within a footprint of the
+    edge land between the two ranges and take the nearer surface's labels; away from it none moves."""
+    from orchard_yield.synth.scene import MAT_LEAF, Scene
+    from orchard_yield.synth.sensors import cast, mixed_pixels
+
+    v = np.array([[0, -5, -5], [0, 0, -5], [0, 0, 5], [0, -5, 5],  # front: y < 0 at x = 0, class 2
+                  [1, -5, -5], [1, 5, -5], [1, 5, 5], [1, -5, 5]], dtype=np.float32)  # back at x = 1, class 3
+    t = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], dtype=np.uint32)
+    scene = Scene(v, t, np.full((8, 3), 0.5, np.float32), np.array([2, 2, 3, 3]), np.zeros(4, int),
+                  np.zeros(4, int), np.full(4, MAT_LEAF), np.zeros((0, 6)), [], np.array([-9, 9, -9, 9, -9, 9.0]), 1, {})  # fmt: skip
+    y = np.linspace(-0.5, 0.5, 201)
+    dirs = np.column_stack([np.full_like(y, 2.0), y, np.zeros_like(y)])
+    h = cast(scene, np.array([-2.0, 0.0, 0.0]), dirs, in_box=False)
+    m = mixed_pixels(scene, h, np.random.default_rng(0), 1.0, 0.02)  # 4-6 cm footprint at 2-3 m
+    moved = np.abs(m.t - h.t) > 1e-6
+    assert moved.sum() >= 3
+    assert np.all((m.t[moved] > 2.0) & (m.t[moved] < 3.05))
+    yy = h.xyz[:, 1] / h.t * 2.0  # y where the ray crosses the front plane
+    assert np.all(np.abs(yy[moved]) < 0.07)  # only near the edge
+    sem = scene.tri_sem[m.tri]
+    front_nearer = np.abs(m.xyz[:, 0]) < np.abs(m.xyz[:, 0] - 1.0)  # planes across x: range order = x order
+    assert np.array_equal(sem[moved], np.where(front_nearer[moved], 2, 3))

@@ -120,7 +120,7 @@ def generate_random_tile(seed: int, ranges: dict, sensor: str = "TLS", n_points:
         d.record.update(di.record)
         inten["rng"] = di.rng
     n = max(100, int(round(n_points * effects["density"])))
-    cloud = simulate(scene, sensor, n, rng, randomize=True, effects=effects, intensity=inten)
+    cloud = simulate(scene, sensor, n, rng, randomize="ranges", effects=effects, intensity=inten)
     draws = {**scene.params["draws"], **d.record}
     p = scene.params
     params = {"ranges": ranges["name"], "seed": seed, "split": split, "index": index, "sensor": sensor,

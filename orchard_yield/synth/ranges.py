@@ -262,3 +262,38 @@ class Drawer:
         v = bool(self.rng.uniform() < float(self.spec(path)))
         self._keep(path, v)
         return v
+
+
+def _flat(d: dict, prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
+    for k, v in d.items():
+        p = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, p + "."))
+        else:
+            out[p] = v
+    return out
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, list) and v and isinstance(v[0], list):
+        return " ".join(f"{lo:g}–{hi:g}" for lo, hi in v)
+    if isinstance(v, list):
+        return f"{v[0]:g}–{v[1]:g}"
+    return f"{v:g}" if isinstance(v, float | int) else str(v)
+
+
+def ranges_table(a: str = "train", b: str = "shifted") -> str:
+    """Markdown table of two ranges files side by side (docs/synth.md is made from it)."""
+    fa, fb = _flat(load_ranges(a)[1]), _flat(load_ranges(b)[1])
+    fa.pop("name"), fb.pop("name")
+    keys = [k for k in list(fa) + [k for k in fb if k not in fa] if fa.get(k) is not None or fb.get(k) is not None]
+    rows = [f"| parameter | {a} | {b} |", "|---|---|---|"]
+    rows += [f"| `{k}` | {_fmt(fa.get(k))} | {_fmt(fb.get(k))} |" for k in keys]
+    return "\n".join(rows) + "\n"
+
+
+if __name__ == "__main__":
+    print(ranges_table(), end="")

@@ -187,7 +187,7 @@ def _tls(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
         hits.append(h)
         gains.append(np.full(len(h.t), rng.uniform(0.9, 1.1)))
     h = _merge(hits)
-    noise = _rand(rng, randomize, 0.5, 6.0, 1.0)
+    noise = _rand(rng, randomize is True, 0.5, 6.0, 1.0)
     return h, {"range_sigma": 0.002 * noise, "xyz_sigma": 0.001 * noise,
                "color_sigma": _rand(rng, randomize, 0.005, 0.06, 0.012), "gain": np.concatenate(gains)}  # fmt: skip
 
@@ -262,7 +262,7 @@ def _uav(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
         hits.append(cast(scene, c, d))
     h = _multiview(scene, rng, hits, cams, need=_rand(rng, randomize, 0.02, 0.3, 0.04), views=2,
                    tolerance=0.05)
-    noise = _rand(rng, randomize, 0.4, 3.0, 1.0)
+    noise = _rand(rng, randomize is True, 0.4, 3.0, 1.0)
     return h, {"range_sigma": 0.02 * noise, "xyz_sigma": 0.008 * noise,
                "color_sigma": _rand(rng, randomize, 0.02, 0.10, 0.05), "gain": rng.uniform(0.85, 1.15, len(h.t))}  # fmt: skip
 
@@ -303,7 +303,7 @@ def _ugv(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
         h = _subset(h, keep)
         hits.append(h)
     h = _merge(hits)
-    noise = _rand(rng, randomize, 0.4, 3.0, 1.0)
+    noise = _rand(rng, randomize is True, 0.4, 3.0, 1.0)
     depth_sigma = (0.002 + 0.006 * h.t**2) * noise
     return h, {"range_sigma": depth_sigma, "xyz_sigma": 0.001 * noise,
                "color_sigma": _rand(rng, randomize, 0.01, 0.08, 0.03), "gain": rng.uniform(0.9, 1.1, len(h.t)),
@@ -330,7 +330,7 @@ def _sfm(scene: Scene, rng: np.random.Generator, n_rays: int, randomize: bool):
     strength = _rand(rng, randomize, 1.5, 8.0, 3.5)
     p = np.exp(strength * (clump - clump.max()))
     h = _subset(h, rng.uniform(size=len(p)) < p / np.quantile(p, 0.8))
-    noise = _rand(rng, randomize, 0.4, 3.0, 1.0)
+    noise = _rand(rng, randomize is True, 0.4, 3.0, 1.0)
     _ = cx
     return h, {"range_sigma": 0.006 * noise, "xyz_sigma": 0.003 * noise,
                "color_sigma": _rand(rng, randomize, 0.01, 0.06, 0.025), "gain": rng.uniform(0.9, 1.1, len(h.t)),
@@ -341,12 +341,14 @@ _PROFILES = {"TLS": _tls, "UAV": _uav, "UGV": _ugv, "SFM": _sfm}
 _HIT_RATE = {"TLS": 0.3, "UAV": 0.3, "UGV": 0.4, "SFM": 0.15}
 
 
-def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator, randomize: bool = False,
+def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator, randomize: bool | str = False,
              effects: dict | None = None, intensity: dict | None = None) -> PointCloud:
     """Point cloud of ``scene`` as ``sensor`` sees it, about ``n_points`` points (exactly, when the
     sensor yields enough), with fields semantic/instance/tree (training ids; void for outliers).
 
-    ``effects`` (randomised mode, see ranges.yaml ``sensor``): range_noise, mixed_pixels,
+    ``randomize`` True widens the profile's own noise, viewpoints and density (0.1.0 ``--random``);
+    ``"ranges"`` widens viewpoints and colour noise only, the range noise then coming from
+    ``effects["range_noise"]`` alone. ``effects`` (randomised mode, see ranges.yaml ``sensor``): range_noise, mixed_pixels,
     beam_divergence, drift, sfm_smear, sfm_holes; ``intensity`` (see ``lidar_intensity``) adds a
     float ``intensity`` field in 0..1. Both draw from their own generator (``effects["rng"]``), so
     the rest of the cloud is the one ``rng`` alone gives."""
