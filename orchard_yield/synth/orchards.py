@@ -206,9 +206,9 @@ def _trellis(mb: _MeshBuilder, rng: np.random.Generator, g: dict, pole_xs: np.nd
 
 def _hail_net(mb: _MeshBuilder, rng: np.random.Generator, g: dict, x0, x1, ymax, ridge_h: float, sag: float,
               cover: float, row_spacing: float) -> None:
-    """A draped net over the rows (ridge over each row, lowest mid-alley) as 5 cm cells, of which the
+    """A draped net over the rows (ridge over each row, lowest mid-alley) as 3 cm cells, of which the
     share ``cover`` stops a ray (the mesh of a real net is finer than any sensor's footprint)."""
-    step = 0.05
+    step = 0.03
     xs = np.arange(x0, x1 + step / 2, step)
     ys = np.arange(-ymax, ymax + step / 2, step)
     gx, gy = np.meshgrid(xs, ys, indexing="xy")
@@ -306,11 +306,16 @@ def build_random_scene(ss: np.random.SeedSequence, ranges: dict, context_rows: i
             pole_xs = np.array([rng.uniform(0, length)])
         n_wires = int(round(float(d.uniform("structure.wires"))))
         wire_zs = np.sort(rng.uniform(0.6, pole_h - 0.1, n_wires))
+        net = d.chance("structure.p_hail_net")
+        bz = float(np.mean([tr.base[2] for tr in trees]))
+        if net:  # a net stands above the trees: its poles reach over the crowns
+            pole_h = max(pole_h, top - bz + 0.1)
         _trellis(mb, rng, g, pole_xs, wx0, wx1, wire_zs, pole_h, float(d.uniform("structure.pole_radius")))
-        if d.chance("structure.p_hail_net"):
+        if net:
             ridge = pole_h + float(d.uniform("structure.net_height"))
-            _hail_net(mb, rng, g, wx0, wx1, ymax, ridge, min(1.2, ridge - 2.0), float(d.uniform("structure.net_cover")), rs)
-            top = max(top, ridge)
+            sag = min(1.0, max(0.2, ridge - 2.2))  # lowest mid-alley, above the alley's traffic
+            _hail_net(mb, rng, g, wx0, wx1, ymax, ridge, sag, float(d.uniform("structure.net_cover")), rs)
+            top = max(top, bz + ridge)
     _ground(mb, rng, g, wx0, wx1, -ymax, ymax, tex_seed)
     reach = min(ground_margin, 8.0)
     ty = rs / 2 + 1.0 + rs * context_rows
