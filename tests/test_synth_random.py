@@ -157,6 +157,11 @@ def test_no_color_tiles(tmp_path):
     assert "red" not in head and "property float intensity" in head
     c = read_tile(p)
     assert c.rgb is None and len(c) > 0 and "intensity" in c.fields
+    # the default generator too: the same points and labels as its coloured tile
+    a = read_tile(generate(tmp_path / "a", "UGV", tiles=1, seed=1, n_points=3000, color=False)[0])
+    b = read_tile(generate(tmp_path / "b", "UGV", tiles=1, seed=1, n_points=3000)[0])
+    assert a.rgb is None and b.rgb is not None and np.array_equal(a.xyz, b.xyz)
+    assert np.array_equal(a.fields["semantic"], b.fields["semantic"]) and "intensity" not in a.fields
 
 
 def test_shifted_ranges_disjoint_from_training():
@@ -272,3 +277,43 @@ def test_mixed_pixels_between_surfaces_at_edges():
     sem = scene.tri_sem[m.tri]
     front_nearer = np.abs(m.xyz[:, 0]) < np.abs(m.xyz[:, 0] - 1.0)  # planes across x: range order = x order
     assert np.array_equal(sem[moved], np.where(front_nearer[moved], 2, 3))
+
+
+@pytest.mark.parametrize("form", ["spindle", "wall", "v_trellis", "vase"])
+def test_every_form_has_consistent_labels(train_ranges, form):
+    """Per form: every trunk/apple instance has one class and one tree, one trunk per tree, each
+    apple's tree has a trunk; the trees table matches; fruit and trunk points exist; V-trellis
+    leaders lean to alternate sides, fruiting walls stay thin."""
+    import pandas as pd
+
+    from orchard_yield.labels import CANOPY, TRUNK
+
+    r = json.loads(json.dumps(train_ranges))
+    r["scene"]["forms"] = {form: r["scene"]["forms"][form]}
+    r["scene"]["ages"] = {"mature": r["scene"]["ages"]["mature"]}
+    r["fruit"]["p_fruitless_scene"] = 0.0
+    r["fruit"]["apples_per_tree"] = [80.0, 120.0]
+    r["sensor"]["density"] = [1.0, 1.0]
+    r["sensor"]["drift"] = [0.0, 0.0]
+    cloud, df, prm = generate_random_tile(8, r, "TLS", 8000)
+    assert prm["form"] == form
+    sem, inst, tree = cloud.fields["semantic"], cloud.fields["instance"], cloud.fields["tree"]
+    assert {APPLE, TRUNK, CANOPY} <= set(np.unique(sem))
+    thing = np.isin(sem, (APPLE, TRUNK))
+    assert np.all(inst[thing] > 0) and np.all(tree[thing] > 0) and np.all(inst[~thing] == 0)
+    d = pd.DataFrame({"cls": sem[thing], "inst": inst[thing], "tree": tree[thing]})
+    g = d.groupby("inst").nunique()
+    assert (g["cls"] == 1).all() and (g["tree"] == 1).all()
+    trunks = d[d.cls == TRUNK].groupby("inst")["tree"].first()
+    assert trunks.is_unique and set(d[d.cls == APPLE]["tree"]) <= set(trunks.values)
+    assert list(df.tree_id) == [t["tree_id"] for t in prm["trees"]]
+    assert all(row.apples_total == t["apples_placed"] for row, t in zip(df.itertuples(), prm["trees"]))
+    if form == "v_trellis":  # trunk tops lean across the row, alternately
+        tops = [np.median(cloud.xyz[(sem == TRUNK) & (tree == t) & (cloud.xyz[:, 2] > cloud.xyz[(sem == TRUNK) & (tree == t), 2].max() - 0.4), 1])
+                for t in sorted(set(trunks.values))]  # fmt: skip
+        signs = np.sign(tops)
+        assert np.all(signs[1:] != signs[:-1]) and np.median(np.abs(tops)) > 0.2
+    if form == "wall":
+        can = cloud.xyz[sem == CANOPY]
+        half = max(prm["draws"]["scene.forms.wall.thickness"]) / 2
+        assert np.percentile(np.abs(can[:, 1]), 99) < half + 0.25

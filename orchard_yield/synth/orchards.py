@@ -60,6 +60,7 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, d: Drawer, tree: Tree, for
         top = h
         if form == "v_trellis":
             ang = np.radians(float(d.uniform(f"scene.forms.{form}.v_angle")))
+            ang = min(ang, np.arctan(0.3 * g["row_spacing"] / h))  # tops stay clear of the alley's middle
             lean, lean_az = np.tan(ang), (np.pi / 2 if side > 0 else -np.pi / 2)
             top = h  # height reached, the arm is longer
         pts = np.empty((k, 3))
