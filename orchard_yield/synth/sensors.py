@@ -424,7 +424,8 @@ def simulate(scene: Scene, sensor: str, n_points: int, rng: np.random.Generator,
 def mixed_pixels(scene: Scene, h: Hits, rng: np.random.Generator, p: float, divergence: float) -> Hits:
     """Mixed pixels: where a beam footprint (``divergence`` rad) straddles two surfaces more than
     3 cm apart in range, a share ``p`` of the returns lands between them, on the ray, at a random
-    mix of the two ranges; the point takes the labels of the surface it lies nearer to."""
+    mix of the two ranges (when that stays inside the tile); the point takes the labels of the
+    surface it lies nearer to."""
     from .scene import _frame
 
     n = len(h.t)
@@ -442,6 +443,8 @@ def mixed_pixels(scene: Scene, h: Hits, rng: np.random.Generator, p: float, dive
     mix = np.isfinite(t2) & (np.abs(t2 - h.t) > 0.03) & (rng.uniform(size=n) < p)
     wgt = rng.uniform(size=n)
     tn = np.where(mix, wgt * h.t + (1 - wgt) * np.where(np.isfinite(t2), t2, h.t), h.t)
+    mix &= _in_box(scene, origin + tn[:, None] * h.dirs)  # a mix with a surface beyond the tile stays unmixed
+    tn = np.where(mix, tn, h.t)
     other = mix & (wgt < 0.5)
     out = _subset(h, np.arange(n))
     out.xyz = origin + tn[:, None] * h.dirs
