@@ -13,8 +13,8 @@ scene:
     vase:      {weight: 1.5, tree_spacing: [2.5, 3.0], height: [1.8, 2.2], scaffold_angle: [55.0, 65.0]}
   ages:
     young:  {weight: 1.0, height_scale: [0.75, 0.85], trunk_diameter: [0.035, 0.04], leaf_density: [0.7, 0.8], fruit_load: [0.3, 0.4], gnarl: [0.02, 0.03]}
-    mature: {weight: 3.0, height_scale: [1.05, 1.12], trunk_diameter: [0.09, 0.10], leaf_density: [1.3, 1.5], fruit_load: [1.0, 1.2], gnarl: [0.04, 0.05]}
-    old:    {weight: 1.0, height_scale: [1.15, 1.25], trunk_diameter: [0.18, 0.22], leaf_density: [1.5, 1.7], fruit_load: [1.0, 1.2], gnarl: [0.08, 0.11]}
+    mature: {weight: 3.0, height_scale: [1.05, 1.12], trunk_diameter: [0.09, 0.10], leaf_density: [1.3, 1.5], fruit_load: [1.0, 1.0], gnarl: [0.04, 0.05]}
+    old:    {weight: 1.0, height_scale: [1.15, 1.25], trunk_diameter: [0.18, 0.22], leaf_density: [1.5, 1.7], fruit_load: [1.0, 1.0], gnarl: [0.08, 0.11]}
   seasons:
     spring:      {weight: 1.0, leaf_rgb: [[0.34, 0.42], [0.62, 0.72], [0.20, 0.28]], leaf_density: [0.45, 0.6], grass_rgb: [[0.36, 0.44], [0.60, 0.68], [0.22, 0.30]]}
     late_autumn: {weight: 1.0, leaf_rgb: [[0.40, 0.55], [0.52, 0.60], [0.18, 0.26]], leaf_density: [0.6, 0.8], grass_rgb: [[0.44, 0.52], [0.52, 0.58], [0.26, 0.32]]}
