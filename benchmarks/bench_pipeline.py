@@ -78,6 +78,8 @@ def main() -> None:
     ap.add_argument("--model", type=str, default=None)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--dask", type=str, default=None)
+    ap.add_argument("--tilings", nargs="*", default=["16:4"],
+                    help="tile size:overlap (m) to compare side by side, e.g. 8:1 16:4 (default: the defaults)")
     ap.add_argument("--make-block", nargs=2, metavar=("N", "DIR"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.make_block:
@@ -90,17 +92,20 @@ def main() -> None:
             # generated in a child: a forked child inherits this process's RSS high-water mark
             subprocess.run([sys.executable, __file__, "--make-block", str(n), str(tmp)], check=True)
             src = tmp / f"block_{n}.laz"
-            ws = tmp / f"ws{n}"
-            seg = ["segment", "-w", str(ws), "--workers", str(args.workers)]
-            if args.model:
-                seg += ["--model", args.model]
-            cmds = {"tile": ["tile", str(src), "-w", str(ws)], "segment": seg,
-                    "count": ["count", "-w", str(ws), "--per-tree"], "report": ["report", str(ws)]}  # fmt: skip
-            times, mems = {}, {}
-            for st in STAGES:
-                times[st], mems[st] = run_stage_timed(cmds[st])
-            rows.append(_row(f"{n:,} points", ws, times, mems))
-            shutil.rmtree(ws)
+            for tiling in args.tilings:
+                size, overlap = tiling.split(":")
+                ws = tmp / f"ws{n}"
+                seg = ["segment", "-w", str(ws), "--workers", str(args.workers)]
+                if args.model:
+                    seg += ["--model", args.model]
+                cmds = {"tile": ["tile", str(src), "-w", str(ws), "--tile-size", size, "--overlap", overlap],
+                        "segment": seg, "count": ["count", "-w", str(ws), "--per-tree"],
+                        "report": ["report", str(ws)]}  # fmt: skip
+                times, mems = {}, {}
+                for st in STAGES:
+                    times[st], mems[st] = run_stage_timed(cmds[st])
+                rows.append(_row(f"{n:,} points, tiles {size} m + {overlap} m", ws, times, mems))
+                shutil.rmtree(ws)
             src.unlink()
         for k in args.images:
             out = tmp / f"img{k}"
