@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ from .labels import APPLE, CANOPY, TRUNK
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: noise-aware sizing, merged fruit, shrinkage, kg intervals, size classes
 DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh as measured for apples
 
 
@@ -40,7 +40,14 @@ class CountOptions:
     assign_radius: float = 1.0  # m, tree-less fruit → nearest trunk within this XY distance
     min_diameter: float = 0.05  # m, sphere-fit prior
     max_diameter: float = 0.10  # m
-    fit_tolerance: float = 0.004  # m, RANSAC inlier distance
+    fit_tolerance: float = 0.004  # m, RANSAC inlier distance (floor; the noise scale inflates it)
+    noise: float | None = None  # m, point noise scale; None = estimated from the apple points (sizing.py)
+    max_diameter_sd: float = 0.006  # m, a fruit whose diameter is less certain than this is not sized
+    min_cap_deg: float = 60.0  # degrees, a fruit seen over a smaller cap is not sized
+    size_min_points: int = 8  # fewer points: not sized
+    merge_extent: float = 1.35  # × the diameter range's middle: a wider instance is tested for merged fruit
+    max_merged: int = 3  # most fruits one instance may hold (1 = never split)
+    size_classes: tuple[float, ...] = (60.0, 65.0, 70.0, 75.0, 80.0, 85.0, 90.0)  # mm, class edges
     min_points: int = 5  # apple instances with fewer points are not counted (not verifiable as a fruit)
     min_fruit_points: int = 30  # fewer points: a "low-point" fruit (size unreliable)
     low_point_fraction: float = 0.3  # a tree with more low-point fruits than this is flagged
@@ -85,6 +92,19 @@ class CountOptions:
             raise InputError(f"--min-points must be between 1 and 10000 (got {o.min_points})")
         if o.min_fruit_points < 0:
             raise InputError(f"--min-fruit-points must be ≥ 0 (got {o.min_fruit_points})")
+        if o.noise is not None and not (isinstance(o.noise, int | float) and 0 < o.noise <= 0.1):
+            raise InputError(f"--noise must be a number in (0, 0.1] m or unset (got {o.noise})")
+        pos("max_diameter_sd", 0.1)
+        if not (math.isfinite(o.min_cap_deg) and 0 <= o.min_cap_deg <= 360):
+            raise InputError(f"--min-cap-deg must be between 0 and 360 (got {o.min_cap_deg})")
+        if not 6 <= o.size_min_points <= 10_000:
+            raise InputError(f"--size-min-points must be between 6 and 10000 (got {o.size_min_points})")
+        if not (math.isfinite(o.merge_extent) and 1 < o.merge_extent <= 10) or not 1 <= o.max_merged <= 10:
+            raise InputError(f"merged fruit: need 1 < merge_extent ≤ 10 and 1 ≤ max_merged ≤ 10 "
+                             f"(got {o.merge_extent}, {o.max_merged})")  # fmt: skip
+        from .sizing import validate_classes
+
+        o = replace(o, size_classes=validate_classes(o.size_classes))
         if o.chunk_points < 1000:
             raise InputError("chunk size must be at least 1000 points")
         return o
@@ -180,8 +200,8 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
     import pandas as pd
     from scipy.spatial import cKDTree
 
+    from . import sizing
     from .rows import find_rows
-    from .spherefit import fit_sphere
 
     off = pts.offset
     # ---------------------------------------------------------------- trunks → trees
@@ -223,14 +243,12 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
     f_conf = np.zeros(nf, np.float64)
     f_tree = np.zeros(nf, np.int64)
     f_top = np.zeros(nf)
+    noise, f_size = sizing.size_fruits([pts.xyz[a_idx[g]] for g in f_groups], opts, f_ids)
     for k, g in enumerate(f_groups):
         gi = a_idx[g]
         p = pts.xyz[gi]
-        fit = fit_sphere(
-            p, opts.min_diameter, opts.max_diameter, opts.fit_tolerance, seed=opts.seed + int(f_ids[k])
-        )
-        centre = fit.center if np.all(np.isfinite(fit.center)) else p.mean(axis=0)
-        f_center[k], f_diam[k], f_ok[k] = centre, fit.diameter, fit.ok
+        fs = f_size[k]
+        f_center[k], f_diam[k], f_ok[k] = fs.center, fs.diameter, fs.sized
         f_points[k] = len(gi)
         f_conf[k] = float(pts.confidence[gi].mean())
         f_tree[k] = _mode_nonzero(pts.tree[gi])
@@ -258,15 +276,10 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
     tpos = {t: i for i, t in enumerate(all_trees)}
     f_row = np.array([row_of[tpos[int(t)]] if t > 0 else 0 for t in f_tree], dtype=np.int32)
 
-    # mass: fruit with a failed fit take their tree's (else the block's) median fitted diameter
-    f_mass_d = f_diam.copy()
-    block_med = float(np.median(f_diam[f_ok])) if f_ok.any() else (opts.min_diameter + opts.max_diameter) / 2
-    for t in np.unique(f_tree):
-        m = f_tree == t
-        okm = m & f_ok
-        med = float(np.median(f_diam[okm])) if okm.any() and t > 0 else block_med
-        f_mass_d[m & ~f_ok] = med
-    f_mass = fruit_mass_g(f_mass_d, opts.density)
+    # sizes and mass: shrinkage block → tree → fruit; unsized fruit take their tree's distribution
+    bs = sizing.block_sizes(f_size, f_tree, all_trees, opts)
+    f_mass, f_k = bs.mass_g, bs.k
+    kg_lo, kg_hi = sizing.interval(bs.tree_draws_kg)
     f_low = f_points < opts.min_fruit_points
 
     # ---------------------------------------------------------------- canopy per tree
@@ -307,7 +320,7 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
         okm = m & f_ok
         dmm = f_diam[okm] * 1000.0
         b = base[t]
-        n_f = int(m.sum())
+        n_f = int(f_k[m].sum())
         top = max(can_top[i], float(f_top[m].max()) if n_f else -np.inf)
         height = float(top - b[2]) if np.isfinite(top) else float("nan")
         dist_border = float(min(b[0] - pts.lo[0], pts.hi[0] - b[0], b[1] - pts.lo[1], pts.hi[1] - b[1]))
@@ -327,13 +340,16 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
             "tree_id": int(t), "row": int(row_of[i]),
             "x": float(b[0] + off[0]), "y": float(b[1] + off[1]), "z": float(b[2] + off[2]),
             "n_fruits": n_f, "n_fruits_nearest_trunk": int((m & (f_assigned == "nearest_trunk")).sum()),
-            "n_fruits_sized": int(okm.sum()),
+            "n_fruits_sized": int(okm.sum()), "n_merged": int((m & (f_k > 1)).sum()),
             "diameter_mean_mm": float(dmm.mean()) if len(dmm) else float("nan"),
             "diameter_p10_mm": float(np.percentile(dmm, 10)) if len(dmm) else float("nan"),
             "diameter_p50_mm": float(np.percentile(dmm, 50)) if len(dmm) else float("nan"),
             "diameter_p90_mm": float(np.percentile(dmm, 90)) if len(dmm) else float("nan"),
-            "fruit_mass_mean_g": float(f_mass[m].mean()) if n_f else float("nan"),
+            "diameter_tree_mm": float(bs.tree_mean_mm[i]), "diameter_tree_low_mm": float(bs.tree_low_mm[i]),
+            "diameter_tree_high_mm": float(bs.tree_high_mm[i]),
+            "fruit_mass_mean_g": float(f_mass[m].sum() / n_f) if n_f else float("nan"),
             "yield_kg": float(f_mass[m].sum() / 1000.0),
+            "yield_kg_low": float(kg_lo[i]), "yield_kg_high": float(kg_hi[i]),
             "canopy_height_m": height,
             "canopy_volume_m3": float(can_hull[i]),
             "canopy_voxel_volume_m3": float(can_n[i] * opts.canopy_voxel**3),
@@ -373,8 +389,9 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
         y = per_tree["yield_kg"].to_numpy(dtype=np.float64)
         per_tree["n_fruits_calibrated"], per_tree["n_fruits_calibrated_low"] = n * cal.factor, n * cal.low
         per_tree["n_fruits_calibrated_high"] = n * cal.high
-        per_tree["yield_kg_calibrated"], per_tree["yield_kg_calibrated_low"] = y * cal.factor, y * cal.low
-        per_tree["yield_kg_calibrated_high"] = y * cal.high
+        per_tree["yield_kg_calibrated"] = y * cal.factor
+        cal_draws = bs.tree_draws_kg * sizing.calibration_draws(cal.low, cal.factor, cal.high, opts.seed)[:, None]
+        per_tree["yield_kg_calibrated_low"], per_tree["yield_kg_calibrated_high"] = sizing.interval(cal_draws)
     per_tree = per_tree[PER_TREE_COLUMNS]
 
     fruits = pd.DataFrame({
@@ -383,11 +400,18 @@ def count_trees(pts: _Points, opts: CountOptions, calibration_csv: Path | None =
         "x": f_center[:, 0] + off[0], "y": f_center[:, 1] + off[1], "z": f_center[:, 2] + off[2],
         "diameter_mm": f_diam * 1000.0, "diameter_fit_ok": f_ok, "mass_g": f_mass,
         "points": f_points, "low_points": f_low, "confidence": f_conf,
+        "fruit_count_k": f_k, "diameter_sd_mm": np.array([f.diameter_sd for f in f_size]) * 1000.0,
+        "cap_deg": np.array([f.cap_deg for f in f_size]), "size_reason": [f.reason for f in f_size],
+        "diameter_post_mm": bs.post_mm, "diameter_post_sd_mm": bs.post_sd_mm,
     }, columns=FRUIT_COLUMNS)  # fmt: skip
+    size_classes = sizing.size_class_table(bs.part_tree, f_row[np.repeat(np.arange(nf), f_k)] if nf else f_row,
+                                           bs.part_post_mm, bs.part_post_sd_mm, bs.part_measured_mm,
+                                           opts.size_classes, all_trees, [int(r) for r in row_of])  # fmt: skip
 
     summary = _summary(per_tree, fruits, pts, opts, cal, lines, off)
     summary["instances_below_min_points"] = n_tiny
-    return per_tree, fruits, summary
+    sizing.add_summary(summary, bs, noise, fruits, per_tree, cal, opts)
+    return per_tree, fruits, summary, size_classes
 
 
 def _hull_volume(c: np.ndarray, voxel: float) -> float:
@@ -403,8 +427,10 @@ def _hull_volume(c: np.ndarray, voxel: float) -> float:
 
 
 PER_TREE_COLUMNS = [
-    "tree_id", "row", "x", "y", "z", "n_fruits", "n_fruits_nearest_trunk", "n_fruits_sized",
-    "diameter_mean_mm", "diameter_p10_mm", "diameter_p50_mm", "diameter_p90_mm", "fruit_mass_mean_g", "yield_kg",
+    "tree_id", "row", "x", "y", "z", "n_fruits", "n_fruits_nearest_trunk", "n_fruits_sized", "n_merged",
+    "diameter_mean_mm", "diameter_p10_mm", "diameter_p50_mm", "diameter_p90_mm",
+    "diameter_tree_mm", "diameter_tree_low_mm", "diameter_tree_high_mm", "fruit_mass_mean_g",
+    "yield_kg", "yield_kg_low", "yield_kg_high",
     "canopy_height_m", "canopy_volume_m3", "canopy_voxel_volume_m3", "trunk_points", "fruit_points",
     "low_point_fruits", "orphans_nearby", "border_distance_m", "confidence",
     "flag_border", "flag_low_points", "flag_orphans_nearby", "flag_low_confidence", "flag_no_trunk", "flags",
@@ -413,7 +439,8 @@ PER_TREE_COLUMNS = [
 ]  # fmt: skip
 CALIBRATED_COLUMNS = PER_TREE_COLUMNS[-6:]
 FRUIT_COLUMNS = ["fruit_id", "tree_id", "row", "assigned", "x", "y", "z", "diameter_mm", "diameter_fit_ok",
-                 "mass_g", "points", "low_points", "confidence"]  # fmt: skip
+                 "mass_g", "points", "low_points", "confidence", "fruit_count_k", "diameter_sd_mm", "cap_deg",
+                 "size_reason", "diameter_post_mm", "diameter_post_sd_mm"]  # fmt: skip
 
 
 def _num(v: float) -> float | None:
@@ -433,14 +460,15 @@ def _summary(per_tree, fruits, pts: _Points, opts: CountOptions, cal, lines, off
         })  # fmt: skip
     ok = fruits["diameter_fit_ok"].to_numpy(bool)
     d = fruits["diameter_mm"].to_numpy()[ok]
+    fk = fruits["fruit_count_k"]  # an instance holding k merged fruit counts k
     flag_cols = [c for c in per_tree.columns if c.startswith("flag_")]
     s = {
         "trees": len(per_tree),
         "rows": len(by_row),
-        "fruits": int(len(fruits)),
-        "fruits_on_trees": int((fruits["tree_id"] > 0).sum()),
-        "fruits_nearest_trunk": int((fruits["assigned"] == "nearest_trunk").sum()),
-        "orphans": int((fruits["tree_id"] == 0).sum()),
+        "fruits": int(fk.sum()),
+        "fruits_on_trees": int(fk[fruits["tree_id"] > 0].sum()),
+        "fruits_nearest_trunk": int(fk[fruits["assigned"] == "nearest_trunk"].sum()),
+        "orphans": int(fk[fruits["tree_id"] == 0].sum()),
         "yield_kg": _num(per_tree["yield_kg"].sum()),
         "orphan_kg": _num(fruits.loc[fruits["tree_id"] == 0, "mass_g"].sum() / 1000.0),
         "diameter_mean_mm": _num(d.mean()) if len(d) else None,
@@ -520,7 +548,7 @@ def run_count(
         with run.timed("read"):
             pts = _read_labeled(labeled, opts)
         with run.timed("count"):
-            per_tree, fruits, summary = count_trees(pts, opts, cal_path)
+            per_tree, fruits, summary, size_classes = count_trees(pts, opts, cal_path)
         d = run.dir
         outs: dict[str, Path] = {}
         with run.timed("write"):
@@ -533,8 +561,11 @@ def run_count(
                     (d / stale).unlink(missing_ok=True)
             write_table(fruits, d / "fruits.parquet")
             write_table(fruits, d / "fruits.csv")
+            write_table(size_classes, d / "size_classes.parquet")
+            write_table(size_classes, d / "size_classes.csv")
             atomic_write_json(d / "summary.json", summary)
-        outs.update(fruits=d / "fruits.parquet", fruits_csv=d / "fruits.csv", summary=d / "summary.json")
+        outs.update(fruits=d / "fruits.parquet", fruits_csv=d / "fruits.csv", summary=d / "summary.json",
+                    size_classes=d / "size_classes.parquet", size_classes_csv=d / "size_classes.csv")
         run.counts.update(trees=summary["trees"], fruits=summary["fruits"], orphans=summary["orphans"],
                           yield_kg=summary["yield_kg"])  # fmt: skip
         if summary["calibration"]:

@@ -174,3 +174,125 @@ def fit_sphere(
     if not ok:
         r = float(np.clip(r, rmin, rmax)) if np.isfinite(r) else (rmin + rmax) / 2
     return SphereFit(c + mu, float(r), ok, int(inl.sum()), rms, method)
+
+
+# ============================================================================ noise-aware fit
+def _nll_grad(theta: np.ndarray, p: np.ndarray, sigma: float) -> tuple[float, np.ndarray]:
+    """Negative log-likelihood of points ``p`` about the sphere ``theta`` = (cx, cy, cz, r) and its gradient.
+
+    Each point is a surface point plus isotropic Gaussian noise ``sigma``, so its distance d to the centre
+    follows the non-central chi distribution with 3 degrees of freedom:
+    f(d) = d / (r σ √(2π)) · [exp(-(d-r)²/2σ²) - exp(-(d+r)²/2σ²)]. Its mean is about r + σ²/r: a
+    least-squares fit returns that, too large by σ²/r (+5.7 mm of diameter at σ = 1 cm); this one does not."""
+    c, r = theta[:3], theta[3]
+    v = p - c
+    d = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
+    s2 = sigma * sigma
+    z = 2.0 * d * r / s2
+    em = -np.expm1(-z)  # 1 - exp(-z), > 0
+    nll = float(np.sum((d - r) ** 2 / (2 * s2) - np.log(em) + np.log(r) - np.log(d)))
+    gz = -np.exp(-z) / em  # d/dz of -log(1 - exp(-z))
+    g_r = np.sum(-(d - r) / s2 + gz * 2.0 * d / s2 + 1.0 / r)
+    g_d = (d - r) / s2 + gz * 2.0 * r / s2 - 1.0 / d
+    g_c = -(g_d / d) @ v
+    return nll, np.concatenate([g_c, [g_r]])
+
+
+@dataclass(frozen=True)
+class NoisyFit:
+    """Noise-aware sphere: ``center``, ``radius`` (m), ``cov`` (4×4 covariance of (cx, cy, cz, r)),
+    ``nll`` (negative log-likelihood of ``used`` points), ``rms`` (geometric residual RMS of them),
+    ``cap_deg`` (full angular extent of the visible cap seen from the centre, 180 = a hemisphere) and
+    ``ok`` (False when the optimiser or the covariance failed)."""
+
+    center: np.ndarray
+    radius: float
+    cov: np.ndarray
+    nll: float
+    rms: float
+    cap_deg: float
+    used: int
+    ok: bool
+
+    @property
+    def diameter_sd(self) -> float:
+        v = self.cov[3, 3] if self.cov.shape == (4, 4) else np.nan
+        return float(2.0 * np.sqrt(v)) if np.isfinite(v) and v >= 0 else float("nan")
+
+
+def cap_angle_deg(points: np.ndarray, center: np.ndarray, quantile: float = 95.0) -> float:
+    """Full angular extent (degrees) of ``points`` seen from ``center``: twice the ``quantile`` angle between
+    each point's direction and the mean direction (180 = a hemisphere, 360 = all round)."""
+    u = np.asarray(points, np.float64) - center
+    u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    ax = u.mean(axis=0)
+    na = np.linalg.norm(ax)
+    if len(u) < 2 or na < 1e-9:
+        return 360.0 if len(u) >= 2 else 0.0
+    ang = np.degrees(np.arccos(np.clip(u @ (ax / na), -1.0, 1.0)))
+    return float(min(360.0, 2.0 * np.percentile(ang, quantile)))
+
+
+def fit_sphere_noisy(
+    points: np.ndarray,
+    sigma: float,
+    init: tuple[np.ndarray, float] | None = None,
+    radius_range: tuple[float, float] = (0.005, 0.25),
+    trim: float = 3.0,
+    rounds: int = 3,
+) -> NoisyFit:
+    """Maximum-likelihood sphere of ``points`` (n, 3) with known isotropic noise ``sigma`` (m).
+
+    Starts from ``init`` (center, radius) or the algebraic fit, then alternates an L-BFGS-B fit of the
+    likelihood (:func:`_nll_grad`) with trimming to the points within ``trim`` σ of the sphere (stray
+    leaf points). No diameter prior: the radius is only kept inside the wide ``radius_range``. The
+    covariance is the inverse of the likelihood's Hessian (central differences of the gradient)."""
+    from scipy.optimize import minimize
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    nan = NoisyFit(np.full(3, np.nan), float("nan"), np.full((4, 4), np.nan), float("nan"), float("nan"),
+                   0.0, len(p), False)  # fmt: skip
+    if len(p) < MIN_POINTS + 1 or not (sigma > 0):
+        return nan
+    mu = p.mean(axis=0)
+    q = p - mu
+    if init is None:
+        c0, r0 = fit_sphere_algebraic(q)
+    else:
+        c0, r0 = np.asarray(init[0], np.float64) - mu, float(init[1])
+    lo, hi = radius_range
+    if not (np.all(np.isfinite(c0)) and np.isfinite(r0)):
+        return nan
+    r0 = float(np.clip(r0, lo * 1.01, hi * 0.99))
+    theta = np.concatenate([c0, [r0]])
+    sel = np.ones(len(q), bool)
+    span = float(np.abs(q).max()) + hi
+    bounds = [(-4 * span, 4 * span)] * 3 + [(lo, hi)]
+    for _ in range(rounds):
+        res = minimize(_nll_grad, theta, args=(q[sel], sigma), jac=True, method="L-BFGS-B", bounds=bounds,
+                       options={"maxiter": 200, "ftol": 1e-12, "gtol": 1e-9})  # fmt: skip
+        theta = res.x
+        dist = np.abs(np.linalg.norm(q - theta[:3], axis=1) - theta[3])
+        new = dist <= trim * sigma
+        if new.sum() < MIN_POINTS + 1 or np.array_equal(new, sel):
+            break
+        sel = new
+    c, r = theta[:3], float(theta[3])
+    qs = q[sel]
+    # Hessian by central differences of the analytic gradient (4 parameters: 8 evaluations)
+    h = np.zeros((4, 4))
+    steps = np.array([1e-5, 1e-5, 1e-5, 1e-5]) * max(r, 1e-3) * 10
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = steps[j]
+        h[:, j] = (_nll_grad(theta + e, qs, sigma)[1] - _nll_grad(theta - e, qs, sigma)[1]) / (2 * steps[j])
+    h = (h + h.T) / 2
+    try:
+        w = np.linalg.eigvalsh(h)
+        cov = np.linalg.inv(h) if w.min() > 1e-12 * max(w.max(), 1e-300) else np.full((4, 4), np.inf)
+    except np.linalg.LinAlgError:
+        cov = np.full((4, 4), np.inf)
+    geo = np.linalg.norm(qs - c, axis=1) - r
+    at_bound = r <= lo * 1.0001 or r >= hi * 0.9999
+    return NoisyFit(c + mu, r, cov, float(_nll_grad(theta, qs, sigma)[0]), float(np.sqrt(np.mean(geo**2))),
+                    cap_angle_deg(qs, c), int(sel.sum()), bool(np.all(np.isfinite(theta)) and not at_bound))  # fmt: skip

@@ -244,10 +244,13 @@ def test_count_matches_ground_truth(counted, scene):
     f = fr.merge(gt_fruit, on="fruit_id")
     ok = f["diameter_fit_ok"] & ~f["low"]
     assert np.median(np.abs(f.loc[ok, "diameter_mm"] - f.loc[ok, "d"] * 1000)) < 3.0
-    # mass = density × sphere volume
-    d_cm = fr["diameter_mm"] / 10
+    # mass = density × expected sphere volume under the fruit's posterior diameter N(m, s²): π/6 (m³ + 3 m s²)
+    m_cm, s_cm = fr["diameter_post_mm"] / 10, fr["diameter_post_sd_mm"] / 10
+    assert np.allclose(fr["mass_g"], 0.808 * np.pi * (m_cm**3 + 3 * m_cm * s_cm**2) / 6)
+    # well-measured fruit keep (nearly) their own diameter; the posterior only shrinks by their uncertainty
     sized = fr["diameter_fit_ok"]
-    assert np.allclose(fr.loc[sized, "mass_g"], 0.808 * np.pi * d_cm[sized] ** 3 / 6)
+    assert np.median(np.abs(fr.loc[sized, "diameter_post_mm"] - fr.loc[sized, "diameter_mm"])) < 1.0
+    assert (fr.loc[~sized, "size_reason"] != "").all() and fr.loc[~sized, "diameter_mm"].isna().all()
     assert np.isclose(pt["yield_kg"].sum(), fr.loc[fr.tree_id > 0, "mass_g"].sum() / 1000)
     # canopy: ellipsoid 1.0 × 0.9 × 1.4 m around z 1.9 → top ≈ 2.6 m, hull volume ≈ 4/3 π abc = 0.66 m³
     assert pt["canopy_height_m"].between(2.4, 2.75).all()

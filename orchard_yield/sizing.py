@@ -1,0 +1,524 @@
+"""Fruit sizes that hold on noisy clouds: noise model, per-fruit uncertainty, merged fruit, shrinkage,
+yield intervals and size classes (used by the `count` stage, :mod:`orchard_yield.count`).
+
+1. Noise: one scale σ per workspace, the robust spread (1.4826 × median |residual|, corrected for the
+   4 fitted parameters) of the apple points about their own fitted spheres (:func:`estimate_noise`);
+   each fruit then pools it with its own residuals (:func:`fruit_sigma`).
+2. Per fruit (:func:`size_fruit`): RANSAC start, maximum-likelihood sphere under that noise
+   (:func:`orchard_yield.spherefit.fit_sphere_noisy`: no σ²/r inflation, no diameter prior), the cap's
+   angular extent, and the diameter's standard deviation from the likelihood's curvature. A fruit is
+   *sized* only when the fit is plausible (within 0.5 × min … 1.5 × max of the diameter range), its cap
+   is at least ``min_cap_deg`` and its diameter's sd (measured as a curvature: scaled by (d_mid/d)²
+   below the range's middle, so that a collapsed small sphere is not "precise") is at most
+   ``max_diameter_sd``; else its diameter is NaN with a ``size_reason``. Never a clamped bound.
+3. Merged fruit: an instance wider than ``merge_extent`` × the range's middle diameter is split by
+   k-means into k = 2…``max_merged`` parts, each fitted; the k with the lowest BIC (sum of the
+   points' likelihoods under their best sphere + 4k·log n) wins (``fruit_count_k``).
+4. Shrinkage (:func:`shrink`): empirical Bayes with three levels, block → tree → fruit. The block's
+   mean and true-size spread τ² (Paule–Mandel), split into between-tree ω² and within-tree τw² by
+   moments; each tree's mean is the precision-weighted mix of the block mean and its fruits (each
+   weighted by 1/(τw² + sd²)); each fruit's posterior mixes its tree's and its own measurement;
+   unsized fruits take their tree's distribution.
+5. Yield (:func:`yield_draws`): Monte-Carlo draws (fixed seed) of block mean → tree means → fruit
+   diameters give kg per tree (and by summing, per row and block) with 95 % intervals; a count
+   calibration factor's interval multiplies in as a log-normal.
+6. Size classes (:func:`size_class_table`): expected fruits per diameter bin from each fruit's
+   posterior (unsized fruit spread by their tree's distribution), plus the measured ones."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .spherefit import MIN_POINTS, fit_sphere, fit_sphere_noisy
+
+YIELD_DRAWS = 400  # Monte-Carlo draws for the kg intervals
+NOISE_FLOOR = 0.0005  # m, below this the scanner's noise is not resolved by ~1000 residuals anyway
+_TAU_W_FLOOR = 1.0  # mm, within-tree spread floor (the shrinkage never trusts a tree to be uniform)
+_OMEGA_FLOOR = 0.5  # mm, between-tree spread floor
+
+
+@dataclass
+class FruitSize:
+    """Sizing of one apple instance (``k`` fruit when merged). Lengths in metres; NaN when not sized."""
+
+    center: np.ndarray
+    k: int
+    sized: bool
+    reason: str  # "" when sized, else why not (too_few_points, small_cap, uncertain, implausible, fit_failed)
+    diameter: float  # mean of the sized parts
+    diameter_sd: float
+    cap_deg: float
+    rms: float
+    sigma: float  # noise scale used for this fruit
+    parts_d: list[float] = field(default_factory=list)  # per part (k entries, NaN where not sized)
+    parts_sd: list[float] = field(default_factory=list)
+
+
+# ============================================================================ noise
+def _robust_residuals(p: np.ndarray, sigma: float, seed: int, opts) -> np.ndarray:
+    init = _ransac_init(p, sigma, opts, seed)
+    f = fit_sphere_noisy(p, sigma, init=init, radius_range=_radius_range(opts), trim=4.0)
+    if not np.isfinite(f.radius):
+        return np.zeros(0)
+    res = np.linalg.norm(p - f.center, axis=1) - f.radius
+    return res * math.sqrt(len(p) / (len(p) - 4))  # 4 fitted parameters
+
+
+def estimate_noise(groups: list[np.ndarray], opts, max_fruits: int = 300) -> float:
+    """Noise scale σ (m) of a cloud from the spread of its apple points about their own fitted spheres.
+
+    Uses fruits with ≥ 15 points (the ``max_fruits`` largest, for speed), two rounds (σ enters the fit):
+    σ = 1.4826 × median |residual| (robust to leaf points and merged fruit). ``opts.noise`` set → that."""
+    if getattr(opts, "noise", None):
+        return float(opts.noise)
+    big = sorted((g for g in groups if len(g) >= 15), key=len, reverse=True)[:max_fruits]
+    if not big:
+        return max(opts.fit_tolerance / 2, NOISE_FLOOR)
+    sigma = max(opts.fit_tolerance, NOISE_FLOOR)
+    for _ in range(2):
+        res = np.concatenate([_robust_residuals(g, sigma, opts.seed + i, opts) for i, g in enumerate(big)])
+        if not len(res):
+            break
+        sigma = max(1.4826 * float(np.median(np.abs(res))), NOISE_FLOOR)
+    return sigma
+
+
+def fruit_sigma(sigma_ws: float, rms: float, n: int, prior_dof: float = 10.0) -> float:
+    """The fruit's noise: the workspace σ (worth ``prior_dof`` residuals) pooled with its own residuals."""
+    dof = max(n - 4, 0)
+    if not np.isfinite(rms) or dof == 0:
+        return sigma_ws
+    s2 = rms * rms * n / max(dof, 1)
+    return float(math.sqrt((prior_dof * sigma_ws**2 + dof * s2) / (prior_dof + dof)))
+
+
+# ============================================================================ one fruit
+def _radius_range(opts) -> tuple[float, float]:
+    return 0.2 * opts.min_diameter / 2, 2.0 * opts.max_diameter / 2
+
+
+def _ransac_init(p: np.ndarray, sigma: float, opts, seed: int) -> tuple[np.ndarray, float] | None:
+    """RANSAC start (:func:`fit_sphere` with the noise-inflated tolerance); its prior only guides the start."""
+    f = fit_sphere(p, opts.min_diameter, opts.max_diameter, max(opts.fit_tolerance, 2.5 * sigma), seed=seed,
+                   prior_weight=0.0)  # fmt: skip
+    if not (np.all(np.isfinite(f.center)) and np.isfinite(f.radius)):
+        return None
+    return f.center, f.radius
+
+
+def _sd_as_curvature(d: float, sd: float, opts) -> float:
+    """The diameter's sd judged as a curvature: a small sphere's sd is scaled up by (d_mid/d)²."""
+    mid = (opts.min_diameter + opts.max_diameter) / 2
+    return sd * max(1.0, (mid / d) ** 2)
+
+
+def _fit_part(p: np.ndarray, sigma_ws: float, opts, seed: int) -> tuple[object, float, str, float]:
+    """(NoisyFit, σ used, reason or "", effective diameter sd) of one fruit's points."""
+    lo, hi = 0.5 * opts.min_diameter, 1.5 * opts.max_diameter
+    init = _ransac_init(p, sigma_ws, opts, seed)
+    f = fit_sphere_noisy(p, sigma_ws, init=init, radius_range=_radius_range(opts))
+    sigma = sigma_ws
+    if np.isfinite(f.radius):
+        sigma = fruit_sigma(sigma_ws, f.rms, f.used)
+        if abs(sigma - sigma_ws) > 0.05 * sigma_ws:
+            f = fit_sphere_noisy(p, sigma, init=(f.center, f.radius), radius_range=_radius_range(opts))
+    if not (f.ok and np.isfinite(f.radius)):
+        return f, sigma, "fit_failed", float("nan")
+    d = 2 * f.radius
+    sd = _sd_as_curvature(d, f.diameter_sd, opts)
+    if not lo <= d <= hi:
+        return f, sigma, "implausible", sd
+    if f.cap_deg < opts.min_cap_deg:
+        return f, sigma, "small_cap", sd
+    if not (np.isfinite(sd) and sd <= opts.max_diameter_sd):
+        return f, sigma, "uncertain", sd
+    return f, sigma, "", sd
+
+
+def _point_nll(p: np.ndarray, centers: np.ndarray, radii: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
+    """Per-point negative log-likelihood under the best of several spheres, capped at 3σ (an outlier's cost)."""
+    d = np.linalg.norm(p[:, None] - centers[None], axis=2)
+    s2 = sigmas[None] ** 2
+    r = radii[None]
+    z = 2 * np.maximum(d, 1e-9) * r / s2
+    nll = (d - r) ** 2 / (2 * s2) - np.log(-np.expm1(-z)) + np.log(r / np.maximum(d, 1e-9)) + np.log(sigmas[None])
+    cap = 4.5 + np.log(sigmas[None])  # (3σ)²/2σ²
+    return np.minimum(nll, cap).min(axis=1)
+
+
+def size_fruit(points: np.ndarray, sigma_ws: float, opts, seed: int = 0) -> FruitSize:
+    """Sizing of one apple instance's points (see the module docstring)."""
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    n = len(p)
+    centre = p.mean(axis=0) if n else np.full(3, np.nan)
+    if n < max(opts.size_min_points, MIN_POINTS + 2):
+        return FruitSize(centre, 1, False, "too_few_points", float("nan"), float("nan"), float("nan"),
+                         float("nan"), sigma_ws, [float("nan")], [float("nan")])  # fmt: skip
+    f, sigma, reason, sd = _fit_part(p, sigma_ws, opts, seed)
+    parts = [(f, sigma, reason, sd)]
+    k = 1
+    mid = (opts.min_diameter + opts.max_diameter) / 2
+    q = p - centre
+    axis = np.linalg.eigh(q.T @ q)[1][:, -1]
+    proj = q @ axis
+    extent = float(np.percentile(proj, 98) - np.percentile(proj, 2))
+    if opts.max_merged >= 2 and extent > opts.merge_extent * mid and n >= 2 * opts.size_min_points:
+        parts, k = _split(p, sigma_ws, opts, seed, parts, extent / mid)
+    ds = [2 * pf.radius if not rs else float("nan") for pf, _, rs, _ in parts]
+    sds = [s if not rs else float("nan") for _, _, rs, s in parts]
+    ok = [not rs for _, _, rs, _ in parts]
+    main, main_reason = parts[0][0], parts[0][2]
+    good_centre = k == 1 and np.all(np.isfinite(main.center)) and main_reason not in ("fit_failed", "implausible")
+    c = main.center if good_centre else centre
+    sized_d = [d for d, o in zip(ds, ok) if o]
+    sized_sd = [s for s, o in zip(sds, ok) if o]
+    if sized_d:
+        dm = float(np.mean(sized_d))
+        sdm = float(math.sqrt(np.sum(np.square(sized_sd))) / len(sized_sd))
+        return FruitSize(c, k, True, "", dm, sdm, float(np.mean([pf.cap_deg for pf, *_ in parts])),
+                         float(np.mean([pf.rms for pf, *_ in parts])), float(np.mean([s for _, s, _, _ in parts])),
+                         ds, sds)  # fmt: skip
+    return FruitSize(c, k, False, parts[0][2], float("nan"), float("nan"),
+                     float(parts[0][0].cap_deg) if np.isfinite(parts[0][0].cap_deg) else float("nan"),
+                     float(parts[0][0].rms), parts[0][1], ds, sds)  # fmt: skip
+
+
+def _split(p, sigma_ws, opts, seed, single, ratio):
+    """Best of 1…max_merged spheres by BIC; parts of at least ``size_min_points`` points each."""
+    from sklearn.cluster import KMeans
+
+    n = len(p)
+
+    def bic(fits) -> float:
+        good = [(pf, s) for pf, s, rs, _ in fits if rs != "fit_failed" and np.isfinite(pf.radius)]
+        if len(good) < len(fits):
+            return float("inf")
+        c = np.array([pf.center for pf, _ in good])
+        r = np.array([pf.radius for pf, _ in good])
+        s = np.array([s for _, s in good])
+        return float(2 * _point_nll(p, c, r, s).sum() + 4 * len(good) * math.log(n))
+
+    best, best_k, best_bic = single, 1, bic(single)
+    if single[0][2] == "implausible" and 2 * single[0][0].radius > 1.5 * opts.max_diameter:
+        best_bic = float("inf")  # one sphere far too big for a fruit: not a candidate
+    for k in range(2, opts.max_merged + 1):
+        if n < k * opts.size_min_points:
+            break
+        lab = KMeans(k, n_init=4, random_state=seed).fit_predict(p)
+        if np.bincount(lab, minlength=k).min() < opts.size_min_points:
+            continue
+        fits = [_fit_part(p[lab == j], sigma_ws, opts, seed + j) for j in range(k)]
+        if any(rs == "implausible" for _, _, rs, _ in fits):
+            continue
+        b = bic(fits)
+        if b < best_bic:
+            best, best_k, best_bic = fits, k, b
+    return best, best_k
+
+
+# ============================================================================ shrinkage
+@dataclass
+class Shrunk:
+    """Posterior fruit sizes (mm): ``mean``/``sd`` per part; tree means per ``trees`` id; block mean."""
+
+    mean: np.ndarray
+    sd: np.ndarray
+    trees: np.ndarray
+    tree_mean: np.ndarray
+    tree_sd: np.ndarray
+    block_mean: float
+    block_se: float
+    tau: float  # true-size spread in the block (mm)
+    tau_w: float  # within-tree spread
+    omega: float  # between-tree spread of tree means
+    measured: int
+    from_prior: bool  # no fruit sized: the block mean is the diameter range's middle (stated in the summary)
+
+
+def _paule_mandel(x: np.ndarray, s2: np.ndarray) -> tuple[float, float, float]:
+    """(mean, its se, τ²) of a random-effects mean: Σ (x-μ)²/(s²+τ²) = n-1 solved for τ² by bisection."""
+
+    def mu_w(t2):
+        w = 1.0 / (s2 + t2)
+        return float(np.sum(w * x) / np.sum(w)), w
+
+    n = len(x)
+    if n == 1:
+        return float(x[0]), float(math.sqrt(s2[0])), 0.0
+    lo, hi = 0.0, float(np.var(x)) * 4 + 1e-9
+    mu, w = mu_w(0.0)
+    if np.sum(w * (x - mu) ** 2) > n - 1:
+        for _ in range(60):
+            mid = (lo + hi) / 2
+            mu, w = mu_w(mid)
+            if np.sum(w * (x - mu) ** 2) > n - 1:
+                lo = mid
+            else:
+                hi = mid
+        t2 = (lo + hi) / 2
+    else:
+        t2 = 0.0
+    mu, w = mu_w(t2)
+    return mu, float(1.0 / math.sqrt(np.sum(w))), t2
+
+
+def shrink(x_mm: np.ndarray, sd_mm: np.ndarray, tree: np.ndarray, prior_mm: tuple[float, float]) -> Shrunk:
+    """Empirical-Bayes posterior sizes of parts with measured diameters ``x_mm`` (NaN: not sized) and sd
+    ``sd_mm``, grouped by ``tree`` (0 = orphans, one group). ``prior_mm`` (mean, sd) stands in for the block
+    only when nothing is sized."""
+    x = np.asarray(x_mm, np.float64)
+    s2 = np.asarray(sd_mm, np.float64) ** 2
+    tree = np.asarray(tree, np.int64)
+    m = np.isfinite(x) & np.isfinite(s2)
+    trees = np.unique(tree)
+    from_prior = not m.any()
+    if from_prior:
+        mu, se, tau2 = prior_mm[0], prior_mm[1], prior_mm[1] ** 2
+    else:
+        mu, se, tau2 = _paule_mandel(x[m], s2[m])
+    # within-tree spread: pooled within-tree variance of the measurements minus their mean noise variance
+    ss, dof, nv = 0.0, 0, []
+    for t in trees:
+        g = m & (tree == t)
+        if g.sum() >= 2:
+            ss += float(np.sum((x[g] - x[g].mean()) ** 2))
+            dof += int(g.sum()) - 1
+            nv.append(s2[g])
+    if dof:
+        tw2 = max(ss / dof - float(np.mean(np.concatenate(nv))), _TAU_W_FLOOR**2)
+        tw2 = min(tw2, max(tau2, _TAU_W_FLOOR**2))
+    else:
+        tw2 = max(tau2, _TAU_W_FLOOR**2)
+    om2 = max(tau2 - tw2, _OMEGA_FLOOR**2)
+    t_mean = np.zeros(len(trees))
+    t_var = np.zeros(len(trees))
+    post_m = np.zeros(len(x))
+    post_v = np.zeros(len(x))
+    for i, t in enumerate(trees):
+        g = tree == t
+        gm = g & m
+        prec = 1.0 / (om2 + se**2) + float(np.sum(1.0 / (tw2 + s2[gm])))
+        t_var[i] = 1.0 / prec
+        t_mean[i] = t_var[i] * (mu / (om2 + se**2) + float(np.sum(x[gm] / (tw2 + s2[gm]))))
+        pv = tw2 + t_var[i]
+        post_v[g] = pv
+        post_m[g] = t_mean[i]
+        if gm.any():
+            v = 1.0 / (1.0 / pv + 1.0 / s2[gm])
+            post_m[gm] = v * (t_mean[i] / pv + x[gm] / s2[gm])
+            post_v[gm] = v
+    return Shrunk(post_m, np.sqrt(post_v), trees, t_mean, np.sqrt(t_var), float(mu), float(se),
+                  float(math.sqrt(tau2)), float(math.sqrt(tw2)), float(math.sqrt(om2)), int(m.sum()), from_prior)  # fmt: skip
+
+
+def expected_mass_g(mean_mm: np.ndarray, sd_mm: np.ndarray, density: float) -> np.ndarray:
+    """E[ρ π d³ / 6] in grams for d ~ N(mean, sd²) (mm): ρ π/6 (m³ + 3 m s²), d in cm."""
+    m, s = np.asarray(mean_mm) / 10.0, np.asarray(sd_mm) / 10.0
+    return density * np.pi * (m**3 + 3 * m * s**2) / 6.0
+
+
+def yield_draws(sh: Shrunk, x_mm: np.ndarray, sd_mm: np.ndarray, tree: np.ndarray, density: float,
+                seed: int, draws: int = YIELD_DRAWS) -> np.ndarray:  # fmt: skip
+    """(draws, len(sh.trees)) kg per tree: block mean → tree means → fruit diameters, jointly drawn."""
+    rng = np.random.default_rng(seed)
+    x = np.asarray(x_mm, np.float64)
+    s2 = np.asarray(sd_mm, np.float64) ** 2
+    tree = np.asarray(tree, np.int64)
+    m = np.isfinite(x) & np.isfinite(s2)
+    tw2, om2 = sh.tau_w**2, sh.omega**2
+    mu = sh.block_mean + sh.block_se * rng.standard_normal(draws)  # (S,)
+    out = np.zeros((draws, len(sh.trees)))
+    for i, t in enumerate(sh.trees):
+        g = tree == t
+        gm = g & m
+        prec = 1.0 / om2 + float(np.sum(1.0 / (tw2 + s2[gm])))
+        v = 1.0 / prec
+        mt = v * (mu / om2 + float(np.sum(x[gm] / (tw2 + s2[gm])))) + math.sqrt(v) * rng.standard_normal(draws)
+        # fruit given its tree mean: measured ones combine with their measurement
+        fv = np.where(m[g], 1.0 / (1.0 / tw2 + 1.0 / np.where(m[g], s2[g], 1.0)), tw2)
+        xm = np.where(m[g], x[g], 0.0)
+        w_obs = np.where(m[g], fv / np.where(m[g], s2[g], 1.0), 0.0)
+        fm = (1 - w_obs)[None] * mt[:, None] + (w_obs * xm)[None]
+        d = fm + np.sqrt(fv)[None] * rng.standard_normal((draws, int(g.sum())))
+        out[:, i] = density * np.pi * (np.maximum(d, 0) / 10.0) ** 3 / 6.0 @ np.ones(int(g.sum())) / 1000.0
+    return out
+
+
+def interval(draws: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """95 % interval (2.5 and 97.5 percentiles) of Monte-Carlo draws."""
+    return np.percentile(draws, 2.5, axis=axis), np.percentile(draws, 97.5, axis=axis)
+
+
+def calibration_draws(low: float, factor: float, high: float, seed: int, draws: int = YIELD_DRAWS) -> np.ndarray:
+    """Log-normal draws of a count factor whose 95 % interval is [low, high] around ``factor``."""
+    rng = np.random.default_rng(seed + 7919)
+    if not (low > 0 and high > 0 and factor > 0):
+        return np.full(draws, factor)
+    s = (math.log(high) - math.log(low)) / (2 * 1.959964)
+    return factor * np.exp(s * rng.standard_normal(draws))
+
+
+# ============================================================================ size classes
+def class_labels(edges_mm) -> list[str]:
+    e = [float(v) for v in edges_mm]
+    fmt = lambda v: f"{v:g}"  # noqa: E731
+    return [f"<{fmt(e[0])}"] + [f"{fmt(a)}-{fmt(b)}" for a, b in zip(e[:-1], e[1:])] + [f">{fmt(e[-1])}"]
+
+
+def class_probabilities(mean_mm: np.ndarray, sd_mm: np.ndarray, edges_mm) -> np.ndarray:
+    """(n, len(edges)+1) probability of each fruit's diameter in each class under N(mean, sd²)."""
+    from scipy.special import ndtr
+
+    e = np.concatenate([[-np.inf], np.asarray(edges_mm, np.float64), [np.inf]])
+    s = np.maximum(np.asarray(sd_mm, np.float64), 1e-6)
+    cdf = ndtr((e[None] - np.asarray(mean_mm, np.float64)[:, None]) / s[:, None])
+    return np.diff(cdf, axis=1)
+
+
+def size_class_table(tree: np.ndarray, row: np.ndarray, post_mean: np.ndarray, post_sd: np.ndarray,
+                     measured_mm: np.ndarray, edges_mm, trees: list[int], rows: list[int]):  # fmt: skip
+    """Long table: one row per (tree, class) for ``trees`` (with their ``rows``) and per class for the block
+    (tree_id 0 = all fruits on trees). ``fruits``: expected count from the posteriors; ``fruits_measured``:
+    sized fruits whose own diameter falls in the class."""
+    import pandas as pd
+
+    labels = class_labels(edges_mm)
+    e = np.concatenate([[-np.inf], np.asarray(edges_mm, np.float64), [np.inf]])
+    prob = class_probabilities(post_mean, post_sd, edges_mm) if len(post_mean) else np.zeros((0, len(labels)))
+    x = np.asarray(measured_mm, np.float64)
+    meas = np.zeros_like(prob)
+    ok = np.isfinite(x)
+    if ok.any():
+        j = np.searchsorted(e, x[ok], side="right") - 1
+        meas[np.flatnonzero(ok), np.clip(j, 0, len(labels) - 1)] = 1.0
+    recs = []
+
+    def add(level, tid, r, sel):
+        for c, lab in enumerate(labels):
+            recs.append({"level": level, "tree_id": int(tid), "row": int(r), "size_class": lab,
+                         "lower_mm": float(e[c]), "upper_mm": float(e[c + 1]),
+                         "fruits": round(float(prob[sel, c].sum()), 4),
+                         "fruits_measured": int(meas[sel, c].sum())})  # fmt: skip
+
+    for t, r in zip(trees, rows):
+        add("tree", t, r, tree == t)
+    add("block", 0, 0, tree > 0)
+    return pd.DataFrame(recs, columns=["level", "tree_id", "row", "size_class", "lower_mm", "upper_mm", "fruits",
+                                       "fruits_measured"])  # fmt: skip
+
+
+def validate_classes(edges) -> tuple[float, ...]:
+    """Strictly increasing finite edges in mm (at least one)."""
+    from .errors import InputError
+
+    try:
+        e = tuple(float(v) for v in edges)
+    except (TypeError, ValueError):
+        raise InputError(f"size classes must be numbers in mm (got {edges!r})") from None
+    if not e or not all(math.isfinite(v) and 0 < v < 500 for v in e) or any(b <= a for a, b in zip(e, e[1:])):
+        raise InputError(f"size class edges must increase strictly, in (0, 500) mm (got {list(e)})",
+                         "e.g. 60,65,70,75,80,85,90")  # fmt: skip
+    return e
+
+
+# ============================================================================ the count stage's view
+@dataclass
+class BlockSizes:
+    """What the count stage writes: per instance (fruit row), per tree (``trees`` order) and block values."""
+
+    k: np.ndarray  # fruits per instance
+    post_mm: np.ndarray  # posterior mean diameter per instance (mean over its parts)
+    post_sd_mm: np.ndarray
+    mass_g: np.ndarray  # expected mass per instance (sum over its parts)
+    tree_mean_mm: np.ndarray  # per tree in ``trees``: shrunk mean diameter and 95 % interval
+    tree_low_mm: np.ndarray
+    tree_high_mm: np.ndarray
+    tree_draws_kg: np.ndarray  # (draws, len(trees))
+    orphan_draws_kg: np.ndarray  # (draws,)
+    shrunk: Shrunk
+    part_tree: np.ndarray
+    part_post_mm: np.ndarray
+    part_post_sd_mm: np.ndarray
+    part_measured_mm: np.ndarray
+
+
+def block_sizes(sizes: list[FruitSize], f_tree: np.ndarray, trees: list[int], opts) -> BlockSizes:
+    """Shrinkage, masses and kg draws for the block's fruit (``sizes`` per instance, their trees)."""
+    n = len(sizes)
+    k = np.array([s.k for s in sizes], np.int64)
+    owner = np.repeat(np.arange(n), k)
+    px = np.array([d for s in sizes for d in s.parts_d], np.float64) * 1000.0
+    ps = np.array([v for s in sizes for v in s.parts_sd], np.float64) * 1000.0
+    pt = np.asarray(f_tree, np.int64)[owner] if n else np.zeros(0, np.int64)
+    mid = (opts.min_diameter + opts.max_diameter) / 2 * 1000.0
+    prior = (mid, (opts.max_diameter - opts.min_diameter) / 4 * 1000.0)
+    sh = shrink(px, ps, pt, prior)
+    pm = expected_mass_g(sh.mean, sh.sd, opts.density)
+    mass = np.bincount(owner, weights=pm, minlength=n) if n else np.zeros(0)
+    post = np.bincount(owner, weights=sh.mean, minlength=n) / np.maximum(k, 1) if n else np.zeros(0)
+    pvar = np.bincount(owner, weights=sh.sd**2, minlength=n) / np.maximum(k, 1) if n else np.zeros(0)
+    draws = yield_draws(sh, px, ps, pt, opts.density, opts.seed) if n else np.zeros((YIELD_DRAWS, 0))
+    col = {int(t): i for i, t in enumerate(sh.trees)}
+    nt = len(trees)
+    tdraws = np.zeros((YIELD_DRAWS, nt))
+    tm, tl, th = np.full(nt, np.nan), np.full(nt, np.nan), np.full(nt, np.nan)
+    for j, t in enumerate(trees):
+        i = col.get(int(t))
+        if i is None:  # a tree without fruit: its mean is the block's
+            tm[j], sd = sh.block_mean, math.sqrt(sh.omega**2 + sh.block_se**2)
+        else:
+            tdraws[:, j] = draws[:, i]
+            tm[j], sd = sh.tree_mean[i], sh.tree_sd[i]
+        tl[j], th[j] = tm[j] - 1.959964 * sd, tm[j] + 1.959964 * sd
+    orphan = draws[:, col[0]] if 0 in col else np.zeros(YIELD_DRAWS)
+    return BlockSizes(k, post, np.sqrt(pvar), mass, tm, tl, th, tdraws, orphan, sh, pt, sh.mean, sh.sd, px)
+
+
+def size_fruits(groups: list[np.ndarray], opts, ids: np.ndarray) -> tuple[float, list[FruitSize]]:
+    """(noise σ, sizing per instance) of the apple instances' point arrays ``groups``."""
+    sigma = estimate_noise(groups, opts)
+    return sigma, [size_fruit(g, sigma, opts, seed=opts.seed + int(i)) for g, i in zip(groups, ids)]
+
+
+def _r(v: float) -> float | None:
+    return None if v is None or not math.isfinite(float(v)) else round(float(v), 6)
+
+
+def add_summary(summary: dict, bs: BlockSizes, noise: float, fruits, per_tree, cal, opts) -> None:
+    """Add the kg intervals (block, rows; calibrated too) and the sizing statistics to the count summary."""
+    rows = per_tree["row"].to_numpy()
+    d = bs.tree_draws_kg
+    lo, hi = interval(d.sum(axis=1))
+    summary["yield_kg_low"], summary["yield_kg_high"] = _r(lo), _r(hi)
+    cd = calibration_draws(cal.low, cal.factor, cal.high, opts.seed) if cal else None
+    for rec in summary["by_row"]:
+        sel = rows == rec["row"]
+        rlo, rhi = interval(d[:, sel].sum(axis=1))
+        rec["yield_kg_low"], rec["yield_kg_high"] = _r(rlo), _r(rhi)
+        if cd is not None:
+            clo, chi = interval(d[:, sel].sum(axis=1) * cd)
+            rec["yield_kg_calibrated_low"], rec["yield_kg_calibrated_high"] = _r(clo), _r(chi)
+    if cd is not None:
+        clo, chi = interval(d.sum(axis=1) * cd)
+        summary["yield_kg_calibrated_low"], summary["yield_kg_calibrated_high"] = _r(clo), _r(chi)
+    sh = bs.shrunk
+    reasons = fruits.loc[~fruits["diameter_fit_ok"], "size_reason"].value_counts().sort_index()
+    summary["sizing"] = {
+        "method": "noise-aware maximum-likelihood sphere per fruit, empirical-Bayes shrinkage block → tree → fruit",
+        "noise_mm": _r(noise * 1000.0),
+        "noise_source": "option" if getattr(opts, "noise", None) else "apple points about their fitted spheres",
+        "block_diameter_mm": _r(sh.block_mean),
+        "block_diameter_low_mm": _r(sh.block_mean - 1.959964 * sh.block_se),
+        "block_diameter_high_mm": _r(sh.block_mean + 1.959964 * sh.block_se),
+        "size_spread_mm": _r(sh.tau), "within_tree_spread_mm": _r(sh.tau_w), "between_tree_spread_mm": _r(sh.omega),
+        "fruits_measured": sh.measured,
+        "unsized_by_reason": {str(k): int(v) for k, v in reasons.items()},
+        "merged_instances": int((fruits["fruit_count_k"] > 1).sum()),
+        "fruits_in_merged": int(fruits.loc[fruits["fruit_count_k"] > 1, "fruit_count_k"].sum()),
+        "from_prior": sh.from_prior,
+        "size_classes_mm": [float(v) for v in opts.size_classes],
+        "orphan_kg_low": _r(interval(bs.orphan_draws_kg)[0]), "orphan_kg_high": _r(interval(bs.orphan_draws_kg)[1]),
+    }
