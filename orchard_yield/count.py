@@ -47,6 +47,7 @@ class CountOptions:
     size_min_points: int = 8  # fewer points: not sized
     merge_extent: float = 1.35  # × the diameter range's middle: a wider instance is tested for merged fruit
     max_merged: int = 3  # most fruits one instance may hold (1 = never split)
+    bootstrap: int = 8  # parametric-bootstrap refits per fruit that correct a one-sided view's noise bias (0 = off)
     size_classes: tuple[float, ...] = (60.0, 65.0, 70.0, 75.0, 80.0, 85.0, 90.0)  # mm, class edges
     min_points: int = 5  # apple instances with fewer points are not counted (not verifiable as a fruit)
     min_fruit_points: int = 30  # fewer points: a "low-point" fruit (size unreliable)
@@ -97,6 +98,8 @@ class CountOptions:
         pos("max_diameter_sd", 0.1)
         if not (math.isfinite(o.min_cap_deg) and 0 <= o.min_cap_deg <= 360):
             raise InputError(f"--min-cap-deg must be between 0 and 360 (got {o.min_cap_deg})")
+        if not 0 <= o.bootstrap <= 200:
+            raise InputError(f"bootstrap refits must be between 0 and 200 (got {o.bootstrap})")
         if not 6 <= o.size_min_points <= 10_000:
             raise InputError(f"--size-min-points must be between 6 and 10000 (got {o.size_min_points})")
         if not (math.isfinite(o.merge_extent) and 1 < o.merge_extent <= 10) or not 1 <= o.max_merged <= 10:

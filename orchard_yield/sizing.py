@@ -58,32 +58,63 @@ class FruitSize:
 
 
 # ============================================================================ noise
-def _robust_residuals(p: np.ndarray, sigma: float, seed: int, opts) -> np.ndarray:
+def _robust_residuals(p: np.ndarray, sigma: float, seed: int, opts) -> tuple[np.ndarray, np.ndarray]:
+    """(residuals corrected for the 4 fitted parameters, cos of each point's direction to the cap axis)."""
     init = _ransac_init(p, sigma, opts, seed)
     f = fit_sphere_noisy(p, sigma, init=init, radius_range=_radius_range(opts), trim=4.0)
     if not np.isfinite(f.radius):
-        return np.zeros(0)
-    res = np.linalg.norm(p - f.center, axis=1) - f.radius
-    return res * math.sqrt(len(p) / (len(p) - 4))  # 4 fitted parameters
+        return np.zeros(0), np.zeros(0)
+    v = p - f.center
+    dist = np.maximum(np.linalg.norm(v, axis=1), 1e-12)
+    u = v / dist[:, None]
+    ax = u.mean(axis=0)
+    cos = u @ (ax / max(np.linalg.norm(ax), 1e-12))
+    return (dist - f.radius) * math.sqrt(len(p) / (len(p) - 4)), cos
 
 
-def estimate_noise(groups: list[np.ndarray], opts, max_fruits: int = 300) -> float:
-    """Noise scale σ (m) of a cloud from the spread of its apple points about their own fitted spheres.
+@dataclass(frozen=True)
+class Noise:
+    """The cloud's noise: ``sigma`` (m) the robust radial spread about fitted spheres; of it, ``iso`` (m) is
+    isotropic and ``axial`` (m) along each fruit's cap axis (range noise of a one-sided view: it stretches a
+    cap along the view and biases its fit; the parametric bootstrap in :func:`_fit_part` removes that)."""
+
+    sigma: float
+    iso: float
+    axial: float
+
+
+def estimate_noise(groups: list[np.ndarray], opts, max_fruits: int = 300) -> Noise:
+    """Noise of a cloud from the spread of its apple points about their own fitted spheres.
 
     Uses fruits with ≥ 15 points (the ``max_fruits`` largest, for speed), two rounds (σ enters the fit):
-    σ = 1.4826 × median |residual| (robust to leaf points and merged fruit). ``opts.noise`` set → that."""
+    σ = 1.4826 × median |residual| (robust to leaf points and merged fruit); then squared residuals
+    (within 4σ) regressed on cos² of the angle to the cap axis split it into isotropic and axial parts.
+    ``opts.noise`` set → that σ, isotropic."""
     if getattr(opts, "noise", None):
-        return float(opts.noise)
+        return Noise(float(opts.noise), float(opts.noise), 0.0)
     big = sorted((g for g in groups if len(g) >= 15), key=len, reverse=True)[:max_fruits]
     if not big:
-        return max(opts.fit_tolerance / 2, NOISE_FLOOR)
+        s = max(opts.fit_tolerance / 2, NOISE_FLOOR)
+        return Noise(s, s, 0.0)
     sigma = max(opts.fit_tolerance, NOISE_FLOOR)
+    res, cos = np.zeros(0), np.zeros(0)
     for _ in range(2):
-        res = np.concatenate([_robust_residuals(g, sigma, opts.seed + i, opts) for i, g in enumerate(big)])
+        rc = [_robust_residuals(g, sigma, opts.seed + i, opts) for i, g in enumerate(big)]
+        res = np.concatenate([r for r, _ in rc])
+        cos = np.concatenate([c for _, c in rc])
         if not len(res):
             break
         sigma = max(1.4826 * float(np.median(np.abs(res))), NOISE_FLOOR)
-    return sigma
+    keep = np.abs(res) < 4 * sigma
+    if keep.sum() < 20:
+        return Noise(sigma, sigma, 0.0)
+    a = np.column_stack([np.ones(int(keep.sum())), cos[keep] ** 2])
+    (i2, a2), *_ = np.linalg.lstsq(a, res[keep] ** 2, rcond=None)
+    if a2 <= 0:
+        return Noise(sigma, sigma, 0.0)
+    i2 = max(i2, 0.0)
+    scale = sigma**2 / max(i2 + a2 * float(np.mean(cos[keep] ** 2)), 1e-30)  # keep σ the robust scale
+    return Noise(sigma, math.sqrt(i2 * scale), math.sqrt(a2 * scale))
 
 
 def fruit_sigma(sigma_ws: float, rms: float, n: int, prior_dof: float = 10.0) -> float:
@@ -115,9 +146,10 @@ def _sd_as_curvature(d: float, sd: float, opts) -> float:
     return sd * max(1.0, (mid / d) ** 2)
 
 
-def _fit_part(p: np.ndarray, sigma_ws: float, opts, seed: int) -> tuple[object, float, str, float]:
+def _fit_part(p: np.ndarray, noise: Noise, opts, seed: int) -> tuple[object, float, str, float]:
     """(NoisyFit, σ used, reason or "", effective diameter sd) of one fruit's points."""
     lo, hi = 0.5 * opts.min_diameter, 1.5 * opts.max_diameter
+    sigma_ws = noise.sigma
     init = _ransac_init(p, sigma_ws, opts, seed)
     f = fit_sphere_noisy(p, sigma_ws, init=init, radius_range=_radius_range(opts))
     sigma = sigma_ws
@@ -128,7 +160,11 @@ def _fit_part(p: np.ndarray, sigma_ws: float, opts, seed: int) -> tuple[object, 
     if not (f.ok and np.isfinite(f.radius)):
         return f, sigma, "fit_failed", float("nan")
     d = 2 * f.radius
-    sd = _sd_as_curvature(d, f.diameter_sd, opts)
+    sd_fit = f.diameter_sd
+    if lo <= d <= hi and opts.bootstrap > 0 and noise.axial > 0.25 * noise.iso:
+        f, sd_fit = _debias(p, f, sigma, noise, opts, seed)
+        d = 2 * f.radius
+    sd = _sd_as_curvature(d, sd_fit, opts)
     if not lo <= d <= hi:
         return f, sigma, "implausible", sd
     if f.cap_deg < opts.min_cap_deg:
@@ -136,6 +172,31 @@ def _fit_part(p: np.ndarray, sigma_ws: float, opts, seed: int) -> tuple[object, 
     if not (np.isfinite(sd) and sd <= opts.max_diameter_sd):
         return f, sigma, "uncertain", sd
     return f, sigma, "", sd
+
+
+def _debias(p: np.ndarray, f, sigma: float, noise: Noise, opts, seed: int):
+    """Parametric bootstrap: ``opts.bootstrap`` copies of the fitted cap (points moved onto the fitted sphere)
+    with the cloud's isotropic + axial noise, refitted the same way; the fit minus their mean bias, and
+    the larger of the likelihood's and the copies' sd. Returns (fit with the corrected radius, sd)."""
+    from dataclasses import replace as dc_replace
+
+    rng = np.random.default_rng(seed + 104729)
+    v = p - f.center
+    u = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+    ax = u.mean(axis=0)
+    ax /= max(np.linalg.norm(ax), 1e-12)
+    s = f.center + f.radius * u
+    ds = []
+    for _ in range(opts.bootstrap):
+        q = s + noise.axial * rng.standard_normal((len(s), 1)) * ax + noise.iso * rng.standard_normal(s.shape)
+        g = fit_sphere_noisy(q, sigma, init=(f.center, f.radius), radius_range=_radius_range(opts))
+        if np.isfinite(g.radius):
+            ds.append(2 * g.radius)
+    if len(ds) < 3:
+        return f, f.diameter_sd
+    bias = float(np.mean(ds)) - 2 * f.radius
+    r = max(f.radius - bias / 2, 1e-4)
+    return dc_replace(f, radius=r), float(max(f.diameter_sd, np.std(ds, ddof=1)))
 
 
 def _point_nll(p: np.ndarray, centers: np.ndarray, radii: np.ndarray, sigmas: np.ndarray) -> np.ndarray:
@@ -149,24 +210,27 @@ def _point_nll(p: np.ndarray, centers: np.ndarray, radii: np.ndarray, sigmas: np
     return np.minimum(nll, cap).min(axis=1)
 
 
-def size_fruit(points: np.ndarray, sigma_ws: float, opts, seed: int = 0) -> FruitSize:
-    """Sizing of one apple instance's points (see the module docstring)."""
+def size_fruit(points: np.ndarray, noise: Noise | float, opts, seed: int = 0) -> FruitSize:
+    """Sizing of one apple instance's points (see the module docstring); ``noise`` a :class:`Noise` or σ (m)."""
+    if not isinstance(noise, Noise):
+        noise = Noise(float(noise), float(noise), 0.0)
+    sigma_ws = noise.sigma
     p = np.asarray(points, np.float64).reshape(-1, 3)
     n = len(p)
     centre = p.mean(axis=0) if n else np.full(3, np.nan)
     if n < max(opts.size_min_points, MIN_POINTS + 2):
         return FruitSize(centre, 1, False, "too_few_points", float("nan"), float("nan"), float("nan"),
                          float("nan"), sigma_ws, [float("nan")], [float("nan")])  # fmt: skip
-    f, sigma, reason, sd = _fit_part(p, sigma_ws, opts, seed)
+    f, sigma, reason, sd = _fit_part(p, noise, opts, seed)
     parts = [(f, sigma, reason, sd)]
     k = 1
     mid = (opts.min_diameter + opts.max_diameter) / 2
     q = p - centre
     axis = np.linalg.eigh(q.T @ q)[1][:, -1]
     proj = q @ axis
-    extent = float(np.percentile(proj, 98) - np.percentile(proj, 2))
+    extent = float(np.percentile(proj, 98) - np.percentile(proj, 2)) - 4 * sigma_ws  # noise widens a cloud by ~±2σ
     if opts.max_merged >= 2 and extent > opts.merge_extent * mid and n >= 2 * opts.size_min_points:
-        parts, k = _split(p, sigma_ws, opts, seed, parts, extent / mid)
+        parts, k = _split(p, noise, opts, seed, parts)
     ds = [2 * pf.radius if not rs else float("nan") for pf, _, rs, _ in parts]
     sds = [s if not rs else float("nan") for _, _, rs, s in parts]
     ok = [not rs for _, _, rs, _ in parts]
@@ -186,7 +250,7 @@ def size_fruit(points: np.ndarray, sigma_ws: float, opts, seed: int = 0) -> Frui
                      float(parts[0][0].rms), parts[0][1], ds, sds)  # fmt: skip
 
 
-def _split(p, sigma_ws, opts, seed, single, ratio):
+def _split(p, noise, opts, seed, single):
     """Best of 1…max_merged spheres by BIC; parts of at least ``size_min_points`` points each."""
     from sklearn.cluster import KMeans
 
@@ -210,7 +274,7 @@ def _split(p, sigma_ws, opts, seed, single, ratio):
         lab = KMeans(k, n_init=4, random_state=seed).fit_predict(p)
         if np.bincount(lab, minlength=k).min() < opts.size_min_points:
             continue
-        fits = [_fit_part(p[lab == j], sigma_ws, opts, seed + j) for j in range(k)]
+        fits = [_fit_part(p[lab == j], noise, opts, seed + j) for j in range(k)]
         if any(rs == "implausible" for _, _, rs, _ in fits):
             continue
         b = bic(fits)
@@ -477,17 +541,17 @@ def block_sizes(sizes: list[FruitSize], f_tree: np.ndarray, trees: list[int], op
     return BlockSizes(k, post, np.sqrt(pvar), mass, tm, tl, th, tdraws, orphan, sh, pt, sh.mean, sh.sd, px)
 
 
-def size_fruits(groups: list[np.ndarray], opts, ids: np.ndarray) -> tuple[float, list[FruitSize]]:
-    """(noise σ, sizing per instance) of the apple instances' point arrays ``groups``."""
-    sigma = estimate_noise(groups, opts)
-    return sigma, [size_fruit(g, sigma, opts, seed=opts.seed + int(i)) for g, i in zip(groups, ids)]
+def size_fruits(groups: list[np.ndarray], opts, ids: np.ndarray) -> tuple[Noise, list[FruitSize]]:
+    """(noise, sizing per instance) of the apple instances' point arrays ``groups``."""
+    noise = estimate_noise(groups, opts)
+    return noise, [size_fruit(g, noise, opts, seed=opts.seed + int(i)) for g, i in zip(groups, ids)]
 
 
 def _r(v: float) -> float | None:
     return None if v is None or not math.isfinite(float(v)) else round(float(v), 6)
 
 
-def add_summary(summary: dict, bs: BlockSizes, noise: float, fruits, per_tree, cal, opts) -> None:
+def add_summary(summary: dict, bs: BlockSizes, noise: Noise, fruits, per_tree, cal, opts) -> None:
     """Add the kg intervals (block, rows; calibrated too) and the sizing statistics to the count summary."""
     rows = per_tree["row"].to_numpy()
     d = bs.tree_draws_kg
@@ -508,7 +572,8 @@ def add_summary(summary: dict, bs: BlockSizes, noise: float, fruits, per_tree, c
     reasons = fruits.loc[~fruits["diameter_fit_ok"], "size_reason"].value_counts().sort_index()
     summary["sizing"] = {
         "method": "noise-aware maximum-likelihood sphere per fruit, empirical-Bayes shrinkage block → tree → fruit",
-        "noise_mm": _r(noise * 1000.0),
+        "noise_mm": _r(noise.sigma * 1000.0), "noise_isotropic_mm": _r(noise.iso * 1000.0),
+        "noise_axial_mm": _r(noise.axial * 1000.0),
         "noise_source": "option" if getattr(opts, "noise", None) else "apple points about their fitted spheres",
         "block_diameter_mm": _r(sh.block_mean),
         "block_diameter_low_mm": _r(sh.block_mean - 1.959964 * sh.block_se),

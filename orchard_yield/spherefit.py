@@ -296,3 +296,4 @@ def fit_sphere_noisy(
     at_bound = r <= lo * 1.0001 or r >= hi * 0.9999
     return NoisyFit(c + mu, r, cov, float(_nll_grad(theta, qs, sigma)[0]), float(np.sqrt(np.mean(geo**2))),
                     cap_angle_deg(qs, c), int(sel.sum()), bool(np.all(np.isfinite(theta)) and not at_bound))  # fmt: skip
+

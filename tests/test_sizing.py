@@ -1,0 +1,210 @@
+"""Noise-aware fruit sizing (orchard_yield/sizing.py, spherefit.fit_sphere_noisy): generated caps at
+1–10 mm noise and 30°–180° visibility, merged pairs and triples, a 5-point fruit, the shrinkage on a
+hand-checked example, size classes, and the count stage end to end on a small synthetic workspace."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from orchard_yield.count import CountOptions
+
+
+def _cap(rng, d, n, cap_deg, noise, centre=np.zeros(3), view=np.array([0.0, -1.0, 0.3])):
+    """``n`` points of a sphere of diameter ``d`` seen over a cap of full angle ``cap_deg``, Gaussian noise."""
+    view = view / np.linalg.norm(view)
+    v = rng.normal(size=(n * 400, 3))
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    v = v[v @ view > np.cos(np.radians(cap_deg / 2))][:n]
+    return centre + v * d / 2 + rng.normal(scale=noise, size=v.shape)
+
+
+OPTS = CountOptions.checked()
+
+
+def _size_many(noise_mm, cap_deg, n, reps=16, seed=0):
+    from orchard_yield.sizing import size_fruit
+
+    rng = np.random.default_rng(seed)
+    err, sized, at_bound = [], [], 0
+    for k in range(reps):
+        d = rng.uniform(0.062, 0.085)
+        f = size_fruit(_cap(rng, d, n, cap_deg, noise_mm / 1000), noise_mm / 1000, OPTS, seed=k)
+        sized.append(f.sized)
+        if f.sized:
+            err.append((f.diameter - d) * 1000)
+            assert f.reason == "" and np.isfinite(f.diameter_sd) and f.diameter_sd > 0
+            at_bound += any(abs(f.diameter - b) < 5e-4 for b in (OPTS.min_diameter, OPTS.max_diameter))
+        else:
+            assert math.isnan(f.diameter) and f.reason  # no diameter, never the prior's bound
+    return np.array(err), float(np.mean(sized)), at_bound
+
+
+@pytest.mark.parametrize("noise_mm,cap_deg,n,max_bias,max_mae,min_sized", [
+    (1, 180, 40, 0.5, 1.0, 1.0),
+    (1, 120, 40, 1.0, 2.0, 1.0),
+    (3, 180, 40, 1.0, 2.5, 0.9),
+    (5, 180, 60, 2.0, 3.5, 0.8),
+    (10, 180, 150, 2.5, 5.0, 0.7),
+])  # fmt: skip
+def test_caps_sized_within_bounds(noise_mm, cap_deg, n, max_bias, max_mae, min_sized):
+    err, sized, at_bound = _size_many(noise_mm, cap_deg, n)
+    assert sized >= min_sized
+    assert abs(err.mean()) <= max_bias and np.abs(err).mean() <= max_mae
+    assert at_bound == 0
+
+
+@pytest.mark.parametrize("noise_mm,cap_deg,n", [(1, 30, 40), (3, 30, 150), (5, 60, 40), (10, 90, 15), (10, 60, 40)])
+def test_tiny_or_noisy_caps_are_unsized(noise_mm, cap_deg, n):
+    err, sized, _ = _size_many(noise_mm, cap_deg, n)
+    assert sized <= 0.1  # a flat or noisy cap gets no diameter (NaN + reason), not the 100 mm bound
+
+
+def test_noise_aware_fit_removes_the_noise_inflation():
+    """Least squares returns about r + σ²/r on a noisy sphere; the likelihood with the noise does not."""
+    from orchard_yield.spherefit import fit_sphere_noisy
+
+    rng = np.random.default_rng(2)
+    p = _cap(rng, 0.07, 3000, 360, 0.01)
+    ml = fit_sphere_noisy(p, 0.01)
+    ls = fit_sphere_noisy(p, 0.0005, trim=1e6)  # σ → 0: the geometric least-squares fit
+    assert abs(ml.diameter_sd) < 0.002 and abs(2 * ml.radius - 0.07) < 0.0015
+    assert 2 * ls.radius - 0.07 > 0.002  # inflated by ≈ 2σ²/r = 5.7 mm
+    assert ml.cap_deg > 300
+
+
+def test_noise_estimated_from_the_apples():
+    from orchard_yield.sizing import estimate_noise
+
+    rng = np.random.default_rng(4)
+    for noise in (0.002, 0.006):
+        groups = [_cap(rng, rng.uniform(0.06, 0.08), 60, 160, noise) for _ in range(40)]
+        assert estimate_noise(groups, OPTS).sigma == pytest.approx(noise, rel=0.2)
+    assert estimate_noise(groups, CountOptions.checked(noise=0.003)).sigma == 0.003
+
+
+def test_five_point_fruit_is_counted_not_sized():
+    from orchard_yield.sizing import size_fruit
+
+    p = _cap(np.random.default_rng(1), 0.07, 5, 120, 0.001)
+    f = size_fruit(p, 0.001, OPTS)
+    assert not f.sized and f.reason == "too_few_points" and math.isnan(f.diameter) and f.k == 1
+    assert np.allclose(f.center, p.mean(axis=0))
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_merged_fruit_recovered(k):
+    """Touching apples in one instance: k found, each sized."""
+    from orchard_yield.sizing import size_fruit
+
+    rng = np.random.default_rng(10 + k)
+    found = []
+    for rep in range(4):
+        ds = rng.uniform(0.065, 0.08, k)
+        ctrs = [np.zeros(3)]
+        for j in range(1, k):  # each new apple touches the previous one, sideways
+            a = rng.uniform(-0.6, 0.6)
+            step = (ds[j - 1] + ds[j]) / 2
+            ctrs.append(ctrs[-1] + step * np.array([np.cos(a), 0.0, np.sin(a)]))
+        p = np.vstack([_cap(rng, d, 80, 160, 0.0015, centre=c) for d, c in zip(ds, ctrs)])
+        f = size_fruit(p, 0.0015, OPTS, seed=rep)
+        found.append(f.k)
+        if f.k == k:
+            assert f.sized and abs(f.diameter - ds.mean()) < 0.004
+    assert found.count(k) >= 3
+    # a single apple of the same quality is not split
+    single = size_fruit(_cap(rng, 0.09, 200, 180, 0.0015), 0.0015, OPTS)
+    assert single.k == 1 and single.sized
+
+
+def test_shrinkage_hand_checked():
+    """Two trees; τw, ω floors aside the posterior is the textbook normal–normal mix."""
+    from orchard_yield.sizing import _paule_mandel, shrink
+
+    x = np.array([70.0, 74.0, 80.0, np.nan])
+    sd = np.array([2.0, 2.0, 2.0, np.nan])
+    tree = np.array([1, 1, 2, 2])
+    mu, se, t2 = _paule_mandel(x[:3], sd[:3] ** 2)
+    # PM: Σ (x-μ)²/(4+τ²) = 2 with equal weights → μ = mean = 74.667, τ² = Σ(x-μ)²/2 - 4
+    assert mu == pytest.approx(np.mean(x[:3]))
+    assert t2 == pytest.approx(np.sum((x[:3] - mu) ** 2) / 2 - 4, rel=1e-6)
+    assert se == pytest.approx(math.sqrt((4 + t2) / 3), rel=1e-6)
+    s = shrink(x, sd, tree, (75.0, 10.0))
+    # within-tree: tree 1 pooled (70, 74): ss 8 over 1 dof minus noise 4 → τw² = 4; ω² = τ² - τw²
+    tw2, om2 = 4.0, t2 - 4.0
+    assert s.tau_w == pytest.approx(2.0) and s.omega == pytest.approx(math.sqrt(om2))
+    pv = 1 / (om2 + se**2)
+    t1 = (mu * pv + (70 + 74) / (tw2 + 4)) / (pv + 2 / (tw2 + 4))
+    assert s.tree_mean[0] == pytest.approx(t1)
+    # the unsized fruit of tree 2 takes tree 2's distribution
+    t2m = (mu * pv + 80 / (tw2 + 4)) / (pv + 1 / (tw2 + 4))
+    assert s.mean[3] == pytest.approx(t2m) and s.sd[3] == pytest.approx(math.sqrt(tw2 + 1 / (pv + 1 / (tw2 + 4))))
+    # a measured fruit: precision-weighted between its tree and its own measurement
+    v = 1 / (1 / (tw2 + 1 / (pv + 2 / (tw2 + 4))) + 1 / 4)
+    assert s.sd[0] == pytest.approx(math.sqrt(v)) and 70 < s.mean[0] < t1
+
+
+def test_size_classes_counts():
+    from orchard_yield.sizing import class_labels, size_class_table
+
+    edges = (60.0, 70.0, 80.0)
+    assert class_labels(edges) == ["<60", "60-70", "70-80", ">80"]
+    post = np.array([55.0, 65.0, 65.0, 75.0, 95.0])
+    tab = size_class_table(np.array([1, 1, 2, 2, 2]), np.array([1, 1, 1, 1, 1]), post, np.full(5, 1e-3),
+                           np.array([55.0, 65.0, np.nan, 75.0, 95.0]), edges, [1, 2], [1, 1])  # fmt: skip
+    t1 = tab[(tab.level == "tree") & (tab.tree_id == 1)].set_index("size_class")
+    assert t1["fruits"].to_dict() == {"<60": 1.0, "60-70": 1.0, "70-80": 0.0, ">80": 0.0}
+    blk = tab[tab.level == "block"].set_index("size_class")
+    assert blk["fruits"].tolist() == [1.0, 2.0, 1.0, 1.0] and blk["fruits_measured"].tolist() == [1, 1, 1, 1]
+    # an uncertain fruit at a class edge splits half and half
+    half = size_class_table(np.array([1]), np.array([1]), np.array([70.0]), np.array([3.0]), np.array([np.nan]),
+                            edges, [1], [1])  # fmt: skip
+    assert half.loc[half.size_class == "60-70", "fruits"].iloc[0] == pytest.approx(0.5, abs=0.01)
+    from orchard_yield.errors import InputError
+
+    with pytest.raises(InputError, match="increase"):
+        CountOptions.checked(size_classes=(70, 60))
+
+
+def test_count_stage_end_to_end_on_synth(tmp_path):
+    """A small synthetic TLS tile through `count` on its true labels: sizes, kg, intervals, size classes."""
+    from test_count import write_segment
+
+    from orchard_yield.count import run_count
+    from orchard_yield.hops import read_tile
+    from orchard_yield.synth.generate import generate, tile_scene
+
+    (path,) = generate(tmp_path / "synth", sensor="TLS", tiles=1, seed=3, split="test", n_points=120_000)
+    cloud = read_tile(path)
+    f = cloud.fields
+    ws = write_segment(tmp_path / "ws", cloud.xyz, {k: f[k] for k in ("semantic", "instance", "tree")},
+                       offset=cloud.offset)  # fmt: skip
+    run_count(ws)
+    d = ws / "count"
+    fr = pd.read_parquet(d / "fruits.parquet")
+    pt = pd.read_parquet(d / "per_tree.parquet")
+    s = json.loads((d / "summary.json").read_text())
+    sc = pd.read_csv(d / "size_classes.csv")
+    scene = tile_scene(3, "test", 0, "TLS")
+    r_true = dict(zip(scene.apples[:, 0].astype(int), scene.apples[:, 5] * 2000))
+    sized = fr[fr.diameter_fit_ok & (fr.fruit_count_k == 1)]
+    err = sized["diameter_mm"] - sized["fruit_id"].map(r_true)
+    assert len(sized) >= 0.6 * len(fr) and abs(err.mean()) < 1.0 and err.abs().mean() < 2.5
+    assert fr.loc[~fr.diameter_fit_ok, "diameter_mm"].isna().all()
+    assert (fr.loc[fr.diameter_fit_ok, "diameter_mm"].sub(100).abs() > 0.5).all()
+    # kg: the visible truth inside a few % and the interval ordered around the estimate
+    vis = fr["fruit_id"].map(r_true)
+    true_kg = float((0.808 * np.pi * (vis / 10) ** 3 / 6).sum() / 1000)
+    assert s["yield_kg_low"] <= s["yield_kg"] <= s["yield_kg_high"]
+    assert abs(s["yield_kg"] + (s["orphan_kg"] or 0) - true_kg) / true_kg < 0.10
+    assert (pt["yield_kg_low"] <= pt["yield_kg"]).all() and (pt["yield_kg"] <= pt["yield_kg_high"]).all()
+    assert (pt["diameter_tree_low_mm"] <= pt["diameter_tree_mm"]).all()
+    # size classes: per tree they sum to the tree's fruit; the block to all fruit on trees
+    per = sc[sc.level == "tree"].groupby("tree_id")["fruits"].sum()
+    assert np.allclose(per.loc[pt.tree_id].to_numpy(), pt["n_fruits"].to_numpy(), atol=0.01)
+    assert sc[sc.level == "block"]["fruits"].sum() == pytest.approx(s["fruits_on_trees"], abs=0.01)
+    assert 1.0 < s["sizing"]["noise_mm"] < 2.5 and "size_classes" in json.loads((d / "manifest.json").read_text())["outputs"]
