@@ -179,16 +179,53 @@ def _load(e: Entry) -> None:
     e.data["trees"], e.data["fruit_rows"] = pt, fr
 
 
+def _fruit_sizes(fr) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(posterior diameter mm, its sd, fruits per row) of fruit rows; a workspace counted before the
+    noise-aware sizing (count CODE_VERSION 1) has only the fitted diameters."""
+    k = fr["fruit_count_k"].to_numpy(np.float64) if "fruit_count_k" in fr else np.ones(len(fr))
+    if "diameter_post_mm" in fr:
+        return fr["diameter_post_mm"].to_numpy(np.float64), fr["diameter_post_sd_mm"].to_numpy(np.float64), k
+    return fr["diameter_mm"].to_numpy(np.float64), np.full(len(fr), 1e-3), k
+
+
+def _size_classes(e: Entry) -> tuple[list[str], np.ndarray]:
+    """(class labels, expected fruits on trees per class) of an entry, from each fruit's posterior size."""
+    from .count import CountOptions
+    from .sizing import class_labels, class_probabilities
+
+    edges = (e.data["summary"].get("sizing") or {}).get("size_classes_mm") or CountOptions().size_classes
+    fr = e.data["fruit_rows"]
+    fr = fr[fr["tree_id"] > 0]
+    post, sd, k = _fruit_sizes(fr)
+    ok = np.isfinite(post)
+    prob = class_probabilities(post[ok], sd[ok], edges) if ok.any() else np.zeros((0, len(edges) + 1))
+    return class_labels(edges), (prob * k[ok][:, None]).sum(axis=0)
+
+
 def _totals(e: Entry) -> dict[str, Any]:
     pt, fr = e.data["trees"], e.data["fruit_rows"]
     cal = e.data["summary"].get("calibration")
-    sized = fr[fr["diameter_fit_ok"] & (fr["tree_id"] > 0)]
+    on_trees = fr[fr["tree_id"] > 0]
+    post, _, k = _fruit_sizes(on_trees)
+    ok = np.isfinite(post)
+    s = e.data["summary"]
+    whole = e.rows is None  # the summary's block intervals hold; for a subset of rows, the rows' are summed
+    by_row = {int(r["row"]): r for r in s.get("by_row", [])}
+
+    def kg_range(key: str, col: str) -> float:
+        if whole and s.get(key) is not None:
+            return float(s[key])
+        vals = [by_row.get(int(r), {}).get(key) for r in pt["row"].unique()]
+        return float(sum(vals)) if vals and all(v is not None for v in vals) else float(pt[col].sum()) if col in pt else math.nan
     t = {
         "block": e.block, "date": e.date, "rows": int(pt["row"].nunique()), "trees": len(pt),
         "fruits": int(pt["n_fruits"].sum()),
         "fruits_per_tree": float(pt["n_fruits"].mean()) if len(pt) else math.nan,
-        "diameter_mean_mm": float(sized["diameter_mm"].mean()) if len(sized) else math.nan,
+        "diameter_mean_mm": float(np.average(post[ok], weights=k[ok])) if ok.any() else math.nan,
+        "fruits_sized": int(on_trees["diameter_fit_ok"].sum()),
         "yield_kg": float(pt["yield_kg"].sum()),
+        "yield_kg_low": kg_range("yield_kg_low", "yield_kg_low"),
+        "yield_kg_high": kg_range("yield_kg_high", "yield_kg_high"),
         "kg_per_tree": float(pt["yield_kg"].mean()) if len(pt) else math.nan,
         "orphans": int((fr["tree_id"] == 0).sum()),
         "flagged_trees": int(pt[[c for c in pt.columns if c.startswith("flag_")]].any(axis=1).sum()),
@@ -198,8 +235,10 @@ def _totals(e: Entry) -> dict[str, Any]:
         "fruits_calibrated_low": float(pt["n_fruits_calibrated_low"].sum()) if cal else math.nan,
         "fruits_calibrated_high": float(pt["n_fruits_calibrated_high"].sum()) if cal else math.nan,
         "yield_kg_calibrated": float(pt["yield_kg_calibrated"].sum()) if cal else math.nan,
-        "yield_kg_calibrated_low": float(pt["yield_kg_calibrated_low"].sum()) if cal else math.nan,
-        "yield_kg_calibrated_high": float(pt["yield_kg_calibrated_high"].sum()) if cal else math.nan,
+        "yield_kg_calibrated_low": kg_range("yield_kg_calibrated_low", "yield_kg_calibrated_low") if cal else math.nan,
+        "yield_kg_calibrated_high": kg_range("yield_kg_calibrated_high", "yield_kg_calibrated_high")
+        if cal
+        else math.nan,
     }  # fmt: skip
     return t
 
@@ -260,7 +299,9 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
     # totals per block (latest date)
     fig, ax = plt.subplots(figsize=(max(5, 1.3 * len(blocks) + 3), 3.4))
     kg = [latest[b].data["totals"]["yield_kg"] for b in blocks]
-    ax.bar(blocks, kg, color="#c0392b")
+    lo = [max(0.0, k - latest[b].data["totals"]["yield_kg_low"]) for k, b in zip(kg, blocks)]
+    hi = [max(0.0, latest[b].data["totals"]["yield_kg_high"] - k) for k, b in zip(kg, blocks)]
+    ax.bar(blocks, kg, color="#c0392b", yerr=[lo, hi] if all(map(math.isfinite, lo + hi)) else None, capsize=4)
     for b, e in latest.items():
         t = e.data["totals"]
         if t["calibrated"]:
@@ -310,7 +351,7 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
         ax.set_title(f"Block {b}, {latest[b].date}")
     out["map"] = _png(fig)
 
-    # fruit-size histograms per block (dates overlaid)
+    # fruit-size histograms per block (dates overlaid): measured diameters of the sized fruit only
     fig, axes = plt.subplots(1, n, figsize=(min(16, 5.5 * n), 3.4), squeeze=False)
     bins = np.arange(40, 112, 2)
     for ax, b in zip(axes[0], blocks):
@@ -318,11 +359,27 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
             fr = e.data["fruit_rows"]
             d = fr.loc[fr["diameter_fit_ok"] & (fr["tree_id"] > 0), "diameter_mm"]
             ax.hist(d.clip(bins[0], bins[-1]), bins=bins, histtype="step", linewidth=1.8, label=e.date)
-        ax.set_xlabel("fruit diameter (mm)")
+        ax.set_xlabel("measured fruit diameter (mm), sized fruit")
         ax.set_ylabel("fruits")
         ax.set_title(f"Fruit sizes, block {b}")
         ax.legend(fontsize=8)
     out["sizes"] = _png(fig)
+
+    # size classes per block (dates side by side): expected fruits on trees per class, unsized included
+    fig, axes = plt.subplots(1, n, figsize=(min(16, 5.5 * n), 3.4), squeeze=False)
+    for ax, b in zip(axes[0], blocks):
+        es_b = sorted((e for e in entries if e.block == b), key=lambda e: e.date)
+        w = 0.8 / max(len(es_b), 1)
+        labels: list[str] = []
+        for j, e in enumerate(es_b):
+            labels, counts = _size_classes(e)
+            ax.bar(np.arange(len(labels)) + (j - (len(es_b) - 1) / 2) * w, counts, width=w, label=e.date)
+        ax.set_xticks(range(len(labels)), labels, fontsize=8)
+        ax.set_xlabel("size class, diameter (mm)")
+        ax.set_ylabel("fruits")
+        ax.set_title(f"Size classes, block {b}")
+        ax.legend(fontsize=8)
+    out["size_classes"] = _png(fig)
 
     # comparison across dates
     dates = sorted({e.date for e in entries})
@@ -399,11 +456,12 @@ def render_html(entries: list[Entry], title: str) -> str:
     for e in es:
         t = e.data["totals"]
         rows.append([t["block"], t["date"], t["rows"], t["trees"], t["fruits"], t["fruits_per_tree"],
-                     t["diameter_mean_mm"], t["yield_kg"], t["kg_per_tree"],
+                     t["diameter_mean_mm"], _range(t["yield_kg_low"], t["yield_kg"], t["yield_kg_high"], 1),
+                     t["kg_per_tree"],
                      _range(t["fruits_calibrated_low"], t["fruits_calibrated"], t["fruits_calibrated_high"]),
                      _range(t["yield_kg_calibrated_low"], t["yield_kg_calibrated"], t["yield_kg_calibrated_high"], 1),
                      t["orphans"], t["flagged_trees"]])  # fmt: skip
-    parts.append(_table(["block", "date", "rows", "trees", "fruits", "fruits/tree", "mean Ø (mm)", "yield (kg)",
+    parts.append(_table(["block", "date", "rows", "trees", "fruits", "fruits/tree", "mean Ø (mm)", "yield kg (95 %)",
                          "kg/tree", "calibrated fruits (95 %)", "calibrated kg (95 %)", "orphan fruits",
                          "flagged trees"], rows, left=2, tid="yield-table"))  # fmt: skip
     # per-block totals
@@ -430,7 +488,28 @@ def render_html(entries: list[Entry], title: str) -> str:
     parts.append(_img("map", plots["map"], "map of trees coloured by fruit count"))
     # sizes
     parts.append("<h2>Fruit sizes</h2>")
+    srows = []
+    for e in es:
+        sz = e.data["summary"].get("sizing") or {}
+        t = e.data["totals"]
+        srows.append([e.block, e.date, _range(sz.get("block_diameter_low_mm", math.nan) or math.nan,
+                                              t["diameter_mean_mm"], sz.get("block_diameter_high_mm", math.nan)
+                                              or math.nan, 1),
+                      t["fruits_sized"], t["fruits"], sz.get("noise_mm"), sz.get("merged_instances")])  # fmt: skip
+    parts.append(_table(["block", "date", "mean Ø mm (95 %)", "fruits sized", "fruits", "noise σ (mm)",
+                         "merged instances"], srows, left=2, tid="size-table"))  # fmt: skip
+    parts.append('<p class="note">Each fruit is sized by a sphere fitted under the cloud\'s measured noise; a fruit '
+                 "seen over too small a cap, with too few points or too uncertain a diameter gets none and takes its "
+                 "tree's size distribution. Mean Ø and kilograms come from all fruit through a block → tree → fruit "
+                 "shrinkage (docs/reports.md).</p>")  # fmt: skip
     parts.append(_img("sizes", plots["sizes"], "fruit-size histograms"))
+    crows = []
+    for e in es:
+        labels, counts = _size_classes(e)
+        crows.append([e.block, e.date, *[float(c) for c in counts]])
+    if crows:
+        parts.append(_table(["block", "date", *labels], crows, left=2, tid="class-table"))
+    parts.append(_img("size_classes", plots["size_classes"], "fruits per size class"))
     # dates
     if "dates" in plots:
         parts.append("<h2>Comparison across dates</h2>")

@@ -329,6 +329,25 @@ def _paule_mandel(x: np.ndarray, s2: np.ndarray) -> tuple[float, float, float]:
     return mu, float(1.0 / math.sqrt(np.sum(w))), t2
 
 
+def _robust_block(x: np.ndarray, s2: np.ndarray, c: float = 2.5) -> tuple[float, float, float]:
+    """:func:`_paule_mandel` on measurements winsorised at ``c`` × sqrt(s² + τ²) from the mean (Huber-like):
+    a few wrong sizes (false fruit, a bad fit that passed the gates) do not widen the block's spread."""
+    mu, se, t2 = _paule_mandel(x, s2)
+    if len(x) < 4:
+        return mu, se, t2
+    med = float(np.median(x))
+    mad2 = (1.4826 * float(np.median(np.abs(x - med)))) ** 2
+    mu, t2 = med, max(mad2 - float(np.median(s2)), 0.0)
+    for _ in range(20):
+        w = c * np.sqrt(s2 + t2)
+        xw = np.clip(x, mu - w, mu + w)
+        mu2, se, t2n = _paule_mandel(xw, s2)
+        if abs(mu2 - mu) < 1e-6 and abs(t2n - t2) < 1e-6:
+            break
+        mu, t2 = mu2, t2n
+    return mu, se, t2
+
+
 def shrink(x_mm: np.ndarray, sd_mm: np.ndarray, tree: np.ndarray, prior_mm: tuple[float, float]) -> Shrunk:
     """Empirical-Bayes posterior sizes of parts with measured diameters ``x_mm`` (NaN: not sized) and sd
     ``sd_mm``, grouped by ``tree`` (0 = orphans, one group). ``prior_mm`` (mean, sd) stands in for the block
@@ -342,13 +361,15 @@ def shrink(x_mm: np.ndarray, sd_mm: np.ndarray, tree: np.ndarray, prior_mm: tupl
     if from_prior:
         mu, se, tau2 = prior_mm[0], prior_mm[1], prior_mm[1] ** 2
     else:
-        mu, se, tau2 = _paule_mandel(x[m], s2[m])
+        mu, se, tau2 = _robust_block(x[m], s2[m])
     # within-tree spread: pooled within-tree variance of the measurements minus their mean noise variance
     ss, dof, nv = 0.0, 0, []
     for t in trees:
         g = m & (tree == t)
         if g.sum() >= 2:
-            ss += float(np.sum((x[g] - x[g].mean()) ** 2))
+            lim = 2.5 * np.sqrt(s2[g] + tau2)
+            xg = np.clip(x[g], mu - lim, mu + lim)
+            ss += float(np.sum((xg - xg.mean()) ** 2))
             dof += int(g.sum()) - 1
             nv.append(s2[g])
     if dof:
