@@ -134,6 +134,8 @@ def bench_stages(data: Path, seed: int, sensor: str, tiles: int, work: Path, row
         run_segment(ws, cloud=path) if not (ws / "segment" / "manifest.json").exists() else None
         run_count(ws, opts, force=True)
         fr = pd.read_parquet(ws / "count" / "fruits.parquet")
+        if "fruit_count_k" not in fr:  # a count stage from before the noise-aware sizing (for a baseline)
+            fr["fruit_count_k"] = 1
         summ = pd.read_json(ws / "count" / "summary.json", typ="series")
         per_tree = pd.read_parquet(ws / "count" / "per_tree.parquet")
         # truth in absolute coordinates (the tile's offset)
@@ -175,18 +177,19 @@ def main() -> None:
         if not all((a.data / "test" / s / f"synth_{s.lower()}_s{a.seed}_{i:04d}.ply").exists() for i in range(need)):
             generate(a.data, sensor=s, tiles=need, seed=a.seed, split="test")
     rows_a: list = []
-    for s in sensors:
+    for s in sensors if a.tiles > 0 else []:
         bench_truth(a.data, a.seed, s, a.tiles, rows_a)
-    print(f"(a) sizing alone, ground-truth instances, `synth --split test --seed {a.seed}`, {a.tiles} tiles/sensor\n")
-    print("| sensor | observable fruit | noise σ (mm) | mean Ø bias (mm) | MAE (mm) | sized | at a bound | merged "
-          "| block kg (95 %) | true kg | kg error | old fit: bias / MAE / at bound |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows_a:
-        print(f"| {r['sensor']} | {r['observable']} | {r['noise']:.1f} | {r['bias']:+.1f} | {r['mae']:.1f} "
-              f"| {100 * r['sized']:.0f} % | {100 * r['bound']:.1f} % | {r['merged']} "
-              f"| {r['kg_pred']:.1f} ({r['kg_lo']:.1f}–{r['kg_hi']:.1f}) | {r['kg_true']:.1f} "
-              f"| {100 * (r['kg_pred'] / r['kg_true'] - 1):+.1f} % "
-              f"| {r['old_bias']:+.1f} / {r['old_mae']:.1f} / {100 * r['old_bound']:.0f} % |")
+    if rows_a:
+        print(f"(a) sizing alone, ground-truth instances, `synth --split test --seed {a.seed}`, {a.tiles} tiles/sensor\n")
+        print("| sensor | observable fruit | noise σ (mm) | mean Ø bias (mm) | MAE (mm) | sized | at a bound | merged "
+              "| block kg (95 %) | true kg | kg error | old fit: bias / MAE / at bound |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in rows_a:
+            print(f"| {r['sensor']} | {r['observable']} | {r['noise']:.1f} | {r['bias']:+.1f} | {r['mae']:.1f} "
+                  f"| {100 * r['sized']:.0f} % | {100 * r['bound']:.1f} % | {r['merged']} "
+                  f"| {r['kg_pred']:.1f} ({r['kg_lo']:.1f}–{r['kg_hi']:.1f}) | {r['kg_true']:.1f} "
+                  f"| {100 * (r['kg_pred'] / r['kg_true'] - 1):+.1f} % "
+                  f"| {r['old_bias']:+.1f} / {r['old_mae']:.1f} / {100 * r['old_bound']:.0f} % |")
     if a.stage_tiles <= 0:
         return
     rows_b: list = []

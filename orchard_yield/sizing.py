@@ -1,8 +1,8 @@
 """Fruit sizes that hold on noisy clouds: noise model, per-fruit uncertainty, merged fruit, shrinkage,
 yield intervals and size classes (used by the `count` stage, :mod:`orchard_yield.count`).
 
-1. Noise: one scale σ per workspace, the robust spread (1.4826 × median |residual|, corrected for the
-   4 fitted parameters) of the apple points about their own fitted spheres (:func:`estimate_noise`);
+1. Noise: one scale σ per workspace, the robust spread (lower quartile of |residual| / 0.3186, corrected
+   for the 4 fitted parameters) of the apple points about their own fitted spheres (:func:`estimate_noise`);
    each fruit then pools it with its own residuals (:func:`fruit_sigma`).
 2. Per fruit (:func:`size_fruit`): RANSAC start, maximum-likelihood sphere under that noise
    (:func:`orchard_yield.spherefit.fit_sphere_noisy`: no σ²/r inflation, no diameter prior), the cap's
@@ -87,7 +87,7 @@ def estimate_noise(groups: list[np.ndarray], opts, max_fruits: int = 300) -> Noi
     """Noise of a cloud from the spread of its apple points about their own fitted spheres.
 
     Uses fruits with ≥ 15 points (the ``max_fruits`` largest, for speed), two rounds (σ enters the fit):
-    σ = 1.4826 × median |residual| (robust to leaf points and merged fruit); then squared residuals
+    σ = lower quartile of |residual| / 0.3186 (robust to leaf points and merged fruit); then squared residuals
     (within 4σ) regressed on cos² of the angle to the cap axis split it into isotropic and axial parts.
     ``opts.noise`` set → that σ, isotropic."""
     if getattr(opts, "noise", None):
@@ -104,7 +104,8 @@ def estimate_noise(groups: list[np.ndarray], opts, max_fruits: int = 300) -> Noi
         cos = np.concatenate([c for _, c in rc])
         if not len(res):
             break
-        sigma = max(1.4826 * float(np.median(np.abs(res))), NOISE_FLOOR)
+        # the lower quartile of |residual| (0.3186 σ for Gaussian noise): stray leaf points only add large ones
+        sigma = max(float(np.percentile(np.abs(res), 25)) / 0.3186, NOISE_FLOOR)
     keep = np.abs(res) < 4 * sigma
     if keep.sum() < 20:
         return Noise(sigma, sigma, 0.0)
