@@ -2,13 +2,13 @@
 
 Reads ``WS/segment/labeled.ply`` in chunks (memory: the apple and trunk points plus one chunk
 and the canopy's voxel set) and writes ``WS/count/``: ``per_tree.parquet|csv``,
-``fruits.parquet|csv`` and ``summary.json``. Columns and units: docs/reports.md.
+``fruits.parquet|csv``, ``size_classes.parquet|csv`` and ``summary.json``. Columns and units: docs/reports.md.
 
 - A fruit is an apple instance; its tree is the most common non-zero ``tree`` label of its
   points. Fruits without a tree go to the nearest trunk within ``assign_radius`` (flagged
   ``assigned=nearest_trunk``); the rest are orphans (tree 0).
 - Trunk base: centroid of the trunk's lowest points (within ``base_band`` of its 2nd z percentile).
-- Diameter: robust sphere fit (:mod:`orchard_yield.spherefit`); mass = ρ·π·d³/6.
+- Diameter, mass, size statistics, kg intervals, size classes: :mod:`orchard_yield.sizing`.
 - Canopy: canopy voxels go to the nearest trunk (XY) within ``canopy_radius``; height is the
   top of the tree's canopy or fruit above the trunk base, volume the convex hull of its voxels.
 - Rows from trunk positions (:mod:`orchard_yield.rows`); calibration by hand counts

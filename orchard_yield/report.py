@@ -502,6 +502,10 @@ def render_html(entries: list[Entry], title: str) -> str:
                  "seen over too small a cap, with too few points or too uncertain a diameter gets none and takes its "
                  "tree's size distribution. Mean Ø and kilograms come from all fruit through a block → tree → fruit "
                  "shrinkage (docs/reports.md).</p>")  # fmt: skip
+    for e in es:
+        warn = (e.data["summary"].get("sizing") or {}).get("warning")
+        if warn:
+            parts.append(f'<p class="note"><b>{html.escape(e.block)}, {e.date}:</b> {html.escape(warn)}.</p>')
     parts.append(_img("sizes", plots["sizes"], "fruit-size histograms"))
     crows = []
     for e in es:

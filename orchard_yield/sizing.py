@@ -36,6 +36,8 @@ from .spherefit import MIN_POINTS, fit_sphere, fit_sphere_noisy
 
 YIELD_DRAWS = 400  # Monte-Carlo draws for the kg intervals
 NOISE_FLOOR = 0.0005  # m, below this the scanner's noise is not resolved by ~1000 residuals anyway
+BOOTSTRAP_MIN_AXIAL = 0.002  # m, below this axial noise the bias it causes (< 0.1 mm) is not worth 8 refits
+FEW_SIZED = 20  # fewer sized fruit than this (or under 20 % of them): the summary warns
 _TAU_W_FLOOR = 1.0  # mm, within-tree spread floor (the shrinkage never trusts a tree to be uniform)
 _OMEGA_FLOOR = 0.5  # mm, between-tree spread floor
 
@@ -162,7 +164,7 @@ def _fit_part(p: np.ndarray, noise: Noise, opts, seed: int) -> tuple[object, flo
         return f, sigma, "fit_failed", float("nan")
     d = 2 * f.radius
     sd_fit = f.diameter_sd
-    if lo <= d <= hi and opts.bootstrap > 0 and noise.axial > 0.25 * noise.iso:
+    if lo <= d <= hi and opts.bootstrap > 0 and noise.axial >= BOOTSTRAP_MIN_AXIAL and noise.axial > 0.25 * noise.iso:
         f, sd_fit = _debias(p, f, sigma, noise, opts, seed)
         d = 2 * f.radius
     sd = _sd_as_curvature(d, sd_fit, opts)
@@ -591,6 +593,13 @@ def add_summary(summary: dict, bs: BlockSizes, noise: Noise, fruits, per_tree, c
         clo, chi = interval(d.sum(axis=1) * cd)
         summary["yield_kg_calibrated_low"], summary["yield_kg_calibrated_high"] = _r(clo), _r(chi)
     sh = bs.shrunk
+    n_inst = len(fruits)
+    warning = ""
+    if n_inst and (sh.measured < FEW_SIZED or sh.measured < 0.2 * n_inst):
+        warning = (f"only {sh.measured} of {n_inst} fruit could be sized (noise {noise.sigma * 1000:.1f} mm): the "
+                   "block's size distribution rests on few fruit; see the intervals")  # fmt: skip
+    if sh.from_prior:
+        warning = "no fruit could be sized: sizes and kg use the diameter range's middle, not a measurement"
     reasons = fruits.loc[~fruits["diameter_fit_ok"], "size_reason"].value_counts().sort_index()
     summary["sizing"] = {
         "method": "noise-aware maximum-likelihood sphere per fruit, empirical-Bayes shrinkage block → tree → fruit",
@@ -606,6 +615,7 @@ def add_summary(summary: dict, bs: BlockSizes, noise: Noise, fruits, per_tree, c
         "merged_instances": int((fruits["fruit_count_k"] > 1).sum()),
         "fruits_in_merged": int(fruits.loc[fruits["fruit_count_k"] > 1, "fruit_count_k"].sum()),
         "from_prior": sh.from_prior,
+        "warning": warning,
         "size_classes_mm": [float(v) for v in opts.size_classes],
         "orphan_kg_low": _r(interval(bs.orphan_draws_kg)[0]), "orphan_kg_high": _r(interval(bs.orphan_draws_kg)[1]),
     }
