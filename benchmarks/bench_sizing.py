@@ -37,18 +37,42 @@ def _truth(seed: int, sensor: str, index: int, cloud):
     return ap[vis]  # (inst, tree, cx, cy, cz, r) of the observable apples, local coordinates
 
 
-def _points_from_labels(cloud, opts):
-    """The count stage's input (:class:`orchard_yield.count._Points`) built from ground-truth labels."""
-    from orchard_yield.count import _Points
-    from orchard_yield.labels import APPLE, CANOPY, TRUNK
+def _truth_workspace(ws: Path, cloud) -> Path:
+    """A finished `segment` stage in ``ws`` from the tile's ground-truth labels (trees delineated by the
+    segment stage's own code, as for a model's output), so that `count` runs on true fruit instances."""
+    import pandas as pd
+
+    from orchard_yield.count import write_table
+    from orchard_yield.io.ply import write_ply
+    from orchard_yield.labels import APPLE
+    from orchard_yield.segment import write_delineation
+    from orchard_yield.workspace import Workspace, run_stage
 
     f = cloud.fields
-    sem = f["semantic"]
-    m = np.isin(sem, (APPLE, TRUNK))
-    vox = np.unique(np.floor(cloud.xyz[sem == CANOPY] / opts.canopy_voxel).astype(np.int64), axis=0)
-    return _Points(cloud.xyz[m], sem[m].astype(np.int32), f["instance"][m].astype(np.int64),
-                   f["tree"][m].astype(np.int64), np.ones(int(m.sum()), np.float32), np.asarray(cloud.offset),
-                   cloud.xyz[:, :2].min(axis=0), cloud.xyz[:, :2].max(axis=0), len(cloud), vox, False)  # fmt: skip
+    fields = {"semantic": f["semantic"], "instance": f["instance"], "tree": np.zeros(len(cloud), np.int32),
+              "confidence": np.ones(len(cloud), np.float32)}  # fmt: skip
+    from orchard_yield.cloud import PointCloud
+
+    pc = PointCloud(cloud.xyz, cloud.offset, None, fields)
+
+    def body(run):
+        a = pc.absolute
+        ct = write_delineation(run.dir, fields["semantic"], fields["instance"], pc.fields["tree"], a, len(pc))
+        write_ply(run.dir / "labeled.ply", pc, coord_dtype="f8", fields=["semantic", "instance", "tree", "confidence"])
+        inst = fields["instance"]
+        recs = []
+        for i in np.unique(inst[inst > 0]):
+            m = inst == i
+            recs.append({"id": int(i), "kind": "apple" if fields["semantic"][m][0] == APPLE else "trunk",
+                         "points": int(m.sum()),
+                         **dict(zip(("tree_p", "tree_border_m", "tree_other"),
+                                    ct.instance_tree.get(int(i), (0, np.nan, np.nan, 0))[1:]))})  # fmt: skip
+        write_table(pd.DataFrame(recs), run.dir / "instances.parquet")
+        return {"labeled": run.dir / "labeled.ply", "instances": run.dir / "instances.parquet",
+                "trees": run.dir / "trees.parquet", "rows": run.dir / "rows.parquet"}  # fmt: skip
+
+    run_stage(Workspace(ws), "segment", {}, {"source": "ground truth"}, body, quiet=True)
+    return ws
 
 
 def _kg(d_mm: np.ndarray, density: float) -> float:
@@ -62,9 +86,14 @@ def _metrics(err_mm: np.ndarray, sized_d_mm: np.ndarray, n_sized_obs: int, n_obs
             "sized": n_sized_obs / max(n_obs, 1), "bound": float(np.mean(at_bound)) if len(sized_d_mm) else 0.0}  # fmt: skip
 
 
-def bench_truth(data: Path, seed: int, sensor: str, tiles: int, rows: list) -> None:
-    from orchard_yield.count import CountOptions, count_trees
+def bench_truth(data: Path, seed: int, sensor: str, tiles: int, work: Path, rows: list) -> None:
+    import json
+
+    import pandas as pd
+
+    from orchard_yield.count import CountOptions, run_count
     from orchard_yield.hops import read_tile
+    from orchard_yield.labels import APPLE
     from orchard_yield.spherefit import fit_sphere
 
     opts = CountOptions.checked()
@@ -79,8 +108,11 @@ def bench_truth(data: Path, seed: int, sensor: str, tiles: int, rows: list) -> N
         path = data / "test" / sensor / f"synth_{sensor.lower()}_s{seed}_{i:04d}.ply"
         cloud = read_tile(path)
         truth = _truth(seed, sensor, i, cloud)
-        pts = _points_from_labels(cloud, opts)
-        per_tree, fruits, summary, _ = count_trees(pts, opts)
+        ws = _truth_workspace(work / f"truth_{sensor.lower()}_{i:04d}", cloud)
+        run_count(ws, opts, force=True)
+        per_tree = pd.read_parquet(ws / "count" / "per_tree.parquet")
+        fruits = pd.read_parquet(ws / "count" / "fruits.parquet")
+        summary = json.loads((ws / "count" / "summary.json").read_text())
         noise.append(summary["sizing"]["noise_mm"])
         r_true = dict(zip(truth[:, 0].astype(int), truth[:, 5] * 2000.0))
         n_obs += len(truth)
@@ -95,10 +127,11 @@ def bench_truth(data: Path, seed: int, sensor: str, tiles: int, rows: list) -> N
         kg_hi += float(summary["yield_kg_high"] or 0.0)
         kg_true += _kg(truth[:, 5] * 2000.0, opts.density)
         # the old fit (RANSAC + soft 5–10 cm prior), every observable fruit
-        sel_apple = np.isin(pts.instance, truth[:, 0].astype(int))
-        order = np.argsort(pts.instance[sel_apple], kind="stable")
-        ids, start = np.unique(pts.instance[sel_apple][order], return_index=True)
-        xyz = pts.xyz[sel_apple][order]
+        f = cloud.fields
+        sel_apple = (f["semantic"] == APPLE) & np.isin(f["instance"], truth[:, 0].astype(int))
+        order = np.argsort(f["instance"][sel_apple], kind="stable")
+        ids, start = np.unique(f["instance"][sel_apple][order], return_index=True)
+        xyz = cloud.xyz[sel_apple][order]
         for inst, g in zip(ids, np.split(np.arange(len(order)), start[1:])):
             f = fit_sphere(xyz[g], seed=opts.seed + int(inst))
             if f.ok:
@@ -178,7 +211,7 @@ def main() -> None:
             generate(a.data, sensor=s, tiles=need, seed=a.seed, split="test")
     rows_a: list = []
     for s in sensors if a.tiles > 0 else []:
-        bench_truth(a.data, a.seed, s, a.tiles, rows_a)
+        bench_truth(a.data, a.seed, s, a.tiles, a.work, rows_a)
     if rows_a:
         print(f"(a) sizing alone, ground-truth instances, `synth --split test --seed {a.seed}`, {a.tiles} tiles/sensor\n")
         print("| sensor | observable fruit | noise σ (mm) | mean Ø bias (mm) | MAE (mm) | sized | at a bound | merged "
