@@ -255,7 +255,7 @@ def size_fruit(points: np.ndarray, noise: Noise | float, opts, seed: int = 0) ->
 
 def _split(p, noise, opts, seed, single):
     """Best of 1…max_merged spheres by BIC; parts of at least ``size_min_points`` points each."""
-    from sklearn.cluster import KMeans
+    from scipy.cluster.vq import kmeans2
 
     n = len(p)
 
@@ -274,7 +274,13 @@ def _split(p, noise, opts, seed, single):
     for k in range(2, opts.max_merged + 1):
         if n < k * opts.size_min_points:
             break
-        lab = KMeans(k, n_init=4, random_state=seed).fit_predict(p)
+        best_lab, best_in = None, np.inf
+        for rep in range(4):  # k-means++ restarts, seeded; the tightest wins
+            cen, lab = kmeans2(p, k, minit="++", seed=np.random.default_rng([seed, k, rep]))
+            inertia = float(np.sum((p - cen[lab]) ** 2))
+            if inertia < best_in:
+                best_lab, best_in = lab, inertia
+        lab = best_lab
         if np.bincount(lab, minlength=k).min() < opts.size_min_points:
             continue
         fits = [_fit_part(p[lab == j], noise, opts, seed + j) for j in range(k)]

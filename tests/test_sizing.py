@@ -116,6 +116,9 @@ def test_merged_fruit_recovered(k):
         if f.k == k:
             assert f.sized and abs(f.diameter - ds.mean()) < 0.004
     assert found.count(k) >= 3
+    # same input, same answer (seeded k-means and bootstrap)
+    again = size_fruit(p, 0.0015, OPTS, seed=3)
+    assert again.k == f.k and np.array_equal(again.parts_d, size_fruit(p, 0.0015, OPTS, seed=3).parts_d, equal_nan=True)
     # a single apple of the same quality is not split
     single = size_fruit(_cap(rng, 0.09, 200, 180, 0.0015), 0.0015, OPTS)
     assert single.k == 1 and single.sized
