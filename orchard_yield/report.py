@@ -227,7 +227,7 @@ def _totals(e: Entry) -> dict[str, Any]:
         "yield_kg_low": kg_range("yield_kg_low", "yield_kg_low"),
         "yield_kg_high": kg_range("yield_kg_high", "yield_kg_high"),
         "kg_per_tree": float(pt["yield_kg"].mean()) if len(pt) else math.nan,
-        "orphans": int((fr["tree_id"] == 0).sum()),
+        "orphans": int(_fruit_sizes(fr[fr["tree_id"] == 0])[2].sum()),
         "flagged_trees": int(pt[[c for c in pt.columns if c.startswith("flag_")]].any(axis=1).sum()),
         "calibrated": bool(cal),
         "calibration_factor": cal["factor"] if cal else math.nan,

@@ -211,3 +211,10 @@ def test_count_stage_end_to_end_on_synth(tmp_path):
     assert np.allclose(per.loc[pt.tree_id].to_numpy(), pt["n_fruits"].to_numpy(), atol=0.01)
     assert sc[sc.level == "block"]["fruits"].sum() == pytest.approx(s["fruits_on_trees"], abs=0.01)
     assert 1.0 < s["sizing"]["noise_mm"] < 2.5 and "size_classes" in json.loads((d / "manifest.json").read_text())["outputs"]
+    # the report shows the kg interval, the size table and the size-class plot and table
+    from orchard_yield.report import run_report
+
+    html = run_report([ws], tmp_path / "rep").read_text()
+    assert 'id="class-table"' in html and 'id="plot-size_classes"' in html and 'id="size-table"' in html
+    yt = pd.read_csv(tmp_path / "rep" / "yield_table.csv")
+    assert yt["yield_kg_low"].iloc[0] == pytest.approx(s["yield_kg_low"]) and yt["fruits_sized"].iloc[0] > 0
