@@ -37,6 +37,7 @@ from .spherefit import MIN_POINTS, fit_sphere, fit_sphere_noisy
 YIELD_DRAWS = 400  # Monte-Carlo draws for the kg intervals
 NOISE_FLOOR = 0.0005  # m, below this the scanner's noise is not resolved by ~1000 residuals anyway
 BOOTSTRAP_MIN_AXIAL = 0.002  # m, below this axial noise the bias it causes (< 0.1 mm) is not worth 8 refits
+NOISE_CEILING = 0.05  # m, noisier than this no apple is measurable; the estimate stops here
 FEW_SIZED = 20  # fewer sized fruit than this (or under 20 % of them): the summary warns
 _TAU_W_FLOOR = 1.0  # mm, within-tree spread floor (the shrinkage never trusts a tree to be uniform)
 _OMEGA_FLOOR = 0.5  # mm, between-tree spread floor
@@ -64,8 +65,8 @@ def _robust_residuals(p: np.ndarray, sigma: float, seed: int, opts) -> tuple[np.
     """(residuals corrected for the 4 fitted parameters, cos of each point's direction to the cap axis)."""
     init = _ransac_init(p, sigma, opts, seed)
     f = fit_sphere_noisy(p, sigma, init=init, radius_range=_radius_range(opts), trim=4.0)
-    if not np.isfinite(f.radius):
-        return np.zeros(0), np.zeros(0)
+    if not (f.ok and 0.5 * opts.min_diameter <= 2 * f.radius <= 1.5 * opts.max_diameter):
+        return np.zeros(0), np.zeros(0)  # not a fruit-sized sphere: its residuals say nothing about the noise
     v = p - f.center
     dist = np.maximum(np.linalg.norm(v, axis=1), 1e-12)
     u = v / dist[:, None]
@@ -100,14 +101,16 @@ def estimate_noise(groups: list[np.ndarray], opts, max_fruits: int = 300) -> Noi
         return Noise(s, s, 0.0)
     sigma = max(opts.fit_tolerance, NOISE_FLOOR)
     res, cos = np.zeros(0), np.zeros(0)
-    for _ in range(2):
+    for rnd in range(2):
         rc = [_robust_residuals(g, sigma, opts.seed + i, opts) for i, g in enumerate(big)]
         res = np.concatenate([r for r, _ in rc])
         cos = np.concatenate([c for _, c in rc])
         if not len(res):
+            if rnd == 0:  # no instance fits a fruit-sized sphere: too noisy to measure
+                return Noise(NOISE_CEILING, NOISE_CEILING, 0.0)
             break
         # the lower quartile of |residual| (0.3186 σ for Gaussian noise): stray leaf points only add large ones
-        sigma = max(float(np.percentile(np.abs(res), 25)) / 0.3186, NOISE_FLOOR)
+        sigma = min(max(float(np.percentile(np.abs(res), 25)) / 0.3186, NOISE_FLOOR), NOISE_CEILING)
     keep = np.abs(res) < 4 * sigma
     if keep.sum() < 20:
         return Noise(sigma, sigma, 0.0)
