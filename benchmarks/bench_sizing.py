@@ -157,7 +157,7 @@ def bench_stages(data: Path, seed: int, sensor: str, tiles: int, work: Path, row
     opts = CountOptions.checked()
     errs, sized_d = [], []
     n_obs = n_sized_obs = n_det = n_det_sized = n_false_sized = 0
-    kg_pred = kg_true = 0.0
+    kg_pred = kg_true = kg_match_pred = kg_match_true = 0.0
     t0 = time.perf_counter()
     for i in range(tiles):
         path = data / "test" / sensor / f"synth_{sensor.lower()}_s{seed}_{i:04d}.ply"
@@ -186,10 +186,17 @@ def bench_stages(data: Path, seed: int, sensor: str, tiles: int, work: Path, row
         sized_d.append(s["diameter_mm"].to_numpy())
         kg_pred += float(per_tree["yield_kg"].sum()) + float(summ["orphan_kg"] or 0.0)
         kg_true += _kg(d_true, opts.density)
+        # every single (k = 1) detected fruit matched to a true apple, sized or not: its kg against the truth's
+        one = fr[fr["fruit_count_k"] == 1]
+        dist1, j1 = cKDTree(tc).query(one[["x", "y", "z"]].to_numpy())
+        ok1 = dist1 < 0.03
+        kg_match_pred += float(one["mass_g"].to_numpy()[ok1].sum()) / 1000.0
+        kg_match_true += _kg(d_true[j1[ok1]], opts.density)
     e, d = np.concatenate(errs), np.concatenate(sized_d)
     m = _metrics(e, d, n_sized_obs, n_obs)
     rows.append({"sensor": sensor, "tiles": tiles, "observable": n_obs, "detected": n_det, **m,
                  "false_sized": n_false_sized / max(n_det_sized, 1), "kg_pred": kg_pred, "kg_true": kg_true,
+                 "kg_match": kg_match_pred / max(kg_match_true, 1e-9) - 1,
                  "s": time.perf_counter() - t0})  # fmt: skip
 
 
@@ -231,12 +238,13 @@ def main() -> None:
     print(f"\n(b) through the stages (`segment` with the shipped model, `count --per-tree`), "
           f"{a.stage_tiles} tiles/sensor\n")
     print("| sensor | observable | detected | mean Ø bias (mm) | MAE (mm) | observable sized | sized not a true "
-          "apple | at a bound | block kg | true kg | kg error |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "apple | at a bound | block kg | true kg | kg error | kg error, matched fruit |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows_b:
         print(f"| {r['sensor']} | {r['observable']} | {r['detected']} | {r['bias']:+.1f} | {r['mae']:.1f} "
               f"| {100 * r['sized']:.0f} % | {100 * r['false_sized']:.0f} % | {100 * r['bound']:.1f} % "
-              f"| {r['kg_pred']:.1f} | {r['kg_true']:.1f} | {100 * (r['kg_pred'] / r['kg_true'] - 1):+.1f} % |")
+              f"| {r['kg_pred']:.1f} | {r['kg_true']:.1f} | {100 * (r['kg_pred'] / r['kg_true'] - 1):+.1f} % "
+              f"| {100 * r['kg_match']:+.1f} % |")
 
 
 if __name__ == "__main__":

@@ -3,7 +3,10 @@ yield intervals and size classes (used by the `count` stage, :mod:`orchard_yield
 
 1. Noise: one scale σ per workspace, the robust spread (lower quartile of |residual| / 0.3186, corrected
    for the 4 fitted parameters) of the apple points about their own fitted spheres (:func:`estimate_noise`);
-   each fruit then pools it with its own residuals (:func:`fruit_sigma`).
+   each fruit then pools it with its own residuals (:func:`fruit_sigma`). Squared residuals against the
+   angle to each cap's axis split σ into isotropic and axial (line-of-sight) parts (:class:`Noise`);
+   where the axial part reaches 2 mm, a seeded parametric bootstrap (:func:`_debias`) removes the bias
+   that such noise gives a one-sided cap's fit (only partly: the residuals under-state the axial part).
 2. Per fruit (:func:`size_fruit`): RANSAC start, maximum-likelihood sphere under that noise
    (:func:`orchard_yield.spherefit.fit_sphere_noisy`: no σ²/r inflation, no diameter prior), the cap's
    angular extent, and the diameter's standard deviation from the likelihood's curvature. A fruit is
