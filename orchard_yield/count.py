@@ -43,6 +43,7 @@ class CountOptions:
     max_diameter: float = 0.10  # m
     fit_tolerance: float = 0.004  # m, RANSAC inlier distance (floor; the noise scale inflates it)
     noise: float | None = None  # m, point noise scale; None = estimated from the apple points (sizing.py)
+    noise_model: str = "line_of_sight"  # noise along the sensor's rays (radial on a fruit's cap) or "isotropic"
     max_diameter_sd: float = 0.006  # m, a fruit whose diameter is less certain than this is not sized
     min_cap_deg: float = 60.0  # degrees, a fruit seen over a smaller cap is not sized
     size_min_points: int = 8  # fewer points: not sized
@@ -94,6 +95,8 @@ class CountOptions:
             raise InputError(f"--min-fruit-points must be ≥ 0 (got {o.min_fruit_points})")
         if o.noise is not None and not (isinstance(o.noise, int | float) and 0 < o.noise <= 0.1):
             raise InputError(f"--noise must be a number in (0, 0.1] m or unset (got {o.noise})")
+        if o.noise_model not in ("line_of_sight", "isotropic"):
+            raise InputError(f"noise model must be line_of_sight or isotropic (got {o.noise_model!r})")
         pos("max_diameter_sd", 0.1)
         if not (math.isfinite(o.min_cap_deg) and 0 <= o.min_cap_deg <= 360):
             raise InputError(f"--min-cap-deg must be between 0 and 360 (got {o.min_cap_deg})")

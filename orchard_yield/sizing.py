@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .spherefit import MIN_POINTS, fit_sphere, fit_sphere_noisy
+from .spherefit import MIN_POINTS, fit_sphere, fit_sphere_los, fit_sphere_noisy
 
 YIELD_DRAWS = 400  # Monte-Carlo draws for the kg intervals
 NOISE_FLOOR = 0.0005  # m, below this the scanner's noise is not resolved by ~1000 residuals anyway
@@ -164,13 +164,17 @@ def _fit_part(p: np.ndarray, noise: Noise, opts, seed: int) -> tuple[object, flo
     sigma = sigma_ws
     if np.isfinite(f.radius):
         sigma = fruit_sigma(sigma_ws, f.rms, f.used)
-        if abs(sigma - sigma_ws) > 0.05 * sigma_ws:
+        if opts.noise_model == "line_of_sight":  # the likelihood's σ²/r correction would over-correct
+            f = fit_sphere_los(p, sigma, init=(f.center, f.radius), sigma_t=0.0, radius_range=_radius_range(opts))
+        elif abs(sigma - sigma_ws) > 0.05 * sigma_ws:
             f = fit_sphere_noisy(p, sigma, init=(f.center, f.radius), radius_range=_radius_range(opts))
     if not (f.ok and np.isfinite(f.radius)):
         return f, sigma, "fit_failed", float("nan")
     d = 2 * f.radius
     sd_fit = f.diameter_sd
-    if lo <= d <= hi and opts.bootstrap > 0 and noise.axial >= BOOTSTRAP_MIN_AXIAL and noise.axial > 0.25 * noise.iso:
+    los = opts.noise_model == "line_of_sight"
+    anisotropic = noise.axial >= BOOTSTRAP_MIN_AXIAL and noise.axial > 0.25 * noise.iso
+    if lo <= d <= hi and opts.bootstrap > 0 and ((los and sigma >= BOOTSTRAP_MIN_AXIAL) or (not los and anisotropic)):
         f, sd_fit = _debias(p, f, sigma, noise, opts, seed)
         d = 2 * f.radius
     sd = _sd_as_curvature(d, sd_fit, opts)
@@ -183,29 +187,42 @@ def _fit_part(p: np.ndarray, noise: Noise, opts, seed: int) -> tuple[object, flo
     return f, sigma, "", sd
 
 
-def _debias(p: np.ndarray, f, sigma: float, noise: Noise, opts, seed: int):
-    """Parametric bootstrap: ``opts.bootstrap`` copies of the fitted cap (points moved onto the fitted sphere)
-    with the cloud's isotropic + axial noise, refitted the same way; the fit minus their mean bias, and
-    the larger of the likelihood's and the copies' sd. Returns (fit with the corrected radius, sd)."""
+def _debias(p: np.ndarray, f, sigma: float, noise: Noise, opts, seed: int, rounds: int = 2):
+    """Parametric bootstrap (indirect inference): copies of the fitted cap (the points' directions from the
+    fitted centre, on a sphere of radius r) with the noise model, refitted the same way; r is solved so
+    that the copies' mean fit equals the observed fit (``rounds`` fixed-point steps of ``opts.bootstrap``
+    copies each, seeded). Returns (the fit with the corrected radius, the larger of the likelihood's and
+    the copies' diameter sd)."""
     from dataclasses import replace as dc_replace
 
     rng = np.random.default_rng(seed + 104729)
     v = p - f.center
-    u = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
-    ax = u.mean(axis=0)
+    ax = (v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)).mean(axis=0)
     ax /= max(np.linalg.norm(ax), 1e-12)
-    s = f.center + f.radius * u
-    ds = []
-    for _ in range(opts.bootstrap):
-        q = s + noise.axial * rng.standard_normal((len(s), 1)) * ax + noise.iso * rng.standard_normal(s.shape)
-        g = fit_sphere_noisy(q, sigma, init=(f.center, f.radius), radius_range=_radius_range(opts))
-        if np.isfinite(g.radius):
-            ds.append(2 * g.radius)
-    if len(ds) < 3:
-        return f, f.diameter_sd
-    bias = float(np.mean(ds)) - 2 * f.radius
-    r = max(f.radius - bias / 2, 1e-4)
-    return dc_replace(f, radius=r), float(max(f.diameter_sd, np.std(ds, ddof=1)))
+    los = opts.noise_model == "line_of_sight"
+    axial, iso = (sigma, NOISE_FLOOR) if los else (noise.axial, noise.iso)  # line of sight ≈ the cap's axis
+    lo, hi = _radius_range(opts)
+    r_obs, r = f.radius, f.radius
+    sd = f.diameter_sd
+    for _ in range(rounds):
+        # a sphere of radius r behind the same cap: the centre moves along the axis, the apex stays
+        c_r = f.center - (r - r_obs) * ax
+        w = p - c_r
+        s = c_r + r * w / np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
+        ds = []
+        for _ in range(opts.bootstrap):
+            q = s + axial * rng.standard_normal((len(s), 1)) * ax + iso * rng.standard_normal(s.shape)
+            if los:
+                g = fit_sphere_los(q, sigma, init=(c_r, r), radius_range=(lo, hi))
+            else:
+                g = fit_sphere_noisy(q, sigma, init=(c_r, r), radius_range=(lo, hi))
+            if g.ok:
+                ds.append(2 * g.radius)
+        if len(ds) < 3:
+            return f, f.diameter_sd
+        r = float(np.clip(r_obs - (np.mean(ds) / 2 - r), lo, hi))
+        sd = float(max(f.diameter_sd, np.std(ds, ddof=1)))
+    return dc_replace(f, radius=r), sd
 
 
 def _point_nll(p: np.ndarray, centers: np.ndarray, radii: np.ndarray, sigmas: np.ndarray) -> np.ndarray:

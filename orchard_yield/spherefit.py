@@ -297,3 +297,62 @@ def fit_sphere_noisy(
     return NoisyFit(c + mu, r, cov, float(_nll_grad(theta, qs, sigma)[0]), float(np.sqrt(np.mean(geo**2))),
                     cap_angle_deg(qs, c), int(sel.sum()), bool(np.all(np.isfinite(theta)) and not at_bound))  # fmt: skip
 
+
+
+def fit_sphere_los(
+    points: np.ndarray,
+    sigma: float,
+    init: tuple[np.ndarray, float],
+    sigma_t: float = 0.0,
+    radius_range: tuple[float, float] = (0.005, 0.25),
+    trim: float = 3.0,
+    iters: int = 30,
+) -> NoisyFit:
+    """Sphere under noise ``sigma`` (m) of which ``sigma_t`` is tangential to the surface, from ``init``.
+
+    To first order a noisy point's distance to the centre is r + ρ with ρ of sd ``sigma`` and mean
+    σ_t²/r (the tangential variance over 2r, two directions): Gauss–Newton on (d - r - σ_t²/r)/σ,
+    trimmed at ``trim`` σ; covariance σ² (JᵀJ)⁻¹. ``sigma_t = sigma`` is isotropic noise (what
+    :func:`fit_sphere_noisy` models exactly); ``sigma_t = 0`` is noise along the line of sight,
+    radial where a sensor sees a cap (laser range, depth and photogrammetric depth noise), where
+    that correction would make every fruit too small."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    mu = p.mean(axis=0)
+    q = p - mu
+    c = np.asarray(init[0], np.float64) - mu
+    r = float(init[1])
+    lo, hi = radius_range
+    st2 = sigma_t**2
+    sel = np.ones(len(q), bool)
+    ok = True
+    for it in range(iters):
+        v = q - c
+        d = np.maximum(np.linalg.norm(v, axis=1), 1e-12)
+        z = (d - r - st2 / r) / sigma
+        if it in (2, 6):
+            new = np.abs(z) <= trim
+            if new.sum() >= MIN_POINTS + 1:
+                sel = new
+        jac = np.column_stack([-v[sel] / d[sel, None], np.full(int(sel.sum()), -1.0 + st2 / r**2)]) / sigma
+        try:
+            step = np.linalg.solve(jac.T @ jac + np.eye(4) * 1e-12, jac.T @ z[sel])
+        except np.linalg.LinAlgError:
+            ok = False
+            break
+        c = c - step[:3]
+        r = float(np.clip(r - step[3], lo, hi))
+        if np.abs(step).max() < 1e-9:
+            break
+    v = q - c
+    d = np.maximum(np.linalg.norm(v, axis=1), 1e-12)
+    jac = np.column_stack([-v[sel] / d[sel, None], np.full(int(sel.sum()), -1.0 + st2 / r**2)]) / sigma
+    try:
+        cov = np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        cov = np.full((4, 4), np.inf)
+    z = (d - r - st2 / r) / sigma
+    geo = d[sel] - r
+    at_bound = r <= lo * 1.0001 or r >= hi * 0.9999
+    return NoisyFit(c + mu, r, cov, float(np.sum(z[sel] ** 2) / 2 + sel.sum() * np.log(sigma)),
+                    float(np.sqrt(np.mean(geo**2))), cap_angle_deg(q[sel], c), int(sel.sum()),
+                    bool(ok and np.all(np.isfinite(c)) and not at_bound))  # fmt: skip

@@ -14,26 +14,33 @@ import pytest
 from orchard_yield.count import CountOptions
 
 
-def _cap(rng, d, n, cap_deg, noise, centre=np.zeros(3), view=np.array([0.0, -1.0, 0.3])):
-    """``n`` points of a sphere of diameter ``d`` seen over a cap of full angle ``cap_deg``, Gaussian noise."""
+def _cap(rng, d, n, cap_deg, noise, centre=np.zeros(3), view=np.array([0.0, -1.0, 0.3]), los=False):
+    """``n`` points of a sphere of diameter ``d`` seen from ``view`` over a cap of full angle ``cap_deg``;
+    Gaussian noise ``noise``, isotropic or (``los``) along the line of sight plus 0.5 mm isotropic."""
     view = view / np.linalg.norm(view)
     v = rng.normal(size=(n * 400, 3))
     v /= np.linalg.norm(v, axis=1)[:, None]
     v = v[v @ view > np.cos(np.radians(cap_deg / 2))][:n]
-    return centre + v * d / 2 + rng.normal(scale=noise, size=v.shape)
+    if los:
+        e = rng.normal(scale=noise, size=(len(v), 1)) * view + rng.normal(scale=0.0005, size=v.shape)
+    else:
+        e = rng.normal(scale=noise, size=v.shape)
+    return centre + v * d / 2 + e
 
 
-OPTS = CountOptions.checked()
+OPTS = CountOptions.checked()  # noise along the line of sight (the default)
+OPTS_ISO = CountOptions.checked(noise_model="isotropic")
 
 
-def _size_many(noise_mm, cap_deg, n, reps=16, seed=0):
+def _size_many(noise_mm, cap_deg, n, reps=16, seed=0, los=False):
     from orchard_yield.sizing import size_fruit
 
     rng = np.random.default_rng(seed)
     err, sized, at_bound = [], [], 0
     for k in range(reps):
         d = rng.uniform(0.062, 0.085)
-        f = size_fruit(_cap(rng, d, n, cap_deg, noise_mm / 1000), noise_mm / 1000, OPTS, seed=k)
+        p = _cap(rng, d, n, cap_deg, noise_mm / 1000, los=los)
+        f = size_fruit(p, noise_mm / 1000, OPTS if los else OPTS_ISO, seed=k)
         sized.append(f.sized)
         if f.sized:
             err.append((f.diameter - d) * 1000)
@@ -52,15 +59,47 @@ def _size_many(noise_mm, cap_deg, n, reps=16, seed=0):
     (10, 180, 150, 2.5, 5.0, 0.7),
 ])  # fmt: skip
 def test_caps_sized_within_bounds(noise_mm, cap_deg, n, max_bias, max_mae, min_sized):
+    """Isotropic noise, fitted with the isotropic model (non-central χ likelihood)."""
     err, sized, at_bound = _size_many(noise_mm, cap_deg, n)
     assert sized >= min_sized
     assert abs(err.mean()) <= max_bias and np.abs(err).mean() <= max_mae
     assert at_bound == 0
 
 
+@pytest.mark.parametrize("noise_mm,cap_deg,n,max_bias,max_mae,min_sized", [
+    (3, 180, 40, 1.0, 2.5, 0.9),
+    (5, 180, 60, 2.0, 3.5, 0.8),
+    (10, 180, 150, 3.0, 5.0, 0.7),
+])  # fmt: skip
+def test_line_of_sight_caps_sized_within_bounds(noise_mm, cap_deg, n, max_bias, max_mae, min_sized):
+    """Noise along the view (a scanner's range, a depth camera): the default model and its bootstrap."""
+    err, sized, at_bound = _size_many(noise_mm, cap_deg, n, los=True)
+    assert sized >= min_sized
+    assert abs(err.mean()) <= max_bias and np.abs(err).mean() <= max_mae
+    assert at_bound == 0
+
+
+def test_line_of_sight_bias_on_a_small_cap_is_reduced_not_removed():
+    """5 mm of line-of-sight noise on a 120° cap: the plain fit is ~10 mm small; the bootstrap removes a
+    third of that, not all (its copies start from the biased fit) — the limit docs/benchmarks.md reports."""
+    from orchard_yield.sizing import Noise, _fit_part
+
+    rng = np.random.default_rng(0)
+    err = {0: [], 8: []}
+    for k in range(10):
+        d = rng.uniform(0.062, 0.085)
+        p = _cap(rng, d, 150, 120, 0.005, los=True)
+        for b in err:
+            f = _fit_part(p, Noise(0.005, 0.005, 0.0), CountOptions.checked(bootstrap=b), k)[0]
+            err[b].append((2 * f.radius - d) * 1000)
+    plain, boot = np.mean(err[0]), np.mean(err[8])
+    assert plain < -7 and plain + 2 < boot < 0
+
+
 @pytest.mark.parametrize("noise_mm,cap_deg,n", [(1, 30, 40), (3, 30, 150), (5, 60, 40), (10, 90, 15), (10, 60, 40)])
-def test_tiny_or_noisy_caps_are_unsized(noise_mm, cap_deg, n):
-    err, sized, _ = _size_many(noise_mm, cap_deg, n)
+@pytest.mark.parametrize("los", [False, True])
+def test_tiny_or_noisy_caps_are_unsized(noise_mm, cap_deg, n, los):
+    err, sized, _ = _size_many(noise_mm, cap_deg, n, los=los)
     assert sized <= 0.1  # a flat or noisy cap gets no diameter (NaN + reason), not the 100 mm bound
 
 
