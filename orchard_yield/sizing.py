@@ -5,10 +5,12 @@ yield intervals and size classes (used by the `count` stage, :mod:`orchard_yield
    for the 4 fitted parameters) of the apple points about their own fitted spheres (:func:`estimate_noise`);
    each fruit then pools it with its own residuals (:func:`fruit_sigma`). Squared residuals against the
    angle to each cap's axis split σ into isotropic and axial (line-of-sight) parts (:class:`Noise`);
-   where the axial part reaches 2 mm, a seeded parametric bootstrap (:func:`_debias`) removes the bias
-   that such noise gives a one-sided cap's fit (only partly: the residuals under-state the axial part).
-2. Per fruit (:func:`size_fruit`): RANSAC start, maximum-likelihood sphere under that noise
-   (:func:`orchard_yield.spherefit.fit_sphere_noisy`: no σ²/r inflation, no diameter prior), the cap's
+   a seeded parametric bootstrap (:func:`_debias`; line of sight: σ ≥ 2 mm, along each cap's axis;
+   isotropic: the axial part ≥ 2 mm) removes part of the bias such noise gives a one-sided cap's fit.
+2. Per fruit (:func:`size_fruit`): RANSAC start, a sphere fitted under that noise with no diameter prior —
+   ``noise_model`` "line_of_sight" (default; :func:`orchard_yield.spherefit.fit_sphere_los`: noise along the
+   rays is radial on a seen cap, no σ²/r correction) or "isotropic" (:func:`~orchard_yield.spherefit.
+   fit_sphere_noisy`, the exact non-central-χ likelihood), the cap's
    angular extent, and the diameter's standard deviation from the likelihood's curvature. A fruit is
    *sized* only when the fit is plausible (within 0.5 × min … 1.5 × max of the diameter range), its cap
    is at least ``min_cap_deg`` and its diameter's sd (measured as a curvature: scaled by (d_mid/d)²
