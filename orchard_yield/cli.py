@@ -117,8 +117,15 @@ def synth(
     split: Annotated[str, typer.Option(help="Split folder: train, val or test.")] = "train",
     points: Annotated[int, typer.Option(help="Points per tile.")] = 300_000,
     random: Annotated[
-        bool, typer.Option("--random", help="Domain randomisation: sensor noise, density, colour and viewpoints.")
+        bool, typer.Option("--random", help="Draw every scene and sensor effect from --ranges (docs/synth.md).")
     ] = False,
+    ranges: Annotated[
+        str | None, typer.Option(help="Ranges for --random: train (default), shifted, or a YAML path.")
+    ] = None,
+    random_sensor: Annotated[
+        bool, typer.Option("--random-sensor", help="Default scenes, widened sensor noise/density (the 0.1.0 --random).")
+    ] = False,
+    no_color: Annotated[bool, typer.Option("--no-color", help="Write tiles without red/green/blue.")] = False,
     images: Annotated[
         bool, typer.Option("--images", help="Also render UAV and UGV images of tile 0 with COLMAP truth.")
     ] = False,
@@ -130,13 +137,16 @@ def synth(
     """Generate labeled synthetic orchards in the HOPS layout (plus *.trees.csv ground truth)."""
     from .synth.generate import generate
 
+    if ranges is not None and not random:
+        _fail("--ranges needs --random", 2)
+
     def _progress(done: int, total: int) -> None:
         typer.echo(f"tile {done}/{total} written", err=True)
 
     paths = run_cli(
-        generate, out, sensor=sensor, tiles=tiles, seed=seed, split=split, n_points=points, randomize=random,
+        generate, out, sensor=sensor, tiles=tiles, seed=seed, split=split, n_points=points, randomize=random_sensor,
         images=images, preview=preview, n_images=n_images, image_size=(image_width, image_height),
-        progress=_progress,
+        progress=_progress, ranges=(ranges or "train") if random else None, color=not no_color,
     )  # fmt: skip
     typer.echo(f"{len(paths)} tile(s) in {out / split / sensor.upper()}")
 
@@ -243,6 +253,9 @@ def segment(
     tree_map: Annotated[
         Path | None, typer.Option(help="Grower's tree map: CSV x,y[,tree_id] or GeoJSON points (cloud coordinates).")
     ] = None,
+    tree_vote: Annotated[
+        bool, typer.Option("--tree-vote/--no-tree-vote", help="The network's tree clusters vote near tree borders.")
+    ] = True,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
@@ -255,7 +268,7 @@ def segment(
     try:
         opts = SegmentOptions(model=str(model) if model else None, workers=workers, threads=threads, device=device,
                               tree_spacing=tree_spacing, row_spacing=row_spacing,
-                              tree_map=str(tree_map) if tree_map else None)  # fmt: skip
+                              tree_map=str(tree_map) if tree_map else None, tree_vote=tree_vote)  # fmt: skip
     except ValidationError as exc:
         err = exc.errors()[0]
         _fail(f"--{err['loc'][0]}: {err['msg']} (got {err.get('input')!r})", 2)
@@ -312,7 +325,7 @@ def report(
 # ----------------------------------------------------------------------------- reconstruct
 @app.command()
 def reconstruct(
-    images: Annotated[Path, typer.Argument(help="Folder of overlapping photos (JPG/PNG/TIFF) of one block.")],
+    images: Annotated[Path, typer.Argument(help="Folder of overlapping photos (JPG/PNG/TIFF) of one block, or a video.")],
     workspace: Workspace,
     sensor: Annotated[str | None, typer.Option(help="uav (flight) or ugv (ground robot sequence).")] = None,
     camera_params: Annotated[
@@ -330,6 +343,7 @@ def reconstruct(
     crs: Annotated[str | None, typer.Option(help="enu (local, origin recorded) or utm.")] = None,
     config: Annotated[Path | None, typer.Option(help="YAML with reconstruct options (default: the shipped one).")] = None,
     threads: Annotated[int | None, typer.Option(help="CPU threads (default: all cores).")] = None,
+    fps: Annotated[float | None, typer.Option(help="A video: frames kept per second (the sharpest of each).")] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
@@ -339,7 +353,8 @@ def reconstruct(
     params = run_cli(parse_camera_params, camera_params)
     opts = run_cli(ReconstructOptions.from_config, config, sensor=sensor, camera_params=params,
                    camera_model=camera_model, scale_from=scale_from, matcher=matcher, mapper=mapper,
-                   max_image_size=max_image_size, dense=dense, use_gps=gps, crs=crs, threads=threads)  # fmt: skip
+                   max_image_size=max_image_size, dense=dense, use_gps=gps, crs=crs, threads=threads,
+                   video_fps=fps)  # fmt: skip
     run_cli(run_reconstruct, images, workspace, opts, force=force, dry_run=dry_run)
 
 

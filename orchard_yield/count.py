@@ -30,8 +30,8 @@ from .labels import APPLE, CANOPY, TRUNK
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "3"  # 2: trees from segment/trees.parquet, count intervals; 3: noise-aware sizing, merged fruit,
-# shrinkage, kg intervals, size classes
+CODE_VERSION = "4"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
+# delineation, count intervals; 4: noise-aware sizing, merged fruit, shrinkage, kg intervals, size classes
 DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh as measured for apples
 
 
@@ -589,18 +589,31 @@ def run_count(
             per_tree, fruits, summary, size_classes = count_trees(pts, opts, seg, cal_path)
         d = run.dir
         outs: dict[str, Path] = {}
+        from .io import gis
+        from .io.crs import describe, read_crs, read_scale
+
+        crs = read_crs(labeled)  # the input cloud's CRS and scale, carried by tile → segment (io/crs.py)
+        summary["crs"] = None if crs is None else {k: crs[k] for k in ("name", "epsg", "source")}
+        summary["crs_note"] = describe(crs) if crs else gis.NO_CRS_NOTE
+        scale = read_scale(labeled) or {"metric": True, "note": None}  # no record: a scan, metric
+        summary["metric"], summary["metric_note"] = bool(scale["metric"]), scale.get("note")
+        if not summary["metric"]:
+            from .progress import warn
+
+            warn(f"count: the cloud is NOT metric ({scale.get('note') or 'unscaled'}): diameters and kg are wrong")
         with run.timed("write"):
             if opts.per_tree:
-                write_table(per_tree, d / "per_tree.parquet")
+                gis.write_parquet(per_tree, d / "per_tree.parquet", crs)
                 write_table(per_tree, d / "per_tree.csv")
                 outs.update(per_tree=d / "per_tree.parquet", per_tree_csv=d / "per_tree.csv")
             else:
                 for stale in ("per_tree.parquet", "per_tree.csv"):
                     (d / stale).unlink(missing_ok=True)
-            write_table(fruits, d / "fruits.parquet")
+            gis.write_parquet(fruits, d / "fruits.parquet", crs)
             write_table(fruits, d / "fruits.csv")
             write_table(size_classes, d / "size_classes.parquet")
             write_table(size_classes, d / "size_classes.csv")
+            outs.update(gis.export_count(d, per_tree if opts.per_tree else None, fruits, summary, crs))
             atomic_write_json(d / "summary.json", summary)
         outs.update(fruits=d / "fruits.parquet", fruits_csv=d / "fruits.csv", summary=d / "summary.json",
                     size_classes=d / "size_classes.parquet", size_classes_csv=d / "size_classes.csv")

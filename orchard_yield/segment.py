@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from .tiling import TileOptions
 
 STAGE = "segment"
-CODE_VERSION = "2"  # 2: trees from the orchard structure, trees/rows.parquet
+CODE_VERSION = "3"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure
 UNIT_FIELDS = ("point_index", "border_distance", "semantic", "confidence", "instance", "tree")
 PHASES = ("load", "voxelize", "network", "clustering", "stitching", "write")
 
@@ -60,13 +60,15 @@ class SegmentOptions(BaseModel):
     tree_spacing: float | None = Field(None, gt=0.2, le=20, description="in-row tree spacing (m); estimated when None")
     row_spacing: float | None = Field(None, gt=0.5, le=50, description="distance between rows (m); estimated when None")
     tree_map: str | None = Field(None, description="grower's tree map (CSV x,y[,tree_id] or GeoJSON), hashed as an input")
+    tree_vote: bool = Field(True, description="the network's tree clusters vote for fruit near a tree border")
     chunk_points: int = Field(2_000_000, ge=1000, description="rows per chunk when writing outputs")
 
     def key_options(self, device: str) -> dict[str, Any]:
         """The options that decide the output bytes (the model file is an input, hashed)."""
         return {"device": device, "threads": self.threads, "min_overlap": self.min_overlap,
                 "min_shared_points": self.min_shared_points, "preview_points": self.preview_points,
-                "tree_spacing": self.tree_spacing, "row_spacing": self.row_spacing}  # fmt: skip
+                "tree_spacing": self.tree_spacing, "row_spacing": self.row_spacing,
+                "tree_vote": self.tree_vote}  # fmt: skip
 
 
 # ============================================================================ predictors
@@ -230,14 +232,13 @@ class _PlyStream:
 
     _PLY = {"f8": "double", "f4": "float", "i4": "int", "u1": "uchar"}
 
-    def __init__(self, fh, n: int, desc: list[tuple[str, str]]) -> None:
+    def __init__(self, fh, n: int, desc: list[tuple[str, str]], crs: dict | None = None,
+                 scale: dict | None = None) -> None:  # fmt: skip
+        from .io.crs import ply_comments, scale_ply_comments
+
         self.dtype = np.dtype([(a, "<" + t) for a, t in desc])
-        lines = [
-            "ply",
-            "format binary_little_endian 1.0",
-            "comment orchard-yield segment",
-            f"element vertex {n}",
-        ]
+        lines = ["ply", "format binary_little_endian 1.0", "comment orchard-yield segment"]
+        lines += [f"comment {c}" for c in ply_comments(crs) + scale_ply_comments(scale)] + [f"element vertex {n}"]
         lines += [f"property {self._PLY[t]} {a}" for a, t in desc] + ["end_header"]
         fh.write(("\n".join(lines) + "\n").encode("ascii"))
         self.fh = fh
@@ -267,23 +268,12 @@ def instance_colors(ids: np.ndarray) -> np.ndarray:
     return rgb
 
 
-def _las_header(lo: np.ndarray, hi: np.ndarray, has_rgb: bool):
-    """LAS 1.4 point format 7 header as ``io.las.write_las`` makes it (0.1 mm, labels as extra bytes)."""
-    import datetime
+def _las_header(lo: np.ndarray, hi: np.ndarray, crs: dict | None = None, scale: dict | None = None):
+    """The header ``io.las.write_las`` makes (0.1 mm, labels as extra bytes, the input's CRS and scale)."""
+    from .io.las import make_header
 
-    import laspy
-
-    header = laspy.LasHeader(point_format=7, version="1.4")
-    header.offsets = np.floor(lo)
-    header.scales = np.array([0.0001] * 3)
-    if np.any((hi - header.offsets) / header.scales > 2**31 - 1):
-        header.scales = np.array([0.001] * 3)
-    header.creation_date = datetime.date(2000, 1, 1)  # fixed: same inputs give the same bytes
-    header.add_extra_dims([laspy.ExtraBytesParams(name="semantic", type=np.int32),
-                           laspy.ExtraBytesParams(name="instance", type=np.int32),
-                           laspy.ExtraBytesParams(name="tree", type=np.int32),
-                           laspy.ExtraBytesParams(name="confidence", type=np.float32)])  # fmt: skip
-    return header
+    return make_header(lo, hi, [("semantic", np.int32), ("instance", np.int32), ("tree", np.int32),
+                                ("confidence", np.float32)], crs, scale)  # fmt: skip
 
 
 def _chunks(n: int, size: int) -> Iterator[tuple[int, int]]:
@@ -514,7 +504,8 @@ def run_segment(
             trees = _delineate(run, out, xyz_mm, n_points, opts, tree_map)
         with run.timed("write"):
             t0 = time.perf_counter()
-            outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts, trees.instance_tree)
+            outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts, cloud_info.get("crs"),
+                                     cloud_info.get("scale"), trees.instance_tree)  # fmt: skip
             phase["write"] += time.perf_counter() - t0
         outputs.update(trees=run.dir / "trees.parquet", rows=run.dir / "rows.parquet")
         elapsed = time.perf_counter() - t_start
@@ -549,7 +540,7 @@ def write_delineation(d: Path, semantic, instance, tree_out, xyz, n: int, opts: 
 
     opts = opts or SegmentOptions()
     ct = delineate_cloud(semantic, instance, xyz, n, opts.chunk_points, opts.tree_spacing, opts.row_spacing,
-                         tree_map)  # fmt: skip
+                         tree_map, learnt_tree=tree_out if opts.tree_vote else None)  # fmt: skip
     write_tree_field(tree_out, semantic, instance, n, ct.instance_tree, opts.chunk_points)
     trees_df, rows_df = ct.delineation.tables()
     trees_df.insert(4, "z", ct.base_z)
@@ -625,7 +616,8 @@ def _run_pool(workers, threads, todo, tile_files, units, metas, predictor, done)
 
 
 def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarray, rgb_mm: np.ndarray | None,
-                   opts: SegmentOptions, instance_tree: dict | None = None) -> dict[str, Any]:  # fmt: skip
+                   opts: SegmentOptions, crs: dict | None = None, scale: dict | None = None,
+                   instance_tree: dict | None = None) -> dict[str, Any]:  # fmt: skip
     """labeled.ply / .laz, previews and instances.parquet, streamed from the memmaps in chunks."""
     import laspy
 
@@ -653,7 +645,7 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
             is not None else []) + [("semantic", "i4"), ("instance", "i4"), ("tree", "i4"), ("confidence", "f4")]  # fmt: skip
     pdesc = [("x", "f8"), ("y", "f8"), ("z", "f8"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
              ("semantic", "i4"), ("instance", "i4"), ("tree", "i4")]  # fmt: skip
-    header = _las_header(lo, hi, rgb_mm is not None)
+    header = _las_header(lo, hi, crs, scale)
     lut = np.ones(256, dtype=np.uint8)
     for k, v in LAS_CLASSIFICATION.items():
         lut[k] = v
@@ -666,8 +658,8 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
           atomic_path(paths["preview_semantic"]) as t_ps, atomic_path(paths["preview_instances"]) as t_pi,
           open(t_ply, "wb") as f_ply, open(t_ps, "wb") as f_ps, open(t_pi, "wb") as f_pi,
           laspy.open(t_laz, mode="w", header=header, do_compress=True) as w_laz):  # fmt: skip
-        ply = _PlyStream(f_ply, n, desc)
-        ps, pi = _PlyStream(f_ps, n_prev, pdesc), _PlyStream(f_pi, n_prev, pdesc)
+        ply = _PlyStream(f_ply, n, desc, crs, scale)
+        ps, pi = _PlyStream(f_ps, n_prev, pdesc, crs), _PlyStream(f_pi, n_prev, pdesc, crs)
         for s, e in _chunks(n, chunk):
             cols = {"semantic": np.asarray(out["semantic"][s:e]), "instance": np.asarray(out["instance"][s:e]),
                     "tree": np.asarray(out["tree"][s:e]), "confidence": np.asarray(out["confidence"][s:e])}  # fmt: skip
@@ -708,6 +700,7 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
                          cat["confidence"].astype(np.float32), lambda rows: np.asarray(xyz_mm[rows]),
                          instance_tree)  # fmt: skip
     paths["instances"] = d / "instances.parquet"
-    with atomic_path(paths["instances"]) as tmp:
-        df.to_parquet(tmp, index=False)
+    from .io.gis import write_parquet
+
+    write_parquet(df, paths["instances"], crs)
     return {**paths, "_table": df}

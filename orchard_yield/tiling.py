@@ -21,7 +21,7 @@ from .voxel import voxel_coords, voxelize_coords
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "tile"
-CODE_VERSION = "2"  # 2: centred grid, one tile when the cloud fits, 2 m buffers
+CODE_VERSION = "3"  # 2: cloud.json records the input CRS and scale; 3: centred grid, one tile when the cloud fits, 2 m buffers
 INDEX_COLUMNS = ("tile_id", "i", "j", "xmin", "ymin", "xmax", "ymax", "zmin", "zmax", "points", "core_points",
                  "voxels", "file")  # fmt: skip
 
@@ -102,12 +102,11 @@ class TileGrid:
 def plan_grid(lo: np.ndarray, hi: np.ndarray, opts: TileOptions) -> TileGrid:
     """The tile grid of a cloud with XY bounds ``lo``..``hi``: as few tiles as cover it, centred on it.
 
-    A cloud that fits in one tile and its buffer (span ≤ tile_size + overlap) is one tile: no grid
-    line cuts it. Otherwise the grid is centred on the cloud (the old grid at multiples of the tile
+    A cloud that fits in one tile's core is one tile: no grid line cuts it; every point stays in the
+    core of exactly one tile. The grid is centred on the cloud (the old grid at multiples of the tile
     size cut a cloud around the origin into four even when it was smaller than one tile)."""
     span = np.maximum(np.asarray(hi[:2], float) - np.asarray(lo[:2], float), 0.0)
-    n = np.where(span <= opts.tile_size + opts.overlap, 1, np.ceil(span / opts.tile_size - 1e-9)).astype(np.int64)
-    n = np.maximum(n, 1)
+    n = np.maximum(np.ceil(span / opts.tile_size - 1e-9), 1).astype(np.int64)
     origin = np.asarray(lo[:2], float) - (n * opts.tile_size - span) / 2
     return TileGrid(origin, opts.tile_size, opts.overlap, int(n[0]), int(n[1]))
 
@@ -121,24 +120,23 @@ def _spill_dtype(fields: list[str], has_rgb: bool) -> np.dtype:
 
 
 def _scan_las_header(path: Path) -> dict | None:
-    """LAS/LAZ headers hold count and bounds, and LAS coordinates cannot be NaN: no decompression pass."""
+    """LAS/LAZ headers hold count and bounds, and LAS coordinates cannot be NaN: no decompression pass.
+    The fields are the ones ``io.las.iter_las`` yields for this point format (same helper)."""
     import laspy
 
-    from .io.las import _STANDARD, las_point_count
+    from .io.las import check_scales, las_fields, las_point_count
 
     n = las_point_count(path)
     with laspy.open(path) as r:
         h = r.header
+        check_scales(path, h)
         lo, hi = np.asarray(h.mins, float), np.asarray(h.maxs, float)
         dims = set(h.point_format.dimension_names)
-        extra = [d for d in h.point_format.extra_dimension_names if d not in _STANDARD]
-        floats = sorted(d for d in extra if np.issubdtype(h.point_format.dimension_by_name(d).dtype, np.floating))
+        layout, floats = las_fields(h.point_format)
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi >= lo)):
         return None
-    if "semantic" not in extra and "classification" in dims:
-        extra = extra + ["classification"]
-    return {"points": n, "non_finite": 0, "min": lo.tolist(), "max": hi.tolist(), "fields": extra,
-            "float_fields": floats, "has_rgb": {"red", "green", "blue"} <= dims, "from_header": True}  # fmt: skip
+    return {"points": n, "non_finite": 0, "min": lo.tolist(), "max": hi.tolist(), "fields": [f for f, _, _ in layout],
+            "float_fields": sorted(floats), "has_rgb": {"red", "green", "blue"} <= dims, "from_header": True}  # fmt: skip
 
 
 def _scan(path: Path, chunk: int) -> dict:
@@ -271,6 +269,7 @@ def run_tile(
     import pandas as pd
 
     from .io import point_count
+    from .io.crs import read_crs, read_scale
     from .progress import bar, info, warn
 
     opts = opts or TileOptions()
@@ -330,7 +329,7 @@ def run_tile(
         cloud_info = {"source": str(cloud.absolute()), "points": scan["points"], "non_finite": scan["non_finite"],
                       "min": scan["min"], "max": scan["max"], "fields": scan["fields"], "has_rgb": scan["has_rgb"],
                       "voxel_origin": vox_origin.tolist(), "grid_origin": origin.tolist(), "nx": nx, "ny": ny,
-                      **asdict(opts)}  # fmt: skip
+                      **asdict(opts), "crs": read_crs(cloud), "scale": read_scale(cloud)}  # fmt: skip
         atomic_write_json(run.dir / "cloud.json", cloud_info)
         run.counts.update(points=scan["points"], dropped_non_finite=scan["non_finite"], tiles=len(rows),
                           voxels=int(df["voxels"].sum()) if len(df) else 0)  # fmt: skip

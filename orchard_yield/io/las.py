@@ -134,7 +134,41 @@ def _check_chunk_table(path: Path, start: int, n_points: int) -> None:
             raise bad
 
 
-def _points_to_cloud(points, offset: np.ndarray, extra_names: list[str], has_rgb: bool) -> PointCloud:
+def las_fields(point_format) -> tuple[list[tuple[str, str, int | None]], list[str]]:
+    """The fields a LAS/LAZ point format yields, decided once per file (every chunk has the same ones):
+    ([(field name, LAS dimension, component or None)], [names of float fields]).
+
+    Extra bytes become fields; an array extra byte (e.g. ``normal`` of 3 floats) becomes ``normal_0`` …;
+    scaled extra bytes and integers that may not fit int32 (uint32, 64-bit) are float fields. The ASPRS
+    ``classification`` is a field whenever there is no ``semantic`` extra byte, also when all zero."""
+    layout: list[tuple[str, str, int | None]] = []
+    floats: list[str] = []
+    extra = [d for d in point_format.extra_dimension_names if d not in _STANDARD]
+    for name in extra:
+        dim = point_format.dimension_by_name(name)
+        comps = int(getattr(dim, "num_elements", 1) or 1)
+        dt = np.dtype(dim.dtype).base if dim.dtype is not None else np.dtype("u1")
+        is_float = (dt.kind == "f" or getattr(dim, "is_scaled", False)
+                    or (dt.kind in "iu" and (dt.itemsize > 4 or dt == np.uint32)))  # fmt: skip
+        for k in range(comps) if comps > 1 else [None]:
+            fname = name if k is None else f"{name}_{k}"
+            layout.append((fname, name, k))
+            if is_float:
+                floats.append(fname)
+    if "semantic" not in extra and "classification" in set(point_format.dimension_names):
+        layout.append(("classification", "classification", None))
+    return layout, floats
+
+
+def check_scales(path: Path, header) -> None:
+    """Scales and offsets must be finite and scales non-zero (a zero scale puts every point at the offset)."""
+    sc, off = np.asarray(header.scales, float), np.asarray(header.offsets, float)
+    if not (np.all(np.isfinite(sc)) and np.all(sc != 0) and np.all(np.isfinite(off))):
+        raise InputError(f"{path} has unusable coordinate scales {sc.tolist()} / offsets {off.tolist()} in its header",
+                         "export the cloud again")  # fmt: skip
+
+
+def _points_to_cloud(points, offset: np.ndarray, layout: list[tuple[str, str, int | None]], has_rgb: bool) -> PointCloud:
     xyz = np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)], axis=1)
     rgb = None
     if has_rgb:
@@ -142,10 +176,10 @@ def _points_to_cloud(points, offset: np.ndarray, extra_names: list[str], has_rgb
         if cols.size and cols.max() > 255:
             cols = cols >> 8
         rgb = cols.astype(np.uint8)
-    fields = {name: np.asarray(points[name]) for name in extra_names}
-    cls = np.asarray(points.classification)
-    if "semantic" not in fields and cls.size and cls.any():
-        fields["classification"] = cls.astype(np.int32)
+    fields = {}
+    for name, dim, k in layout:
+        arr = np.asarray(points[dim])
+        fields[name] = arr if k is None else arr[:, k]
     return PointCloud(xyz - offset, offset, rgb, fields)
 
 
@@ -160,14 +194,15 @@ def iter_las(path: str | os.PathLike, chunk_points: int = 2_000_000) -> Iterator
     try:
         with laspy.open(path, laz_backend=backend) as reader:
             hdr = reader.header
+            check_scales(path, hdr)
             offset = np.where(np.abs(hdr.mins) > 1000.0, np.floor(hdr.mins), 0.0).astype(np.float64)
             dims = set(hdr.point_format.dimension_names)
             has_rgb = {"red", "green", "blue"} <= dims
-            extra = [d for d in hdr.point_format.extra_dimension_names if d not in _STANDARD]
+            layout, _ = las_fields(hdr.point_format)
             seen = 0
             for points in reader.chunk_iterator(chunk_points):
                 seen += len(points)
-                yield _points_to_cloud(points, offset, extra, has_rgb)
+                yield _points_to_cloud(points, offset, layout, has_rgb)
     except InputError:
         raise
     except Exception as exc:
@@ -184,36 +219,44 @@ def read_las(path: str | os.PathLike) -> PointCloud:
     return chunks[0] if len(chunks) == 1 else PointCloud.concatenate(chunks)
 
 
-def _make_header(cloud: PointCloud, compress: bool):
+def make_header(lo: np.ndarray, hi: np.ndarray, extras: list[tuple[str, type]], crs: dict | None = None,
+                scale: dict | None = None):
+    """The LAS 1.4 point format 7 header of every LAS/LAZ orchard-yield writes: offsets at the floor of
+    ``lo``, 0.1 mm scale (1 mm when the span would overflow int32), ``extras`` as extra bytes, the CRS as
+    a WKT VLR, a fixed creation date (same inputs, same bytes)."""
+    import datetime
+
     laspy = _laspy()
     header = laspy.LasHeader(point_format=7, version="1.4")
-    if len(cloud):
-        lo = cloud.absolute.min(axis=0)
-        header.offsets = np.floor(lo)
-    else:
-        header.offsets = np.floor(cloud.offset)
+    header.offsets = np.floor(np.asarray(lo, np.float64))
     header.scales = np.array([0.0001, 0.0001, 0.0001])  # 0.1 mm
-    extras = []
-    for name, arr in cloud.fields.items():
-        if name == "classification":
-            continue
-        dtype = np.int32 if np.issubdtype(arr.dtype, np.integer) else np.float32
-        extras.append(laspy.ExtraBytesParams(name=name, type=dtype))
+    if np.any((np.asarray(hi, np.float64) - header.offsets) / header.scales > 2**31 - 1):
+        header.scales = np.array([0.001, 0.001, 0.001])
+    header.creation_date = datetime.date(2000, 1, 1)
     if extras:
-        header.add_extra_dims(extras)
+        header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=dt) for name, dt in extras])
+    from .crs import add_scale_to_las_header, add_to_las_header
+
+    add_to_las_header(header, crs)
+    add_scale_to_las_header(header, scale)
     return header
 
 
-def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_000_000) -> None:
-    """Write ``cloud`` atomically as LAS or LAZ (by extension), absolute coordinates at 0.1 mm."""
+def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_000_000, crs: dict | None = None,
+              scale: dict | None = None) -> None:  # fmt: skip
+    """Write ``cloud`` atomically as LAS or LAZ (by extension), absolute coordinates at 0.1 mm, ``crs``
+    (an ``io.crs`` record) as a WKT VLR, ``scale`` (is it metric?) as an orchard_yield VLR."""
     laspy = _laspy()
     path = Path(path)
     compress = path.suffix.lower() == ".laz"
-    header = _make_header(cloud, compress)
     absolute = cloud.absolute
-    span = absolute.max(axis=0) - header.offsets if len(cloud) else np.zeros(3)
-    if np.any(span / header.scales > 2**31 - 1):
-        header.scales = np.array([0.001, 0.001, 0.001])
+    if len(cloud):
+        lo, hi = absolute.min(axis=0), absolute.max(axis=0)
+    else:
+        lo = hi = cloud.offset
+    extras = [(name, np.int32 if np.issubdtype(arr.dtype, np.integer) else arr.dtype.type)
+              for name, arr in cloud.fields.items() if name != "classification"]  # fmt: skip
+    header = make_header(lo, hi, extras, crs, scale)
     sem = cloud.fields.get("semantic")
     with atomic_path(path, suffix=path.suffix) as tmp:
         with laspy.open(tmp, mode="w", header=header, do_compress=compress) as writer:
