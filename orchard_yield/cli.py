@@ -179,14 +179,22 @@ def evaluate(
         int | None, typer.Option("--max-tiles", min=1, help="Score at most N tiles per sensor.")
     ] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    through_stages: Annotated[bool, typer.Option(
+        "--through-stages", help="Run tile → segment → count --per-tree on each cloud, score trees and fruits.")] = False,
+    work: Annotated[Path | None, typer.Option(
+        "--work", help="Workspaces of --through-stages (default OUT/stages, else a temporary folder).")] = None,
 ) -> None:
-    """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split."""
-    from .evaluate import run_evaluate
+    """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split; --through-stages: per tree and per fruit."""
+    from .evaluate import run_evaluate, run_evaluate_stages
 
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
     if device not in ("auto", "cpu", "cuda"):
         _fail(f"--device must be auto, cpu or cuda (got '{device}')", 2)
+    if through_stages:
+        run_cli(run_evaluate_stages, data, split, sensor or None, model_path=model, out_dir=out, work_dir=work,
+                max_tiles=max_tiles, device=device)
+        return
     run_cli(run_evaluate, data, split, sensor or None, model_path=model, out_dir=out, max_tiles=max_tiles,
             device=device)
 

@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -252,5 +253,335 @@ def run_evaluate(
     con.print(class_table(report))
     if out_dir is not None:
         paths = write_report(report, out_dir)
+        info(f"wrote {', '.join(str(p) for p in paths)}")
+    return report
+
+
+# ============================================================================ through the stages
+# ``evaluate --through-stages``: every test cloud goes through tile -> segment -> count --per-tree as a
+# user runs them (library calls with the CLI's defaults, one workspace per cloud under --work), and the
+# count stage's outputs are scored per tree and per fruit against the cloud's ground truth.
+
+STAGED_FILES = ("evaluation_stages.json", "evaluation_stages.csv", "evaluation_stages.md")
+
+
+@dataclass
+class CloudTruth:
+    """Ground truth of one labelled cloud in input order (absolute coordinates)."""
+
+    xyz: np.ndarray
+    semantic: np.ndarray
+    fruit: np.ndarray  # true apple instance id on apple points, else 0
+    instance: np.ndarray
+    tree: np.ndarray
+    trees_xy: np.ndarray  # (T, 2) true trunk bases
+    trees_observable: np.ndarray  # (T,) true apple instances with >= VISIBLE points per tree
+    fruit_ids: np.ndarray  # np.unique of the positive fruit ids
+    fruit_centres: np.ndarray  # (F, 3)
+    fruit_radii: np.ndarray  # (F,)
+
+
+def _observable_min() -> int:
+    from .count import CountOptions
+
+    return CountOptions().min_points  # the count stage's "not counted below" is also "not observable"
+
+
+def cloud_truth(path: str | os.PathLike) -> CloudTruth:
+    """Read a HOPS tile's labels and its trees: ``<name>.trees.csv`` beside it (as ``synth`` writes)
+    when present, else derived from the labels (trunk base = mean of a trunk's lowest 5 cm)."""
+    import pandas as pd
+
+    from .labels import APPLE, TRUNK
+    from .spherefit import fit_sphere
+
+    path = Path(path)
+    gt = read_tile(path)
+    xyz = gt.xyz + gt.offset
+    f = gt.fields
+    sem = np.asarray(f["semantic"], np.int64)
+    fruit = np.where(sem == APPLE, f["instance"], 0).astype(np.int64)
+    tree = np.asarray(f["tree"], np.int64)
+    vis = _observable_min()
+    ids, inv = np.unique(fruit[fruit > 0], return_inverse=True)
+    sel = np.flatnonzero(fruit > 0)
+    groups = np.split(sel[np.argsort(inv, kind="stable")], np.cumsum(np.bincount(inv, minlength=len(ids)))[:-1])
+    fruit_tree = np.array([int(np.bincount(tree[g][tree[g] > 0]).argmax()) if np.any(tree[g] > 0) else 0
+                           for g in groups], dtype=np.int64)  # fmt: skip
+    sizes = np.array([len(g) for g in groups], dtype=np.int64)
+    csv_path = path.with_name(path.stem + ".trees.csv")
+    diam_of_tree: dict[int, float] = {}
+    if csv_path.is_file():
+        df = pd.read_csv(csv_path)
+        trees_xy = df[["trunk_base_x", "trunk_base_y"]].to_numpy(np.float64)
+        observable = df["apples_visible"].to_numpy(np.int64)
+        diam_of_tree = {int(t): float(d) for t, d in zip(df["tree_id"], df["mean_apple_diameter_m"]) if d > 0}
+    else:
+        t_ids = np.unique(tree[(sem == TRUNK) & (tree > 0)])
+        xy, obs = [], []
+        for t in t_ids:
+            z = xyz[(sem == TRUNK) & (tree == t)]
+            xy.append(z[z[:, 2] <= z[:, 2].min() + 0.05, :2].mean(axis=0))
+            obs.append(int(np.sum((fruit_tree == t) & (sizes >= vis))))
+        trees_xy, observable = np.array(xy).reshape(-1, 2), np.array(obs, np.int64)
+    centres = np.zeros((len(ids), 3))
+    radii = np.zeros(len(ids))
+    for k, g in enumerate(groups):
+        d = diam_of_tree.get(int(fruit_tree[k]))
+        # the tree's true mean diameter (synth truth) pins the fit; else the count stage's 5-10 cm prior
+        fit = fit_sphere(xyz[g], 0.95 * d, 1.05 * d, seed=int(ids[k])) if d else fit_sphere(xyz[g], seed=int(ids[k]))
+        centres[k] = fit.center if np.all(np.isfinite(fit.center)) else xyz[g].mean(axis=0)
+        radii[k] = d / 2 if d else (fit.radius if np.isfinite(fit.radius) else 0.035)
+    return CloudTruth(xyz, sem, fruit, np.asarray(f["instance"], np.int64), tree, trees_xy, observable, ids,
+                      centres, radii)  # fmt: skip
+
+
+def score_workspace(truth: CloudTruth, workspace: str | os.PathLike) -> dict[str, Any]:
+    """Score one workspace's segment and count outputs against a cloud's truth:
+    {"trees": TreeCounts, "fruits": FruitCounts, "panoptic": PanopticEvaluator}."""
+    import pandas as pd
+
+    from .io import read_cloud
+    from .labels import APPLE
+    from .metrics import score_fruits, score_trees
+    from .workspace import Workspace
+
+    ws = Workspace(workspace, create=False)
+    lab = read_cloud(ws.output("segment", "labeled_ply"))
+    if len(lab) != len(truth.semantic):
+        raise ProcessingError(f"{ws.root}: the labeled cloud has {len(lab)} points, the truth {len(truth.semantic)}")
+    sem = np.asarray(lab.fields["semantic"], np.int64)
+    inst = np.asarray(lab.fields["instance"], np.int64)
+    tree = np.asarray(lab.fields["tree"], np.int64)
+    fruits = pd.read_parquet(ws.output("count", "fruits"))
+    per_tree = pd.read_parquet(ws.output("count", "per_tree"))
+    fid = fruits["fruit_id"].to_numpy(np.int64)
+    pf = np.where((sem == APPLE) & np.isin(inst, fid), inst, 0)
+    order = np.argsort(fid)  # score_fruits wants centres in np.unique order of the ids
+    pred_centres = fruits[["x", "y", "z"]].to_numpy(np.float64)[order]
+    fc = score_fruits(truth.fruit, truth.semantic, pf, sem, truth.fruit_centres, truth.fruit_radii, pred_centres,
+                      min_points=_observable_min())  # fmt: skip
+    n_orphans = int((fruits["tree_id"] <= 0).sum())
+    pxy = np.vstack([per_tree[["x", "y"]].to_numpy(np.float64), [[np.nan, np.nan]]])
+    pcount = np.r_[per_tree["n_fruits"].to_numpy(np.float64), n_orphans]
+    tc = score_trees(pxy, pcount, truth.trees_xy, truth.trees_observable)
+    pan = PanopticEvaluator()
+    pan.add(truth.semantic, truth.instance, truth.tree, sem, inst, tree)
+    return {"trees": tc, "fruits": fc, "panoptic": pan}
+
+
+@dataclass
+class StagedReport:
+    split: str
+    model: str
+    per_sensor: dict[str, dict[str, Any]]
+    overall: dict[str, Any]
+    clouds: list[dict]
+    options: dict
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return {"split": self.split, "model": self.model, "mode": "through-stages", "options": self.options,
+                "per_sensor": self.per_sensor, "all": self.overall, "seconds": self.seconds,
+                "clouds": self.clouds}  # fmt: skip
+
+
+def _summarise(trees, fruits, pan: PanopticEvaluator, n: int) -> dict[str, Any]:
+    m = pan.result()
+    return {"clouds": n, "trees": trees.result(), "fruits": fruits.result(),
+            "miou": m.miou, "pq": m.pq, "pq_tree": m.pq_tree, "pq_apple": m.pq_class["apple"]}  # fmt: skip
+
+
+def run_stages_on(cloud: str | os.PathLike, workspace: str | os.PathLike, model_path=None, device: str = "auto",
+                  predictor=None) -> None:  # fmt: skip
+    """tile -> segment -> count --per-tree on one cloud, each stage with the CLI's defaults (resumable:
+    a finished stage with unchanged inputs is skipped)."""
+    from .count import CountOptions, run_count
+    from .segment import SegmentOptions, run_segment
+    from .tiling import TileOptions, run_tile
+
+    run_tile(cloud, workspace, TileOptions())
+    opts = SegmentOptions(model=str(model_path) if model_path else None, device=device)
+    run_segment(workspace, opts, predictor=predictor)
+    run_count(workspace, CountOptions(per_tree=True))
+
+
+def evaluate_through_stages(
+    data_root: str | os.PathLike,
+    work_dir: str | os.PathLike,
+    split: str = "test",
+    sensors: list[str] | None = None,
+    model_path: str | os.PathLike | None = None,
+    max_tiles: int | None = None,
+    device: str = "auto",
+    predictor=None,
+) -> StagedReport:
+    """Run every cloud of a split through the stages into ``work_dir/<SENSOR>/<name>/`` and score it."""
+    from .metrics import FruitCounts, TreeCounts
+    from .progress import bar
+    from .segment import default_model
+
+    tiles = list_tiles(data_root, split, sensors)
+    if max_tiles is not None:
+        per: dict[str, int] = {}
+        tiles = [t for t in tiles if per.__setitem__(t[0], per.get(t[0], 0) + 1) or per[t[0]] <= max_tiles]
+    if model_path is not None and not Path(model_path).is_file():
+        raise InputError(f"model file {model_path} does not exist", "pass --model PATH to a trained .pt file")
+    work = Path(work_dir)
+    if work.exists() and not work.is_dir():
+        raise InputError(f"--work {work} is a file, not a folder")
+    acc: dict[str, tuple] = {}
+    clouds = []
+    t0 = time.perf_counter()
+    with bar(f"evaluate {split} through the stages", len(tiles)) as b:
+        for sensor, path in tiles:
+            ws = work / sensor / path.stem
+            t1 = time.perf_counter()
+            run_stages_on(path, ws, model_path, device, predictor)
+            dt = time.perf_counter() - t1
+            s = score_workspace(cloud_truth(path), ws)
+            a = acc.setdefault(sensor, (TreeCounts(), FruitCounts(), PanopticEvaluator(), []))
+            a[0].add(s["trees"])
+            a[1].add(s["fruits"])
+            a[2].merge(s["panoptic"])
+            a[3].append(path.name)
+            rec = {"sensor": sensor, "cloud": path.name, "workspace": str(ws), "seconds": round(dt, 2),
+                   **{f"tree_{k}" if not k.startswith("tree") else k: v for k, v in s["trees"].result().items()},
+                   **{f"fruit_{k}": v for k, v in s["fruits"].result().items() if not isinstance(v, dict)}}  # fmt: skip
+            clouds.append(rec)
+            b.advance()
+            b.update(status=f"{sensor} {path.name}")
+    per_sensor = {s: _summarise(*acc[s][:3], len(acc[s][3])) for s in sensor_order(acc)}
+    tt, ff, pp = TreeCounts(), FruitCounts(), PanopticEvaluator()
+    for a in acc.values():
+        tt.add(a[0])
+        ff.add(a[1])
+        pp.merge(a[2])
+    name = str(model_path) if model_path else (getattr(predictor, "key", None) or str(default_model()))
+    from .tiling import TileOptions
+
+    return StagedReport(split=split, model=name, per_sensor=per_sensor,
+                        overall=_summarise(tt, ff, pp, len(tiles)), clouds=clouds,
+                        options={"tile": vars(TileOptions()).copy(), "observable_min_points": _observable_min()},
+                        seconds=round(time.perf_counter() - t0, 2))  # fmt: skip
+
+
+STAGED_COLUMNS = [
+    "sensor", "clouds", "trees_true", "trees_predicted", "tree_precision", "tree_recall", "per_tree_mae",
+    "per_tree_mape", "fruits_observable", "fruits_predicted", "block_total_error", "fruit_precision",
+    "fruit_recall", "fruit_f1", "fruit_precision_centre", "fruit_recall_centre", "fruit_f1_centre", "false",
+    "missed", "false_merged", "false_split", "false_canopy", "false_other", "missed_merged", "missed_split",
+    "missed_not_apple", "missed_other", "missed_few_points", "miou", "pq", "pq_tree", "pq_apple",
+]  # fmt: skip
+
+
+def _staged_row(name: str, s: dict[str, Any]) -> dict[str, Any]:
+    t, f = s["trees"], s["fruits"]
+    fb, mb = f["false_by_cause"], f["missed_by_cause"]
+    return {
+        "sensor": name, "clouds": s["clouds"], **{k: t[k] for k in ("trees_true", "trees_predicted", "tree_precision",
+        "tree_recall", "per_tree_mae", "per_tree_mape", "fruits_observable", "fruits_predicted", "block_total_error")},
+        "fruit_precision": f["precision"], "fruit_recall": f["recall"], "fruit_f1": f["f1"],
+        "fruit_precision_centre": f["precision_centre"], "fruit_recall_centre": f["recall_centre"],
+        "fruit_f1_centre": f["f1_centre"], "false": f["false"], "missed": f["missed"],
+        "false_merged": fb.get("merged", 0), "false_split": fb.get("split", 0), "false_canopy": fb.get("canopy", 0),
+        "false_other": f["false"] - sum(fb.get(k, 0) for k in ("merged", "split", "canopy")),
+        "missed_merged": mb.get("merged", 0), "missed_split": mb.get("split", 0),
+        "missed_not_apple": mb.get("not_apple", 0),
+        "missed_other": f["missed"] - sum(mb.get(k, 0) for k in ("merged", "split", "not_apple")),
+        "missed_few_points": f["missed_few_points"], "miou": s["miou"], "pq": s["pq"], "pq_tree": s["pq_tree"],
+        "pq_apple": s["pq_apple"],
+    }  # fmt: skip
+
+
+def staged_csv(report: StagedReport) -> str:
+    """One row per sensor, then ``all`` (fractions; counts as integers)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(STAGED_COLUMNS)
+    for name, s in [*report.per_sensor.items(), ("all", report.overall)]:
+        r = _staged_row(name, s)
+        w.writerow([f"{v:.6f}" if isinstance(v, float) else v for v in (r[c] for c in STAGED_COLUMNS)])
+    return buf.getvalue()
+
+
+def _p(x: float) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{100 * x:.0f} %"
+
+
+def staged_markdown(report: StagedReport) -> str:
+    """Markdown tables: per tree, per fruit (IoU > 0.5 and by centre) with causes, and mIoU/PQ."""
+    rows = [(n, _staged_row(n, s)) for n, s in [*report.per_sensor.items(), ("all", report.overall)]]
+    out = [f"Through the stages (tile → segment → count --per-tree), split `{report.split}`, model "
+           f"`{Path(report.model).name}`.", "",
+           "| sensor | clouds | trees found / true | tree precision | tree recall | per-tree MAE | per-tree MAPE "
+           "| fruits counted / observable | block total |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for n, r in rows:
+        mae = "–" if not np.isfinite(r["per_tree_mae"]) else f"{r['per_tree_mae']:.1f}"
+        bt = r["block_total_error"]
+        out.append(f"| {n} | {r['clouds']} | {r['trees_predicted']} / {r['trees_true']} | {_p(r['tree_precision'])} "
+                   f"| {_p(r['tree_recall'])} | {mae} | {_p(r['per_tree_mape'])} | {r['fruits_predicted']} / "
+                   f"{r['fruits_observable']} | {'–' if not np.isfinite(bt) else f'{100 * bt:+.0f} %'} |")  # fmt: skip
+    out += ["", "| sensor | fruit P / R / F1 (IoU > 0.5) | P / R / F1 (centre within one radius) | false: merged / "
+            "split / canopy / other | missed: merged / split / not apple / other | missed with < 20 points |",
+            "|---|---|---|---|---|---|"]  # fmt: skip
+    for n, r in rows:
+        f1 = "–" if not np.isfinite(r["fruit_f1"]) else f"{r['fruit_f1']:.2f}"
+        f1c = "–" if not np.isfinite(r["fruit_f1_centre"]) else f"{r['fruit_f1_centre']:.2f}"
+        out.append(f"| {n} | {_p(r['fruit_precision'])} / {_p(r['fruit_recall'])} / {f1} | "
+                   f"{_p(r['fruit_precision_centre'])} / {_p(r['fruit_recall_centre'])} / {f1c} | {r['false']}: "
+                   f"{r['false_merged']} / {r['false_split']} / {r['false_canopy']} / {r['false_other']} | "
+                   f"{r['missed']}: {r['missed_merged']} / {r['missed_split']} / {r['missed_not_apple']} / "
+                   f"{r['missed_other']} | {r['missed_few_points']} |")  # fmt: skip
+    out += ["", "| sensor | mIoU | PQ | PQ_T | PQ apple |", "|---|---|---|---|---|"]
+    for n, r in rows:
+        out.append(f"| {n} | {100 * r['miou']:.1f} | {100 * r['pq']:.1f} | {100 * r['pq_tree']:.1f} | "
+                   f"{100 * r['pq_apple']:.1f} |")  # fmt: skip
+    return "\n".join(out) + "\n"
+
+
+def write_staged_report(report: StagedReport, out_dir: str | os.PathLike) -> list[Path]:
+    """``evaluation_stages.json``, ``.csv`` and ``.md`` written atomically into ``out_dir``."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} is a file, not a folder")
+    paths = [out / n for n in STAGED_FILES]
+    atomic_write_json(paths[0], report.to_dict())
+    atomic_write_text(paths[1], staged_csv(report))
+    atomic_write_text(paths[2], staged_markdown(report))
+    return paths
+
+
+def run_evaluate_stages(
+    data_root: str | os.PathLike,
+    split: str = "test",
+    sensors: list[str] | None = None,
+    model_path: str | os.PathLike | None = None,
+    out_dir: str | os.PathLike | None = None,
+    work_dir: str | os.PathLike | None = None,
+    max_tiles: int | None = None,
+    device: str = "auto",
+) -> StagedReport:
+    """``evaluate --through-stages``: workspaces under ``work_dir`` (default ``<out>/stages``, else a
+    temporary folder removed at the end), Markdown tables on stdout, JSON/CSV/Markdown in ``out_dir``."""
+    import shutil
+    import tempfile
+
+    from .progress import info
+
+    tmp = None
+    if work_dir is None:
+        if out_dir is not None:
+            work_dir = Path(out_dir) / "stages"
+        else:
+            work_dir = tmp = tempfile.mkdtemp(prefix="orchard-yield-eval-")
+    try:
+        report = evaluate_through_stages(data_root, work_dir, split, sensors, model_path, max_tiles, device)
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    print(staged_markdown(report), end="")
+    if out_dir is not None:
+        paths = write_staged_report(report, out_dir)
         info(f"wrote {', '.join(str(p) for p in paths)}")
     return report

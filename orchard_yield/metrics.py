@@ -25,10 +25,12 @@ neither counted against nor for a prediction. Scores are fractions in [0, 1]; ta
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
 from .errors import InputError
+from .labels import APPLE as APPLE_CLASS
 from .labels import CLASS_NAMES, NUM_CLASSES, STUFF_CLASSES, THING_CLASSES, VOID
 
 EVAL_CLASSES = (1, 2, 3, 4, 5)
@@ -261,3 +263,270 @@ def sensor_average(per_sensor: dict[str, SplitMetrics]) -> dict[str, float]:
         "miou": float(np.mean([r.miou for r in m])),
         "mpq": float(np.mean([v for r in m for v in (r.pq, r.pq_tree)])),
     }
+
+
+# ============================================================================ counting metrics
+# Per-tree and per-fruit scores of what the count stage delivers (``evaluate --through-stages``).
+# Pure functions of arrays: the staged runner in :mod:`orchard_yield.evaluate` feeds them.
+
+FEW_POINTS = 20  # a missed true fruit with fewer points than this is "missed, few points"
+OVERLAP_SHARE = 0.2  # a prediction "covers" a true fruit holding >= this share of the true fruit's points
+
+
+def tree_spacing(xy: np.ndarray) -> float:
+    """In-row tree spacing estimated from true trunk positions: the median nearest-neighbour distance
+    (NaN with fewer than two trunks)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    if len(xy) < 2:
+        return float("nan")
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(xy).query(xy, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def match_by_distance(pred: np.ndarray, true: np.ndarray, max_dist: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one matching of predicted to true positions minimising the summed distance (Hungarian,
+    scipy's ``linear_sum_assignment``), a pair allowed only within ``max_dist`` (a scalar, or one
+    value per true position). Returns (pred index, true index) arrays of the matched pairs."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial.distance import cdist
+
+    pred = np.asarray(pred, dtype=np.float64)
+    true = np.asarray(true, dtype=np.float64)
+    if len(pred) == 0 or len(true) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    d = cdist(pred.reshape(len(pred), -1), true.reshape(len(true), -1))
+    lim = np.broadcast_to(np.asarray(max_dist, dtype=np.float64), (len(true),))[None, :]
+    ok = d <= lim
+    big = 1e6 * (1.0 + float(np.nanmax(np.where(ok, d, 0.0))))  # forbidden pairs cost more than any allowed set
+    i, j = linear_sum_assignment(np.where(ok, d, big))
+    keep = ok[i, j]
+    return i[keep].astype(np.int64), j[keep].astype(np.int64)
+
+
+@dataclass
+class TreeCounts:
+    """Tree detection and per-tree count errors, accumulated over clouds."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    abs_err: list[float] = field(default_factory=list)  # |predicted - observable| per matched tree
+    rel_err: list[float] = field(default_factory=list)  # ... / observable, trees with observable > 0
+    pred_total: int = 0
+    true_total: int = 0
+
+    def add(self, other: TreeCounts) -> None:
+        self.tp += other.tp
+        self.fp += other.fp
+        self.fn += other.fn
+        self.abs_err += other.abs_err
+        self.rel_err += other.rel_err
+        self.pred_total += other.pred_total
+        self.true_total += other.true_total
+
+    def result(self) -> dict[str, float]:
+        nan = float("nan")
+        return {
+            "trees_true": self.tp + self.fn, "trees_predicted": self.tp + self.fp, "trees_matched": self.tp,
+            "tree_precision": self.tp / (self.tp + self.fp) if self.tp + self.fp else nan,
+            "tree_recall": self.tp / (self.tp + self.fn) if self.tp + self.fn else nan,
+            "per_tree_mae": float(np.mean(self.abs_err)) if self.abs_err else nan,
+            "per_tree_mape": float(np.mean(self.rel_err)) if self.rel_err else nan,
+            "fruits_predicted": self.pred_total, "fruits_observable": self.true_total,
+            "block_total_error": (self.pred_total - self.true_total) / self.true_total if self.true_total else nan,
+        }  # fmt: skip
+
+
+def score_trees(
+    pred_xy: np.ndarray, pred_counts: np.ndarray, true_xy: np.ndarray, true_counts: np.ndarray,
+    spacing: float | None = None,
+) -> TreeCounts:  # fmt: skip
+    """Tree detection (a predicted tree matches a true trunk base within half the tree spacing,
+    one-to-one) and the count errors over matched trees. ``pred_counts``: fruits counted per predicted
+    tree; ``true_counts``: observable fruits per true tree. The block total sums every predicted fruit
+    given here (pass the orphans' count as a tree at NaN position to include them)."""
+    pred_xy = np.asarray(pred_xy, dtype=np.float64).reshape(-1, 2)
+    true_xy = np.asarray(true_xy, dtype=np.float64).reshape(-1, 2)
+    pc = np.asarray(pred_counts, dtype=np.float64)
+    tc = np.asarray(true_counts, dtype=np.float64)
+    if spacing is None:
+        spacing = tree_spacing(true_xy)
+    if not np.isfinite(spacing):
+        spacing = 2.0  # one true tree: no spacing to measure; 1 m either side
+    finite = np.all(np.isfinite(pred_xy), axis=1)
+    fi = np.flatnonzero(finite)
+    i, j = match_by_distance(pred_xy[fi], true_xy, spacing / 2)
+    i = fi[i]
+    out = TreeCounts(tp=len(i), fp=int(finite.sum()) - len(i), fn=len(true_xy) - len(j),
+                     pred_total=int(round(pc.sum())), true_total=int(round(tc.sum())))  # fmt: skip
+    out.abs_err = [float(abs(pc[a] - tc[b])) for a, b in zip(i, j)]
+    out.rel_err = [float(abs(pc[a] - tc[b]) / tc[b]) for a, b in zip(i, j) if tc[b] > 0]
+    return out
+
+
+@dataclass
+class FruitCounts:
+    """Per-fruit detection counts, accumulated over clouds: matches at IoU > 0.5 and by centre
+    distance, with the false and missed fruits by cause."""
+
+    n_pred: int = 0
+    n_true: int = 0
+    tp_iou: int = 0
+    tp_centre: int = 0
+    false_by_cause: dict[str, int] = field(default_factory=dict)
+    missed_by_cause: dict[str, int] = field(default_factory=dict)
+    missed_few_points: int = 0
+    ignored_pred: int = 0  # predictions matching a true fruit too small to be observable
+
+    def add(self, other: FruitCounts) -> None:
+        self.n_pred += other.n_pred
+        self.n_true += other.n_true
+        self.tp_iou += other.tp_iou
+        self.tp_centre += other.tp_centre
+        for mine, theirs in ((self.false_by_cause, other.false_by_cause), (self.missed_by_cause, other.missed_by_cause)):
+            for k, v in theirs.items():
+                mine[k] = mine.get(k, 0) + v
+        self.missed_few_points += other.missed_few_points
+        self.ignored_pred += other.ignored_pred
+
+    def result(self) -> dict[str, Any]:
+        def prf(tp: int) -> tuple[float, float, float]:
+            p = tp / self.n_pred if self.n_pred else float("nan")
+            r = tp / self.n_true if self.n_true else float("nan")
+            f = 2 * tp / (self.n_pred + self.n_true) if self.n_pred + self.n_true else float("nan")
+            return p, r, f
+
+        p, r, f = prf(self.tp_iou)
+        pc, rc, fc = prf(self.tp_centre)
+        return {
+            "fruits_predicted": self.n_pred, "fruits_true": self.n_true,
+            "precision": p, "recall": r, "f1": f, "tp": self.tp_iou,
+            "false": self.n_pred - self.tp_iou, "missed": self.n_true - self.tp_iou,
+            "precision_centre": pc, "recall_centre": rc, "f1_centre": fc, "tp_centre": self.tp_centre,
+            "false_by_cause": dict(sorted(self.false_by_cause.items())),
+            "missed_by_cause": dict(sorted(self.missed_by_cause.items())),
+            "missed_few_points": self.missed_few_points, "ignored_predictions": self.ignored_pred,
+        }  # fmt: skip
+
+
+def _dense(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unique positive ids, per-element index into them or -1)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    m = ids > 0
+    u, inv = np.unique(ids[m], return_inverse=True)
+    out = np.full(len(ids), -1, np.int64)
+    out[m] = inv
+    return u, out
+
+
+def score_fruits(
+    true_fruit: np.ndarray, true_semantic: np.ndarray, pred_fruit: np.ndarray, pred_semantic: np.ndarray | None = None,
+    true_centres: np.ndarray | None = None, true_radii: np.ndarray | None = None,
+    pred_centres: np.ndarray | None = None, min_points: int = 5, few_points: int = FEW_POINTS,
+) -> FruitCounts:  # fmt: skip
+    """Per-fruit detection in one cloud.
+
+    Per point: ``true_fruit`` the true apple instance id (> 0 on apple points only), ``true_semantic``
+    the true class, ``pred_fruit`` the id of the counted fruit the point belongs to (0 none),
+    ``pred_semantic`` the predicted class (to tell why a fruit was missed). True fruits with at least
+    ``min_points`` points are the targets (observable); a prediction matching a smaller one at IoU > 0.5
+    is neither right nor wrong (``ignored_pred``). IoU is of point sets.
+
+    Centre matching (optional): ``true_centres``/``true_radii`` per observable-or-not true fruit in the
+    order of ``np.unique`` of its positive ids, ``pred_centres`` per prediction in the order of
+    ``np.unique`` of ``pred_fruit``'s positive ids; one-to-one within one true radius.
+
+    Causes. False (unmatched predictions): ``merged`` covers >= 2 true fruits (each >= 20 % of its
+    points), ``split`` a fragment of a true fruit that >= 2 predictions cover, ``canopy``/``trunk``/
+    ``ground``/``pole``/``void`` most of its points are that true class, else ``partial``. Missed
+    (unmatched observable true fruits): ``merged`` (inside a merged prediction), ``split``, ``not_apple``
+    (most of its points predicted another class, when ``pred_semantic`` is given), ``no_instance`` (no
+    counted fruit covers it), else ``partial``; ``missed_few_points`` counts the missed ones with fewer
+    than ``few_points`` points."""
+    tf = np.asarray(true_fruit, dtype=np.int64)
+    ts = np.asarray(true_semantic, dtype=np.int64)
+    pf = np.asarray(pred_fruit, dtype=np.int64)
+    n = len(tf)
+    if ts.shape != (n,) or pf.shape != (n,) or (pred_semantic is not None and np.shape(pred_semantic) != (n,)):
+        raise InputError("fruit label arrays differ in length")
+    t_ids, t_inv = _dense(tf)
+    p_ids, p_inv = _dense(pf)
+    nt, npred = len(t_ids), len(p_ids)
+    t_area = np.bincount(t_inv[t_inv >= 0], minlength=nt)
+    p_area = np.bincount(p_inv[p_inv >= 0], minlength=npred)
+    both = (t_inv >= 0) & (p_inv >= 0)
+    key, inter = np.unique(t_inv[both] * max(npred, 1) + p_inv[both], return_counts=True)
+    g, p = key // max(npred, 1), key % max(npred, 1)
+    iou = inter / (t_area[g] + p_area[p] - inter)
+    hit = iou > MATCH_IOU  # unique on both sides (IoU > 0.5)
+    observable = t_area >= min_points
+    t_hit = np.zeros(nt, bool)
+    p_hit = np.zeros(npred, bool)
+    p_ignored = np.zeros(npred, bool)
+    for a, b in zip(g[hit], p[hit]):
+        if observable[a]:
+            t_hit[a] = p_hit[b] = True
+        else:
+            p_ignored[b] = True
+    cover = inter >= OVERLAP_SHARE * t_area[g]
+    n_true_covered = np.bincount(p[cover], minlength=npred)  # true fruits each prediction covers
+    n_pred_covering = np.bincount(g[cover], minlength=nt)  # predictions covering each true fruit
+    out = FruitCounts(n_pred=int(npred - p_ignored.sum()), n_true=int(observable.sum()), tp_iou=int(t_hit.sum()),
+                      ignored_pred=int(p_ignored.sum()))  # fmt: skip
+
+    # majority true class of each prediction
+    p_cls = np.zeros(npred, np.int64)
+    if npred:
+        sel = p_inv >= 0
+        cm = np.bincount(p_inv[sel] * NUM_CLASSES + np.clip(ts[sel], 0, NUM_CLASSES - 1),
+                         minlength=npred * NUM_CLASSES).reshape(npred, NUM_CLASSES)  # fmt: skip
+        p_cls = cm.argmax(axis=1)
+        p_apple_frac = cm[:, APPLE_CLASS] / np.maximum(p_area, 1)
+    main_true = np.full(npred, -1, np.int64)  # the true fruit sharing most points with each prediction
+    best = np.zeros(npred, np.int64)
+    for a, b, c in zip(g, p, inter):
+        if c > best[b]:
+            best[b], main_true[b] = c, a
+    for b in np.flatnonzero(~p_hit & ~p_ignored):
+        if n_true_covered[b] >= 2:
+            cause = "merged"
+        elif p_apple_frac[b] <= 0.5:
+            cause = CLASS_NAMES[int(p_cls[b])] if int(p_cls[b]) != APPLE_CLASS else "partial"
+        elif main_true[b] >= 0 and n_pred_covering[main_true[b]] >= 2:
+            cause = "split"
+        else:
+            cause = "partial"
+        out.false_by_cause[cause] = out.false_by_cause.get(cause, 0) + 1
+    merged_true = np.zeros(nt, bool)
+    for a, b in zip(g[cover], p[cover]):
+        if n_true_covered[b] >= 2 and not p_hit[b]:
+            merged_true[a] = True
+    ps = None if pred_semantic is None else np.asarray(pred_semantic, dtype=np.int64)
+    covered_any = np.bincount(g, weights=inter, minlength=nt)
+    for a in np.flatnonzero(observable & ~t_hit):
+        if merged_true[a]:
+            cause = "merged"
+        elif n_pred_covering[a] >= 2:
+            cause = "split"
+        elif ps is not None and np.mean(ps[t_inv == a] == APPLE_CLASS) < 0.5:
+            cause = "not_apple"
+        elif covered_any[a] < OVERLAP_SHARE * t_area[a]:
+            cause = "no_instance"
+        else:
+            cause = "partial"
+        out.missed_by_cause[cause] = out.missed_by_cause.get(cause, 0) + 1
+        out.missed_few_points += int(t_area[a] < few_points)
+
+    if true_centres is not None and pred_centres is not None:
+        tc = np.asarray(true_centres, dtype=np.float64).reshape(-1, 3)
+        pcen = np.asarray(pred_centres, dtype=np.float64).reshape(-1, 3)
+        if len(tc) != nt or len(pcen) != npred:
+            raise InputError(f"centre arrays have {len(tc)} / {len(pcen)} rows for {nt} true / {npred} predicted fruits")
+        rad = np.asarray(true_radii, dtype=np.float64).reshape(-1)
+        keep_p = np.flatnonzero(~p_ignored)
+        obs = np.flatnonzero(observable)
+        i, _ = match_by_distance(pcen[keep_p], tc[obs], rad[obs])
+        out.tp_centre = len(i)
+    return out

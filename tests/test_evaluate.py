@@ -154,3 +154,57 @@ def test_cli_evaluates_a_saved_model_end_to_end(root, tmp_path):
     for m in js["per_sensor"].values():
         assert 0.0 <= m["miou"] <= 1.0 and 0.0 <= m["pq"] <= 1.0 and 0.0 <= m["pq_tree"] <= 1.0
     assert js["all_tiles"]["n_tiles"] == 3
+
+
+# ----------------------------------------------------------------------------- through the stages
+def test_through_stages_with_an_oracle_scores_perfectly(tmp_path):
+    """The stitching scene (two rows of 5 trees, apples on the 8 m grid's y = 0 line) as a HOPS cloud
+    without trees.csv; an oracle segmenter through tile -> segment -> count must score 1 everywhere."""
+    from test_stitch import OraclePredictor, make_scene
+
+    from orchard_yield.evaluate import evaluate_through_stages, staged_markdown, write_staged_report
+
+    scene = make_scene()
+    write_tile(tmp_path / "data" / "test" / "TLS" / "rows.ply", scene)
+    rep = evaluate_through_stages(tmp_path / "data", tmp_path / "work", predictor=OraclePredictor())
+    s = rep.per_sensor["TLS"]
+    t, f = s["trees"], s["fruits"]
+    assert (t["trees_true"], t["trees_predicted"], t["trees_matched"]) == (10, 10, 10)
+    assert t["per_tree_mae"] == 0.0 and t["per_tree_mape"] == 0.0 and t["block_total_error"] == 0.0
+    assert (f["fruits_true"], f["fruits_predicted"], f["tp"], f["tp_centre"]) == (100, 100, 100, 100)
+    assert f["f1"] == 1.0 and f["false_by_cause"] == {} and f["missed_by_cause"] == {}
+    assert (tmp_path / "work" / "TLS" / "rows" / "count" / "manifest.json").is_file()
+    paths = write_staged_report(rep, tmp_path / "out")
+    rows = list(csv.DictReader(paths[1].open()))
+    assert [r["sensor"] for r in rows] == ["TLS", "all"] and float(rows[0]["fruit_f1"]) == 1.0
+    md = paths[2].read_text()
+    assert md == staged_markdown(rep) and "| TLS | 1 | 10 / 10 | 100 % | 100 % | 0.0 | 0 % | 100 / 100 | +0 % |" in md
+
+
+def test_cli_through_stages_on_a_tiny_synth_split(tmp_path):
+    """Two small synth tiles through the real stages with the shipped model: files, and numbers that
+    agree with the count stage's own outputs."""
+    pytest.importorskip("torch")
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from orchard_yield.cli import app
+    from orchard_yield.synth.generate import generate
+
+    generate(tmp_path / "d", sensor="TLS", tiles=2, seed=7, split="test", n_points=60_000)
+    out = tmp_path / "ev"
+    res = CliRunner().invoke(app, ["evaluate", "--data", str(tmp_path / "d"), "--through-stages", "--out", str(out),
+                                   "--device", "cpu"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "fruit P / R / F1" in res.output
+    js = json.loads((out / "evaluation_stages.json").read_text())
+    s = js["per_sensor"]["TLS"]
+    counted = sum(len(pd.read_parquet(p)) for p in sorted((out / "stages" / "TLS").glob("*/count/fruits.parquet")))
+    truth = sum(int(pd.read_csv(p)["apples_visible"].sum()) for p in (tmp_path / "d" / "test" / "TLS").glob("*.csv"))
+    assert s["clouds"] == 2 and s["fruits"]["fruits_predicted"] == counted == s["trees"]["fruits_predicted"]
+    assert s["fruits"]["fruits_true"] == truth == s["trees"]["fruits_observable"]
+    f = s["fruits"]
+    assert f["tp"] + f["false"] == f["fruits_predicted"] and f["tp"] + f["missed"] == f["fruits_true"]
+    assert sum(f["false_by_cause"].values()) == f["false"] and sum(f["missed_by_cause"].values()) == f["missed"]
+    assert 0.2 < f["f1"] <= 1.0 and 0 < s["trees"]["tree_recall"] <= 1.0
+    assert (out / "evaluation_stages.md").read_text().count("| TLS |") == 3

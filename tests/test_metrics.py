@@ -235,3 +235,92 @@ def test_prediction_equal_to_gt_up_to_relabelling_is_perfect_on_present_classes(
         labelled = present if c in (GROUND, CANOPY, POLE) else bool(np.any((gs == c) & (gi > 0)))
         assert m.pq_class[names[c]] == pytest.approx(1.0 if labelled else 0.0)
     assert m.counts["tree"]["fp"] == 0 and m.counts["tree"]["fn"] == 0
+
+
+# ----------------------------------------------------------------------------- counting metrics
+def test_tree_spacing_and_one_to_one_matching():
+    from orchard_yield.metrics import match_by_distance, tree_spacing
+
+    assert tree_spacing(np.array([[0, 0], [1, 0], [2.5, 0]])) == pytest.approx(1.0)  # NN 1, 1, 1.5 -> median 1
+    assert np.isnan(tree_spacing(np.zeros((1, 2))))
+    # Greedy nearest-first takes p0-t0 (0.1) and leaves p1 without a partner; the optimum pairs p0-t1, p1-t0.
+    pred = np.array([[0.1], [-0.25]])
+    true = np.array([[0.0], [0.3]])
+    i, j = match_by_distance(pred, true, 0.3)
+    assert sorted(zip(i.tolist(), j.tolist())) == [(0, 1), (1, 0)]
+    # per-true limits; nothing within reach -> no pair
+    i, j = match_by_distance(pred, true, np.array([0.05, 0.05]))
+    assert len(i) == 0 and len(j) == 0
+    assert len(match_by_distance(np.zeros((0, 2)), true.repeat(2, 1), 1.0)[0]) == 0
+
+
+def test_score_trees_hand_computed():
+    from orchard_yield.metrics import score_trees
+
+    true_xy = np.array([[0, 0], [1, 0], [2, 0], [3, 0]], float)  # spacing 1 -> match within 0.5 m
+    true_n = np.array([10, 20, 0, 5])
+    pred_xy = np.array([[0.1, 0], [1.6, 0], [3.0, 0.45], [10, 10], [np.nan, np.nan]])  # last: the orphans
+    pred_n = np.array([12, 20, 5, 3, 4])
+    r = score_trees(pred_xy, pred_n, true_xy, true_n).result()
+    # pairs p0-t0 (0.1 m), p1-t2 (0.4 m; t1 is 0.6 m away), p2-t3 (0.45 m); (10, 10) is a false tree
+    assert (r["trees_matched"], r["trees_predicted"], r["trees_true"]) == (3, 4, 4)
+    assert r["tree_precision"] == pytest.approx(0.75) and r["tree_recall"] == pytest.approx(0.75)
+    assert r["per_tree_mae"] == pytest.approx((2 + 20 + 0) / 3)
+    assert r["per_tree_mape"] == pytest.approx((0.2 + 0.0) / 2)  # t2 has no observable fruit: not in MAPE
+    assert r["fruits_predicted"] == 44 and r["fruits_observable"] == 35
+    assert r["block_total_error"] == pytest.approx(9 / 35)
+
+
+def _fruit_case():
+    """Per-point (true fruit, true class, predicted fruit, predicted class) of the hand-worked case:
+    T1 found exactly (P1); P2 = T2 + T3 (IoU 0.5 each: merged); P3 = 8 canopy points + 2 of T7 (false on
+    canopy); P4 = T4 (4 points, not observable) + 1 canopy point: ignored; P5, P6 halves of T6 (split);
+    T5 predicted canopy (missed, not apple); P7 = 14 of T7's 30 points (partial)."""
+    rows = []  # (n, true fruit, true class, pred fruit, pred class)
+    rows += [(10, 1, APPLE, 1, APPLE)]
+    rows += [(10, 2, APPLE, 2, APPLE), (10, 3, APPLE, 2, APPLE)]
+    rows += [(8, 0, CANOPY, 3, APPLE), (2, 7, APPLE, 3, APPLE)]
+    rows += [(4, 4, APPLE, 4, APPLE), (1, 0, CANOPY, 4, APPLE)]
+    rows += [(5, 6, APPLE, 5, APPLE), (5, 6, APPLE, 6, APPLE)]
+    rows += [(10, 5, APPLE, 0, CANOPY)]
+    rows += [(14, 7, APPLE, 7, APPLE), (14, 7, APPLE, 0, APPLE)]
+    rows += [(50, 0, GROUND, 0, GROUND)]
+    return [np.concatenate([np.full(r[0], r[k]) for r in rows]) for k in range(1, 5)]
+
+
+def test_score_fruits_hand_computed_with_causes():
+    from orchard_yield.metrics import FruitCounts, score_fruits
+
+    tf, ts, pf, ps = _fruit_case()
+    c = score_fruits(tf, ts, pf, ps)
+    r = c.result()
+    # observable true fruits T1 T2 T3 T5 T6 T7 (T4 has 4 points); predictions P1 P2 P3 P5 P6 P7 (P4 ignored)
+    assert (r["fruits_true"], r["fruits_predicted"], r["tp"], r["ignored_predictions"]) == (6, 6, 1, 1)
+    assert r["precision"] == pytest.approx(1 / 6) and r["recall"] == pytest.approx(1 / 6)
+    assert r["f1"] == pytest.approx(1 / 6)
+    assert r["false_by_cause"] == {"canopy": 1, "merged": 1, "partial": 1, "split": 2}
+    assert r["missed_by_cause"] == {"merged": 2, "not_apple": 1, "partial": 1, "split": 1}
+    assert r["missed_few_points"] == 4  # T2, T3, T5, T6 have 10 points (< 20); T7 has 30
+    both = FruitCounts()
+    both.add(c)
+    both.add(c)
+    assert both.result()["false_by_cause"]["split"] == 4 and both.result()["tp"] == 2
+
+
+def test_score_fruits_perfect_and_by_centre():
+    from orchard_yield.metrics import score_fruits
+
+    tf = np.repeat([0, 4, 9], 10)
+    ts = np.where(tf > 0, APPLE, CANOPY)
+    pf = np.repeat([0, 20, 30], 10)  # other ids, same sets
+    r = score_fruits(tf, ts, pf, ts).result()
+    assert r["precision"] == r["recall"] == r["f1"] == 1.0 and r["false"] == r["missed"] == 0
+    # by centre: true (0,0,0) r 4 cm and (1,0,0); predictions 3 cm off the first, 5 cm off the second
+    tc = np.array([[0, 0, 0], [1, 0, 0]], float)
+    pc = np.array([[0.03, 0, 0], [1, 0.05, 0]], float)
+    r = score_fruits(tf, ts, pf, ts, tc, np.array([0.04, 0.04]), pc).result()
+    assert r["tp_centre"] == 1 and r["precision_centre"] == pytest.approx(0.5) and r["f1_centre"] == pytest.approx(0.5)
+    with pytest.raises(InputError, match="centre arrays"):
+        score_fruits(tf, ts, pf, ts, tc[:1], np.array([0.04]), pc)
+    with pytest.raises(InputError, match="differ in length"):
+        score_fruits(tf[:-1], ts, pf, ts)
