@@ -38,7 +38,7 @@ if TYPE_CHECKING:
     from .tiling import TileOptions
 
 STAGE = "segment"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: fruit instances from sphere votes (postprocess.refine_fruit_instances)
 UNIT_FIELDS = ("point_index", "border_distance", "semantic", "confidence", "instance", "tree")
 PHASES = ("load", "voxelize", "network", "clustering", "stitching", "write")
 

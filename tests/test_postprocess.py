@@ -106,3 +106,76 @@ def test_default_density_sizes_recover_fruits():
     pi, pt, info = cluster_instances(sem, ie, te, xyz)
     fruit = sem == APPLE
     assert len(np.unique(pi[fruit][pi[fruit] > 0])) == 8, info
+
+
+# ----------------------------------------------------------------------------- fruit instances from points
+def _touching(rng, n_apples, n_points=150, noise=0.001, r=0.035):
+    """``n_apples`` touching apples (centres one diameter apart in a compact cluster), seen from one side
+    (-y, caps up to 75 degrees off the view) as a scanner sees them; ids 1..n."""
+    layout = [(0, 0), (1, 0), (0.5, 0.87), (1.5, 0.87), (-0.5, 0.87), (0.5, -0.87)]
+    xyz, ids = [], []
+    for k in range(n_apples):
+        c = np.array([layout[k][0] * 2 * r, rng.uniform(-0.004, 0.004), 1.5 + layout[k][1] * 2 * r])
+        v = rng.normal(size=(20 * n_points, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        v = v[v @ np.array([0.0, -1.0, 0.0]) > np.cos(np.radians(75))][:n_points]
+        xyz.append(c + r * v + rng.normal(0, noise, v.shape))
+        ids.append(np.full(len(v), k + 1))
+    return np.concatenate(xyz), np.concatenate(ids)
+
+
+def test_touching_apples_are_separated_by_their_sphere_votes():
+    from orchard_yield.metrics import score_fruits
+    from orchard_yield.postprocess import hdbscan_labels, refine_fruit_instances
+
+    rng = np.random.default_rng(3)
+    for n in range(2, 7):
+        xyz, ids = _touching(rng, n)
+        sem = np.full(len(ids), APPLE)
+        lab = refine_fruit_instances(xyz, sem, np.zeros(len(ids), np.int32), PostprocessConfig())
+        r = score_fruits(ids, sem, lab).result()
+        assert lab.max() == n and r["f1"] == 1.0, (n, lab.max(), r)
+        # clustering the positions, as the embedding does where the offsets are small, merges them
+        pos = hdbscan_labels(xyz, density_min_size(xyz, 0.035, 0.5, 5))
+        assert score_fruits(ids, sem, pos).result()["tp"] < n
+
+
+def test_votes_and_embedding_split_where_either_splits_and_join_small_pieces():
+    from orchard_yield.postprocess import intersect_instances
+
+    votes = np.array([1, 1, 1, 1, 2, 2, 2, 2, 0, 0, 3, 1, 4])
+    emb = np.array([5, 5, 5, 5, 5, 5, 5, 6, 7, 7, 0, 8, 8])
+    # pieces (vote, embedding): (1,5) 4 pts and (2,5) 3 pts: the votes split embedding 5; (2,6) 1 pt is all
+    # of embedding 6: kept; (0,7) 2 pts; (3,0) 1 pt, no partner: alone; (1,8) and (4,8) 1 pt each: small
+    # pieces of embedding 8 with no big piece in it: each alone
+    lab = intersect_instances(votes, emb, min_size=2)
+    assert lab.tolist() == [1, 1, 1, 1, 2, 2, 2, 3, 4, 4, 5, 6, 7]
+    # with min_size 4, (2,5) joins (1,5), the largest big piece of its embedding instance
+    assert intersect_instances(votes, emb, min_size=4).tolist()[:8] == [1] * 7 + [2]
+    trunk_kept = np.array([TRUNK, APPLE, APPLE])
+    from orchard_yield.postprocess import refine_fruit_instances
+
+    out = refine_fruit_instances(np.zeros((3, 3)), trunk_kept, np.array([9, 0, 0]), PostprocessConfig())
+    assert out.tolist() == [1, 0, 0]  # too few apple points for a fruit; the trunk renumbered after the fruits
+    emb_only = PostprocessConfig(fruit_clustering="embedding")
+    assert refine_fruit_instances(np.zeros((3, 3)), trunk_kept, np.array([9, 4, 4]), emb_only).tolist() == [9, 4, 4]
+
+
+def test_real_fuji_apples_counted_as_separate_instances():
+    """215 annotated real apples (Fuji-SfM, touching in places), given as apple points to the instance
+    step alone (no canopy, no network): 215 +- 5 % instances, most matching one apple at IoU > 0.5."""
+    from conftest import shared_path
+
+    from orchard_yield.metrics import score_fruits
+    from orchard_yield.postprocess import refine_fruit_instances
+
+    d = np.load(shared_path("data", "clouds", "fuji_sfm_apples_instances_vox1cm.npz"))
+    xyz, truth = d["xyz"].astype(np.float64), d["apple_id"].astype(np.int64) + 1
+    assert len(np.unique(truth)) == 215
+    sem = np.full(len(xyz), APPLE)
+    lab = refine_fruit_instances(xyz, sem, np.zeros(len(xyz), np.int32), PostprocessConfig())
+    n = len(np.unique(lab[lab > 0]))
+    r = score_fruits(truth, sem, lab).result()
+    print(f"Fuji-SfM: {n} instances for 215 apples, F1 {r['f1']:.3f}, {r['false_by_cause']}, {r['missed_by_cause']}")
+    assert abs(n - 215) <= 0.05 * 215
+    assert r["f1"] >= 0.9

@@ -34,6 +34,13 @@ class PostprocessConfig(BaseModel):
         "e = p + s*o; 0 clusters the positions alone (for offsets that did not train: measure on val tiles)")
     trunk_offset_scale: float | None = Field(None, ge=0, le=4, description="s for trunks; None: inst_offset_scale")
     tree_offset_scale: float = Field(1.0, ge=0, le=4, description="the same for the tree embedding")
+    fruit_clustering: Literal["votes_and_embedding", "sphere_votes", "embedding"] = Field(
+        "votes_and_embedding", description="fruit instances: 'sphere_votes' clusters each apple point's vote "
+        "for its sphere centre (point level, postprocess.cluster_fruit_points); 'embedding' the voxels' p + s*o; "
+        "'votes_and_embedding' splits where either splits (postprocess.refine_fruit_instances)")
+    fruit_vote_radius_m: float = Field(0.035, gt=0, le=0.2, description="radius the sphere votes assume")
+    fruit_vote_fraction: float = Field(0.5, gt=0, le=1, description="minimum fruit cluster = this x the median "
+                                       "number of apple points within the vote radius")
 
 
 class ModelConfig(BaseModel):

@@ -13,7 +13,7 @@ import torch
 from ..errors import InputError
 from ..fsutil import atomic_path
 from ..labels import CLASS_NAMES, TRUNK
-from ..postprocess import cluster_instances
+from ..postprocess import cluster_instances, refine_fruit_instances
 from .config import ModelConfig
 from .model import HAPT3D
 from .preprocess import prepare_tile
@@ -182,8 +182,9 @@ def predict_tile(
     t2 = time.perf_counter()
     vox_xyz = batch.positions.numpy().astype(np.float64) * batch.scale + batch.centre
     inst_v, tree_v, info = cluster_instances(sem_v, ie, te, vox_xyz, cfg.postprocess)
-    t3 = time.perf_counter()
     inv = batch.inverse.numpy()
+    inst_p = refine_fruit_instances(xyz_local, sem_v[inv], inst_v[inv], cfg.postprocess)
+    t3 = time.perf_counter()
     if timings is not None:
         timings.update(
             voxelize=t1 - t0, network=t2 - t1, clustering=t3 - t2, n_voxels=batch.n_voxels,
@@ -193,7 +194,7 @@ def predict_tile(
     return {
         "semantic": sem_v[inv],
         "confidence": conf_v[inv],
-        "instance": inst_v[inv],
+        "instance": inst_p,
         "tree": tree_v[inv],
         "tree_embed": te[inv],
         "inst_embed": ie[inv],
