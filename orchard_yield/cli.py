@@ -272,6 +272,8 @@ def count(
     max_diameter: Annotated[float, typer.Option(help="Largest plausible fruit diameter (m).")] = 0.10,
     min_points: Annotated[int, typer.Option(help="Apple instances with fewer points are not counted.")] = 5,
     min_fruit_points: Annotated[int, typer.Option(help="Fruits with fewer points are flagged low-point.")] = 30,
+    min_p_fruit: Annotated[float, typer.Option(
+        help="Apple instances the fruit verifier gives a lower p_fruit are not counted (0 counts all).")] = 0.5,
     canopy_radius: Annotated[float, typer.Option(help="Canopy within this XY distance of a trunk (m).")] = 1.5,
     canopy_voxel: Annotated[float, typer.Option(help="Voxel edge for canopy volume (m).")] = 0.05,
     border_margin: Annotated[float, typer.Option(help="Trunk closer to the scan border is flagged (m).")] = 0.75,
@@ -285,7 +287,7 @@ def count(
 
     opts = run_cli(
         CountOptions.checked, per_tree=per_tree, density=density, assign_radius=assign_radius,
-        min_diameter=min_diameter, max_diameter=max_diameter, min_points=min_points, min_fruit_points=min_fruit_points,
+        min_diameter=min_diameter, max_diameter=max_diameter, min_points=min_points, min_fruit_points=min_fruit_points, min_p_fruit=min_p_fruit,
         canopy_radius=canopy_radius, canopy_voxel=canopy_voxel, border_margin=border_margin, row_gap=row_gap,
         seed=seed, calibration=str(calibration) if calibration else None,
     )  # fmt: skip

@@ -29,7 +29,7 @@ from .labels import APPLE, CANOPY, TRUNK
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: fruit verifier (p_fruit, n_fruits_expected)
 DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh as measured for apples
 
 
@@ -51,6 +51,7 @@ class CountOptions:
     orphan_radius: float = 2.0  # m, orphans counted around each tree
     orphan_fraction: float = 0.2  # more orphans nearby than this × n_fruits (and ≥ 3) → flagged
     low_confidence: float = 0.5
+    min_p_fruit: float = 0.5  # apple instances the fruit verifier gives a lower p_fruit are not counted (fruit_verify)
     row_gap: float = 1.5  # m, minimum gap between rows across the row direction
     calibration_radius: float = 1.0  # m, hand-count position → nearest trunk
     seed: int = 0
@@ -77,7 +78,7 @@ class CountOptions:
                 f"(got --min-diameter {o.min_diameter}, --max-diameter {o.max_diameter})",
                 "apples are about 0.05–0.10 m",
             )
-        for name in ("low_point_fraction", "orphan_fraction", "low_confidence"):
+        for name in ("low_point_fraction", "orphan_fraction", "low_confidence", "min_p_fruit"):
             v = getattr(o, name)
             if not (math.isfinite(v) and 0 <= v <= 1):
                 raise InputError(f"--{name.replace('_', '-')} must be between 0 and 1 (got {v})")
@@ -519,8 +520,13 @@ def run_count(
     def body(run: StageRun) -> dict[str, Path]:
         with run.timed("read"):
             pts = _read_labeled(labeled, opts)
+        with run.timed("verify"):  # p_fruit per apple instance; those below min_p_fruit leave pts
+            from .fruit_verify import verify_labeled
+
+            verified = verify_labeled(labeled, pts, opts.min_p_fruit, opts.chunk_points)
         with run.timed("count"):
             per_tree, fruits, summary = count_trees(pts, opts, cal_path)
+            verified.annotate(per_tree, fruits, summary)
         d = run.dir
         outs: dict[str, Path] = {}
         with run.timed("write"):

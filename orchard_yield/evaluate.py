@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 import time
 from collections.abc import Callable
@@ -364,7 +365,12 @@ def score_workspace(truth: CloudTruth, workspace: str | os.PathLike) -> dict[str
     n_orphans = int((fruits["tree_id"] <= 0).sum())
     pxy = np.vstack([per_tree[["x", "y"]].to_numpy(np.float64), [[np.nan, np.nan]]])
     pcount = np.r_[per_tree["n_fruits"].to_numpy(np.float64), n_orphans]
-    tc = score_trees(pxy, pcount, truth.trees_xy, truth.trees_observable)
+    expected = None
+    if "n_fruits_expected" in per_tree:  # the fruit verifier's sum of p; the rest of the block's in the orphans
+        summary = json.loads(ws.output("count", "summary").read_text())
+        rest = float(summary.get("fruits_expected", np.nan)) - float(per_tree["n_fruits_expected"].sum())
+        expected = np.r_[per_tree["n_fruits_expected"].to_numpy(np.float64), rest]
+    tc = score_trees(pxy, pcount, truth.trees_xy, truth.trees_observable, pred_expected=expected)
     pan = PanopticEvaluator()
     pan.add(truth.semantic, truth.instance, truth.tree, sem, inst, tree)
     return {"trees": tc, "fruits": fc, "panoptic": pan}
@@ -393,9 +399,9 @@ def _summarise(trees, fruits, pan: PanopticEvaluator, n: int) -> dict[str, Any]:
 
 
 def run_stages_on(cloud: str | os.PathLike, workspace: str | os.PathLike, model_path=None, device: str = "auto",
-                  predictor=None) -> None:  # fmt: skip
+                  predictor=None, count: bool = True) -> None:  # fmt: skip
     """tile -> segment -> count --per-tree on one cloud, each stage with the CLI's defaults (resumable:
-    a finished stage with unchanged inputs is skipped)."""
+    a finished stage with unchanged inputs is skipped); ``count=False`` stops after segment."""
     from .count import CountOptions, run_count
     from .segment import SegmentOptions, run_segment
     from .tiling import TileOptions, run_tile
@@ -403,7 +409,8 @@ def run_stages_on(cloud: str | os.PathLike, workspace: str | os.PathLike, model_
     run_tile(cloud, workspace, TileOptions())
     opts = SegmentOptions(model=str(model_path) if model_path else None, device=device)
     run_segment(workspace, opts, predictor=predictor)
-    run_count(workspace, CountOptions(per_tree=True))
+    if count:
+        run_count(workspace, CountOptions(per_tree=True))
 
 
 def evaluate_through_stages(
@@ -468,7 +475,8 @@ def evaluate_through_stages(
 
 STAGED_COLUMNS = [
     "sensor", "clouds", "trees_true", "trees_predicted", "tree_precision", "tree_recall", "per_tree_mae",
-    "per_tree_mape", "fruits_observable", "fruits_predicted", "block_total_error", "fruit_precision",
+    "per_tree_mape", "fruits_observable", "fruits_predicted", "block_total_error", "per_tree_mape_expected",
+    "fruits_expected", "block_total_error_expected", "fruit_precision",
     "fruit_recall", "fruit_f1", "fruit_precision_centre", "fruit_recall_centre", "fruit_f1_centre", "false",
     "missed", "false_merged", "false_split", "false_canopy", "false_other", "missed_merged", "missed_split",
     "missed_not_apple", "missed_other", "missed_few_points", "miou", "pq", "pq_tree", "pq_apple",
@@ -480,7 +488,8 @@ def _staged_row(name: str, s: dict[str, Any]) -> dict[str, Any]:
     fb, mb = f["false_by_cause"], f["missed_by_cause"]
     return {
         "sensor": name, "clouds": s["clouds"], **{k: t[k] for k in ("trees_true", "trees_predicted", "tree_precision",
-        "tree_recall", "per_tree_mae", "per_tree_mape", "fruits_observable", "fruits_predicted", "block_total_error")},
+        "tree_recall", "per_tree_mae", "per_tree_mape", "fruits_observable", "fruits_predicted", "block_total_error",
+        "per_tree_mape_expected", "fruits_expected", "block_total_error_expected")},
         "fruit_precision": f["precision"], "fruit_recall": f["recall"], "fruit_f1": f["f1"],
         "fruit_precision_centre": f["precision_centre"], "fruit_recall_centre": f["recall_centre"],
         "fruit_f1_centre": f["f1_centre"], "false": f["false"], "missed": f["missed"],
@@ -515,13 +524,18 @@ def staged_markdown(report: StagedReport) -> str:
     out = [f"Through the stages (tile → segment → count --per-tree), split `{report.split}`, model "
            f"`{Path(report.model).name}`.", "",
            "| sensor | clouds | trees found / true | tree precision | tree recall | per-tree MAE | per-tree MAPE "
-           "| fruits counted / observable | block total |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+           "| fruits counted / observable | block total | expected Σp: per-tree MAPE | block total |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+
+    def signed(v: float) -> str:
+        return "–" if v is None or not np.isfinite(v) else f"{100 * v:+.0f} %"
+
     for n, r in rows:
         mae = "–" if not np.isfinite(r["per_tree_mae"]) else f"{r['per_tree_mae']:.1f}"
-        bt = r["block_total_error"]
         out.append(f"| {n} | {r['clouds']} | {r['trees_predicted']} / {r['trees_true']} | {_p(r['tree_precision'])} "
                    f"| {_p(r['tree_recall'])} | {mae} | {_p(r['per_tree_mape'])} | {r['fruits_predicted']} / "
-                   f"{r['fruits_observable']} | {'–' if not np.isfinite(bt) else f'{100 * bt:+.0f} %'} |")  # fmt: skip
+                   f"{r['fruits_observable']} | {signed(r['block_total_error'])} | "
+                   f"{_p(r['per_tree_mape_expected'])} | {signed(r['block_total_error_expected'])} |")  # fmt: skip
     out += ["", "| sensor | fruit P / R / F1 (IoU > 0.5) | P / R / F1 (centre within one radius) | false: merged / "
             "split / canopy / other | missed: merged / split / not apple / other | missed with < 20 points |",
             "|---|---|---|---|---|---|"]  # fmt: skip

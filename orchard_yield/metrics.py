@@ -316,6 +316,8 @@ class TreeCounts:
     rel_err: list[float] = field(default_factory=list)  # ... / observable, trees with observable > 0
     pred_total: int = 0
     true_total: int = 0
+    rel_err_expected: list[float] = field(default_factory=list)  # the same with the expected counts (sum p)
+    expected_total: float = float("nan")
 
     def add(self, other: TreeCounts) -> None:
         self.tp += other.tp
@@ -325,6 +327,9 @@ class TreeCounts:
         self.rel_err += other.rel_err
         self.pred_total += other.pred_total
         self.true_total += other.true_total
+        self.rel_err_expected += other.rel_err_expected
+        self.expected_total = float(np.nansum([self.expected_total, other.expected_total])) if not (
+            np.isnan(self.expected_total) and np.isnan(other.expected_total)) else float("nan")  # fmt: skip
 
     def result(self) -> dict[str, float]:
         nan = float("nan")
@@ -336,17 +341,22 @@ class TreeCounts:
             "per_tree_mape": float(np.mean(self.rel_err)) if self.rel_err else nan,
             "fruits_predicted": self.pred_total, "fruits_observable": self.true_total,
             "block_total_error": (self.pred_total - self.true_total) / self.true_total if self.true_total else nan,
+            "per_tree_mape_expected": float(np.mean(self.rel_err_expected)) if self.rel_err_expected else nan,
+            "fruits_expected": self.expected_total,
+            "block_total_error_expected": (self.expected_total - self.true_total) / self.true_total
+            if self.true_total else nan,
         }  # fmt: skip
 
 
 def score_trees(
     pred_xy: np.ndarray, pred_counts: np.ndarray, true_xy: np.ndarray, true_counts: np.ndarray,
-    spacing: float | None = None,
+    spacing: float | None = None, pred_expected: np.ndarray | None = None,
 ) -> TreeCounts:  # fmt: skip
     """Tree detection (a predicted tree matches a true trunk base within half the tree spacing,
     one-to-one) and the count errors over matched trees. ``pred_counts``: fruits counted per predicted
     tree; ``true_counts``: observable fruits per true tree. The block total sums every predicted fruit
-    given here (pass the orphans' count as a tree at NaN position to include them)."""
+    given here (pass the orphans' count as a tree at NaN position to include them); ``pred_expected``
+    (optional): expected counts (sum of p_fruit) per predicted tree, scored the same way."""
     pred_xy = np.asarray(pred_xy, dtype=np.float64).reshape(-1, 2)
     true_xy = np.asarray(true_xy, dtype=np.float64).reshape(-1, 2)
     pc = np.asarray(pred_counts, dtype=np.float64)
@@ -363,6 +373,10 @@ def score_trees(
                      pred_total=int(round(pc.sum())), true_total=int(round(tc.sum())))  # fmt: skip
     out.abs_err = [float(abs(pc[a] - tc[b])) for a, b in zip(i, j)]
     out.rel_err = [float(abs(pc[a] - tc[b]) / tc[b]) for a, b in zip(i, j) if tc[b] > 0]
+    if pred_expected is not None:  # expected counts (sum of p_fruit) per predicted tree, same order
+        pe = np.asarray(pred_expected, dtype=np.float64)
+        out.rel_err_expected = [float(abs(pe[a] - tc[b]) / tc[b]) for a, b in zip(i, j) if tc[b] > 0]
+        out.expected_total = float(np.nansum(pe))
     return out
 
 
@@ -529,4 +543,22 @@ def score_fruits(
         obs = np.flatnonzero(observable)
         i, _ = match_by_distance(pcen[keep_p], tc[obs], rad[obs])
         out.tp_centre = len(i)
+    return out
+
+
+def matched_predictions(true_fruit: np.ndarray, pred_fruit: np.ndarray, min_points: int = 5) -> dict[int, bool]:
+    """Per predicted fruit id: whether it matches (IoU > 0.5) a true fruit with at least ``min_points``
+    points -- the label a fruit verifier learns."""
+    t_ids, t_inv = _dense(true_fruit)
+    p_ids, p_inv = _dense(pred_fruit)
+    npred = max(len(p_ids), 1)
+    t_area = np.bincount(t_inv[t_inv >= 0], minlength=len(t_ids))
+    p_area = np.bincount(p_inv[p_inv >= 0], minlength=len(p_ids))
+    both = (t_inv >= 0) & (p_inv >= 0)
+    key, inter = np.unique(t_inv[both] * npred + p_inv[both], return_counts=True)
+    g, p = key // npred, key % npred
+    hit = (inter / (t_area[g] + p_area[p] - inter) > MATCH_IOU) & (t_area[g] >= min_points)
+    out = dict.fromkeys(p_ids.tolist(), False)
+    for b in p[hit].tolist():
+        out[int(p_ids[b])] = True
     return out

@@ -201,9 +201,9 @@ def test_cli_through_stages_on_a_tiny_synth_split(tmp_path):
     s = js["per_sensor"]["TLS"]
     counted = sum(len(pd.read_parquet(p)) for p in sorted((out / "stages" / "TLS").glob("*/count/fruits.parquet")))
     truth = sum(int(pd.read_csv(p)["apples_visible"].sum()) for p in (tmp_path / "d" / "test" / "TLS").glob("*.csv"))
-    assert s["clouds"] == 2 and s["fruits"]["fruits_predicted"] == counted == s["trees"]["fruits_predicted"]
-    assert s["fruits"]["fruits_true"] == truth == s["trees"]["fruits_observable"]
-    f = s["fruits"]
+    f = s["fruits"]  # a counted fruit matching a true apple of < 5 points is neither right nor wrong
+    assert s["clouds"] == 2 and f["fruits_predicted"] + f["ignored_predictions"] == counted == s["trees"]["fruits_predicted"]
+    assert f["fruits_true"] == truth == s["trees"]["fruits_observable"]
     assert f["tp"] + f["false"] == f["fruits_predicted"] and f["tp"] + f["missed"] == f["fruits_true"]
     assert sum(f["false_by_cause"].values()) == f["false"] and sum(f["missed_by_cause"].values()) == f["missed"]
     assert 0.2 < f["f1"] <= 1.0 and 0 < s["trees"]["tree_recall"] <= 1.0

@@ -1,0 +1,110 @@
+"""Fruit verifier: features of apple instances, the shipped verifier's probabilities, count outputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from test_count import make_scene, write_segment
+
+from orchard_yield.fruit_verify import (
+    FEATURES,
+    Verifier,
+    candidates_from_arrays,
+    reliability,
+    verifier_scores,
+)
+from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE
+
+
+def _scene(seed=0):
+    """Ground, a canopy ball (green), a red apple cap in it (id 1), a flat green leaf patch labelled apple
+    (id 2), a red sphere lying on the ground (id 3), an apple cap stuck to a pole (id 4)."""
+    rng = np.random.default_rng(seed)
+    parts = []
+
+    def add(p, sem, inst, rgb):
+        parts.append((p, sem, inst, np.tile(rgb, (len(p), 1))))
+
+    add(np.c_[rng.uniform(-1, 2, 3000), rng.uniform(-1, 1, 3000), rng.normal(0, 0.005, 3000)], GROUND, 0,
+        [110, 90, 60])  # fmt: skip
+    u = rng.normal(size=(4000, 3))
+    u = u / np.linalg.norm(u, axis=1, keepdims=True) * rng.uniform(0.2, 0.6, (4000, 1))
+    add(u + [0, 0, 1.8], CANOPY, 0, [60, 90, 40])
+    v = rng.normal(size=(2000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    cap = v[v[:, 1] < -0.3][:150] * 0.035
+    add(cap + [0.1, -0.5, 1.6], APPLE, 1, [170, 40, 35])
+    leaf = np.c_[rng.uniform(-0.04, 0.04, 150), rng.normal(0, 0.001, 150), rng.uniform(-0.03, 0.03, 150)]
+    add(leaf + [-0.2, -0.55, 1.9], APPLE, 2, [70, 100, 40])
+    add(cap + [1.5, 0.0, 0.035], APPLE, 3, [170, 40, 35])
+    px = rng.uniform(0, 2 * np.pi, 800)
+    add(np.c_[1.0 + 0.05 * np.cos(px), 0.8 + 0.05 * np.sin(px), rng.uniform(0, 2.5, 800)], POLE, 0, [120, 120, 120])
+    add(cap + [1.0, 0.72, 1.2], APPLE, 4, [170, 40, 35])
+    xyz = np.concatenate([p[0] for p in parts])
+    sem = np.concatenate([np.full(len(p[0]), p[1]) for p in parts])
+    inst = np.concatenate([np.full(len(p[0]), p[2]) for p in parts])
+    rgb = np.concatenate([p[3] for p in parts]).astype(np.uint8)
+    return xyz, rgb, sem, inst
+
+
+def test_features_tell_shape_colour_and_position():
+    xyz, rgb, sem, inst = _scene()
+    c = candidates_from_arrays(xyz, rgb, sem, inst, np.zeros(len(inst)), np.full(len(inst), 0.9))
+    f = {name: c.features[:, k] for k, name in enumerate(FEATURES)}
+    assert c.ids.tolist() == [1, 2, 3, 4] and c.points.tolist() == [150, 150, 150, 150]
+    apple, leaf, ground, pole = 0, 1, 2, 3
+    assert f["sphere_radius"][apple] == pytest.approx(0.035, abs=0.002) and f["sphere_rms_rel"][apple] < 0.05
+    assert f["flatness"][leaf] < 0.01 < f["flatness"][apple]  # a flat patch: one tiny PCA eigenvalue
+    assert f["chroma_r_diff"][apple] > 0.2 and abs(f["chroma_r_diff"][leaf]) < 0.05  # red vs the canopy
+    assert f["height"][ground] < 0.1 and f["height"][apple] > 1.5
+    assert f["pole_distance"][pole] < 0.1 < f["pole_distance"][apple]
+    assert f["canopy_distance"][apple] < 0.2 and f["canopy_distance"][ground] > 1.0
+
+
+def test_shipped_verifier_prefers_the_apple():
+    xyz, rgb, sem, inst = _scene()
+    c = candidates_from_arrays(xyz, rgb, sem, inst, np.zeros(len(inst)), np.full(len(inst), 0.9))
+    ver = Verifier.load()
+    p = ver.predict(c.features)
+    assert np.all((p >= 0) & (p <= 1))
+    assert p[0] > 0.5 and p[0] > p[1]  # the red cap in the canopy over a flat green patch
+    info = ver.info["calibration"]
+    assert info["candidates"] > 100 and 0 <= info["brier"] < 0.25
+
+
+def test_reliability_and_scores_hand_computed():
+    p = np.array([0.05, 0.15, 0.55, 0.65, 0.95, 0.95])
+    y = np.array([False, False, True, False, True, True])
+    r = reliability(p, y, bins=2)
+    assert r == [{"bin": "0.0-0.5", "n": 2, "mean_p": 0.1, "real": 0.0},
+                 {"bin": "0.5-1.0", "n": 4, "mean_p": 0.775, "real": 0.75}]  # fmt: skip
+    s = verifier_scores(p, y, 0.5)
+    assert (s["kept"], s["rejected_false"], s["rejected_real"]) == (4, 2, 0)
+    assert s["precision"] == pytest.approx(0.75) and s["recall"] == 1.0 and s["precision_before"] == 0.5
+    assert s["expected_count"] == pytest.approx(3.3)
+
+
+def test_count_outputs_p_fruit_and_expected_counts(tmp_path):
+    from orchard_yield.count import CountOptions, run_count
+
+    xyz, fields, gt_tree, _ = make_scene(0)
+    ws = write_segment(tmp_path / "ws", xyz, fields)
+    run_count(ws)
+    fr = pd.read_parquet(ws / "count" / "fruits.parquet")
+    pt = pd.read_parquet(ws / "count" / "per_tree.parquet")
+    summary = json.loads((ws / "count" / "summary.json").read_text())
+    assert fr["p_fruit"].between(0, 1).all() and (fr["p_fruit"] >= 0.5).all()
+    exp = fr.groupby("tree_id")["p_fruit"].sum()
+    if summary["fruits_rejected"] == 0:
+        assert np.allclose(pt.set_index("tree_id")["n_fruits_expected"], exp.reindex(pt["tree_id"]).fillna(0))
+    assert summary["fruits_expected"] == pytest.approx(pt["n_fruits_expected"].sum() + fr.loc[
+        fr["tree_id"] == 0, "p_fruit"].sum(), abs=1e-2)  # fmt: skip
+    # reject everything: nothing counted, the expected count stays
+    run_count(ws, CountOptions(min_p_fruit=1.0))
+    pt1 = pd.read_parquet(ws / "count" / "per_tree.parquet")
+    s1 = json.loads((ws / "count" / "summary.json").read_text())
+    assert s1["fruits"] == 0 and pt1["n_fruits"].sum() == 0
+    assert s1["fruits_rejected"] > 0 and s1["fruits_expected"] == pytest.approx(summary["fruits_expected"], abs=1e-2)
