@@ -38,6 +38,10 @@ class PostprocessConfig(BaseModel):
         "votes_and_embedding", description="fruit instances: 'sphere_votes' clusters each apple point's vote "
         "for its sphere centre (point level, postprocess.cluster_fruit_points); 'embedding' the voxels' p + s*o; "
         "'votes_and_embedding' splits where either splits (postprocess.refine_fruit_instances)")
+    apple_logit_offset: float = Field(
+        1.0, ge=-10, le=10, description="added to the apple logit at inference (after semantic_bias): the fruit "
+        "operating point; > 0 labels more points apple, and the fruit verifier of the count stage rejects the "
+        "false fruits this adds (measured on synth val: fruit F1 up on TLS/UGV/SFM, down on UAV)")
     fruit_vote_radius_m: float = Field(0.035, gt=0, le=0.2, description="radius the sphere votes assume")
     fruit_vote_fraction: float = Field(0.5, gt=0, le=1, description="minimum fruit cluster = this x the median "
                                        "number of apple points within the vote radius")

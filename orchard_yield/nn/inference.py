@@ -12,7 +12,7 @@ import torch
 
 from ..errors import InputError
 from ..fsutil import atomic_path
-from ..labels import CLASS_NAMES, TRUNK
+from ..labels import APPLE, CLASS_NAMES, TRUNK
 from ..postprocess import cluster_instances, refine_fruit_instances
 from .config import ModelConfig
 from .model import HAPT3D
@@ -166,6 +166,8 @@ def predict_tile(
         logits = out["semantic_logits"].float()
         if cfg.semantic_bias is not None:
             logits = logits + torch.tensor(cfg.semantic_bias, dtype=logits.dtype, device=logits.device)
+        if cfg.postprocess.apple_logit_offset:
+            logits[:, APPLE] += cfg.postprocess.apple_logit_offset
         prob = torch.softmax(logits, 1)
         conf, cls = prob[:, 1:].max(1)  # void is not a prediction
         sem_v = (cls + 1).to(torch.int32).cpu().numpy()
