@@ -208,3 +208,17 @@ def test_cli_through_stages_on_a_tiny_synth_split(tmp_path):
     assert sum(f["false_by_cause"].values()) == f["false"] and sum(f["missed_by_cause"].values()) == f["missed"]
     assert 0.2 < f["f1"] <= 1.0 and 0 < s["trees"]["tree_recall"] <= 1.0
     assert (out / "evaluation_stages.md").read_text().count("| TLS |") == 3
+
+
+def test_through_stages_bad_input_is_one_line(root, tmp_path):
+    from typer.testing import CliRunner
+
+    from orchard_yield.cli import app
+
+    data, _ = root
+    (tmp_path / "afile").write_text("x")
+    res = CliRunner().invoke(app, ["evaluate", "--data", str(data), "--through-stages", "--work",
+                                   str(tmp_path / "afile")])  # fmt: skip
+    assert res.exit_code == 2 and "is a file" in res.output and "Traceback" not in res.output
+    res = CliRunner().invoke(app, ["evaluate", "--data", str(tmp_path / "none"), "--through-stages"])
+    assert res.exit_code == 2 and "does not exist" in res.output

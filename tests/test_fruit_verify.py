@@ -108,3 +108,16 @@ def test_count_outputs_p_fruit_and_expected_counts(tmp_path):
     s1 = json.loads((ws / "count" / "summary.json").read_text())
     assert s1["fruits"] == 0 and pt1["n_fruits"].sum() == 0
     assert s1["fruits_rejected"] > 0 and s1["fruits_expected"] == pytest.approx(summary["fruits_expected"], abs=1e-2)
+
+
+def test_bad_min_p_fruit_and_verifier_file(tmp_path):
+    from orchard_yield.count import CountOptions
+    from orchard_yield.errors import InputError
+
+    with pytest.raises(InputError, match="min-p-fruit"):
+        CountOptions.checked(min_p_fruit=1.5)
+    (tmp_path / "v.json").write_text("{}")
+    with pytest.raises(InputError, match="not a valid verifier"):
+        Verifier.load(tmp_path / "v.json")
+    with pytest.raises(InputError, match="missing"):
+        Verifier.load(tmp_path / "none.json")
