@@ -272,8 +272,9 @@ def count(
     max_diameter: Annotated[float, typer.Option(help="Largest plausible fruit diameter (m).")] = 0.10,
     min_points: Annotated[int, typer.Option(help="Apple instances with fewer points are not counted.")] = 5,
     min_fruit_points: Annotated[int, typer.Option(help="Fruits with fewer points are flagged low-point.")] = 30,
-    min_p_fruit: Annotated[float, typer.Option(
-        help="Apple instances the fruit verifier gives a lower p_fruit are not counted (0 counts all).")] = 0.5,
+    min_p_fruit: Annotated[float | None, typer.Option(
+        help="Apple instances the fruit verifier gives a lower p_fruit are not counted (0 counts all; "
+        "default 0.3).")] = None,
     canopy_radius: Annotated[float, typer.Option(help="Canopy within this XY distance of a trunk (m).")] = 1.5,
     canopy_voxel: Annotated[float, typer.Option(help="Voxel edge for canopy volume (m).")] = 0.05,
     border_margin: Annotated[float, typer.Option(help="Trunk closer to the scan border is flagged (m).")] = 0.75,

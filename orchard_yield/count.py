@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError
+from .fruit_verify import DEFAULT_MIN_P
 from .labels import APPLE, CANOPY, TRUNK
 from .workspace import StageRun, Workspace, run_stage
 
@@ -51,7 +52,7 @@ class CountOptions:
     orphan_radius: float = 2.0  # m, orphans counted around each tree
     orphan_fraction: float = 0.2  # more orphans nearby than this × n_fruits (and ≥ 3) → flagged
     low_confidence: float = 0.5
-    min_p_fruit: float = 0.5  # apple instances the fruit verifier gives a lower p_fruit are not counted (fruit_verify)
+    min_p_fruit: float = DEFAULT_MIN_P  # apple instances the fruit verifier gives a lower p_fruit are not counted
     row_gap: float = 1.5  # m, minimum gap between rows across the row direction
     calibration_radius: float = 1.0  # m, hand-count position → nearest trunk
     seed: int = 0

@@ -361,7 +361,7 @@ def score_workspace(truth: CloudTruth, workspace: str | os.PathLike) -> dict[str
     order = np.argsort(fid)  # score_fruits wants centres in np.unique order of the ids
     pred_centres = fruits[["x", "y", "z"]].to_numpy(np.float64)[order]
     fc = score_fruits(truth.fruit, truth.semantic, pf, sem, truth.fruit_centres, truth.fruit_radii, pred_centres,
-                      min_points=_observable_min())  # fmt: skip
+                      min_points=_observable_min(), candidate_fruit=np.where(sem == APPLE, inst, 0))  # fmt: skip
     n_orphans = int((fruits["tree_id"] <= 0).sum())
     pxy = np.vstack([per_tree[["x", "y"]].to_numpy(np.float64), [[np.nan, np.nan]]])
     pcount = np.r_[per_tree["n_fruits"].to_numpy(np.float64), n_orphans]
@@ -479,7 +479,7 @@ STAGED_COLUMNS = [
     "fruits_expected", "block_total_error_expected", "fruit_precision",
     "fruit_recall", "fruit_f1", "fruit_precision_centre", "fruit_recall_centre", "fruit_f1_centre", "false",
     "missed", "false_merged", "false_split", "false_canopy", "false_other", "missed_merged", "missed_split",
-    "missed_not_apple", "missed_other", "missed_few_points", "miou", "pq", "pq_tree", "pq_apple",
+    "missed_not_apple", "missed_not_counted", "missed_other", "missed_few_points", "miou", "pq", "pq_tree", "pq_apple",
 ]  # fmt: skip
 
 
@@ -496,8 +496,8 @@ def _staged_row(name: str, s: dict[str, Any]) -> dict[str, Any]:
         "false_merged": fb.get("merged", 0), "false_split": fb.get("split", 0), "false_canopy": fb.get("canopy", 0),
         "false_other": f["false"] - sum(fb.get(k, 0) for k in ("merged", "split", "canopy")),
         "missed_merged": mb.get("merged", 0), "missed_split": mb.get("split", 0),
-        "missed_not_apple": mb.get("not_apple", 0),
-        "missed_other": f["missed"] - sum(mb.get(k, 0) for k in ("merged", "split", "not_apple")),
+        "missed_not_apple": mb.get("not_apple", 0), "missed_not_counted": mb.get("not_counted", 0),
+        "missed_other": f["missed"] - sum(mb.get(k, 0) for k in ("merged", "split", "not_apple", "not_counted")),
         "missed_few_points": f["missed_few_points"], "miou": s["miou"], "pq": s["pq"], "pq_tree": s["pq_tree"],
         "pq_apple": s["pq_apple"],
     }  # fmt: skip
@@ -537,7 +537,7 @@ def staged_markdown(report: StagedReport) -> str:
                    f"{r['fruits_observable']} | {signed(r['block_total_error'])} | "
                    f"{_p(r['per_tree_mape_expected'])} | {signed(r['block_total_error_expected'])} |")  # fmt: skip
     out += ["", "| sensor | fruit P / R / F1 (IoU > 0.5) | P / R / F1 (centre within one radius) | false: merged / "
-            "split / canopy / other | missed: merged / split / not apple / other | missed with < 20 points |",
+            "split / canopy / other | missed: merged / split / not apple / not counted / other | missed with < 20 points |",
             "|---|---|---|---|---|---|"]  # fmt: skip
     for n, r in rows:
         f1 = "–" if not np.isfinite(r["fruit_f1"]) else f"{r['fruit_f1']:.2f}"
@@ -546,7 +546,7 @@ def staged_markdown(report: StagedReport) -> str:
                    f"{_p(r['fruit_precision_centre'])} / {_p(r['fruit_recall_centre'])} / {f1c} | {r['false']}: "
                    f"{r['false_merged']} / {r['false_split']} / {r['false_canopy']} / {r['false_other']} | "
                    f"{r['missed']}: {r['missed_merged']} / {r['missed_split']} / {r['missed_not_apple']} / "
-                   f"{r['missed_other']} | {r['missed_few_points']} |")  # fmt: skip
+                   f"{r['missed_not_counted']} / {r['missed_other']} | {r['missed_few_points']} |")  # fmt: skip
     out += ["", "| sensor | mIoU | PQ | PQ_T | PQ apple |", "|---|---|---|---|---|"]
     for n, r in rows:
         out.append(f"| {n} | {100 * r['miou']:.1f} | {100 * r['pq']:.1f} | {100 * r['pq_tree']:.1f} | "

@@ -37,7 +37,7 @@ from .errors import InputError
 from .labels import APPLE, CANOPY, GROUND, POLE
 
 VERIFIER_PATH = Path(__file__).parent / "models" / "fruit_verifier.json"
-DEFAULT_MIN_P = 0.5
+DEFAULT_MIN_P = 0.3  # F1-best of 0.2-0.5 on the synth val tiles (0.5: 0.554, 0.3: 0.567 mean over sensors)
 Z_CLIP = 4.0
 APPLE_DIAMETER_M = 0.07
 CONTEXT_VOXEL_M = 0.05  # canopy/pole context kept on a 5 cm grid (bounded memory on any cloud)

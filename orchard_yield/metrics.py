@@ -439,6 +439,7 @@ def score_fruits(
     true_fruit: np.ndarray, true_semantic: np.ndarray, pred_fruit: np.ndarray, pred_semantic: np.ndarray | None = None,
     true_centres: np.ndarray | None = None, true_radii: np.ndarray | None = None,
     pred_centres: np.ndarray | None = None, min_points: int = 5, few_points: int = FEW_POINTS,
+    candidate_fruit: np.ndarray | None = None,
 ) -> FruitCounts:  # fmt: skip
     """Per-fruit detection in one cloud.
 
@@ -456,8 +457,10 @@ def score_fruits(
     points), ``split`` a fragment of a true fruit that >= 2 predictions cover, ``canopy``/``trunk``/
     ``ground``/``pole``/``void`` most of its points are that true class, else ``partial``. Missed
     (unmatched observable true fruits): ``merged`` (inside a merged prediction), ``split``, ``not_apple``
-    (most of its points predicted another class, when ``pred_semantic`` is given), ``no_instance`` (no
-    counted fruit covers it), else ``partial``; ``missed_few_points`` counts the missed ones with fewer
+    (most of its points predicted another class, when ``pred_semantic`` is given), ``not_counted`` (an
+    apple instance of ``candidate_fruit`` -- every instance before the count stage's checks -- covers it
+    but was not counted: rejected by the verifier or too small), ``no_instance`` (no counted fruit
+    covers it), else ``partial``; ``missed_few_points`` counts the missed ones with fewer
     than ``few_points`` points."""
     tf = np.asarray(true_fruit, dtype=np.int64)
     ts = np.asarray(true_semantic, dtype=np.int64)
@@ -519,6 +522,14 @@ def score_fruits(
             merged_true[a] = True
     ps = None if pred_semantic is None else np.asarray(pred_semantic, dtype=np.int64)
     covered_any = np.bincount(g, weights=inter, minlength=nt)
+    cand_cover = np.zeros(nt)
+    if candidate_fruit is not None:  # points of each true fruit in a not-counted candidate instance
+        cf = np.asarray(candidate_fruit, dtype=np.int64)
+        nc = (t_inv >= 0) & (cf > 0) & (p_inv < 0)
+        if nc.any():
+            ti, ci = t_inv[nc], cf[nc]
+            key_c, cnt_c = np.unique(ti * (int(ci.max()) + 1) + ci, return_counts=True)
+            np.maximum.at(cand_cover, key_c // (int(ci.max()) + 1), cnt_c)
     for a in np.flatnonzero(observable & ~t_hit):
         if merged_true[a]:
             cause = "merged"
@@ -526,6 +537,8 @@ def score_fruits(
             cause = "split"
         elif ps is not None and np.mean(ps[t_inv == a] == APPLE_CLASS) < 0.5:
             cause = "not_apple"
+        elif covered_any[a] < OVERLAP_SHARE * t_area[a] and cand_cover[a] >= OVERLAP_SHARE * t_area[a]:
+            cause = "not_counted"
         elif covered_any[a] < OVERLAP_SHARE * t_area[a]:
             cause = "no_instance"
         else:

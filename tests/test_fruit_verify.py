@@ -10,6 +10,7 @@ import pytest
 from test_count import make_scene, write_segment
 
 from orchard_yield.fruit_verify import (
+    DEFAULT_MIN_P,
     FEATURES,
     Verifier,
     candidates_from_arrays,
@@ -96,7 +97,7 @@ def test_count_outputs_p_fruit_and_expected_counts(tmp_path):
     fr = pd.read_parquet(ws / "count" / "fruits.parquet")
     pt = pd.read_parquet(ws / "count" / "per_tree.parquet")
     summary = json.loads((ws / "count" / "summary.json").read_text())
-    assert fr["p_fruit"].between(0, 1).all() and (fr["p_fruit"] >= 0.5).all()
+    assert fr["p_fruit"].between(0, 1).all() and (fr["p_fruit"] >= DEFAULT_MIN_P).all()
     exp = fr.groupby("tree_id")["p_fruit"].sum()
     if summary["fruits_rejected"] == 0:
         assert np.allclose(pt.set_index("tree_id")["n_fruits_expected"], exp.reindex(pt["tree_id"]).fillna(0))

@@ -324,3 +324,15 @@ def test_score_fruits_perfect_and_by_centre():
         score_fruits(tf, ts, pf, ts, tc[:1], np.array([0.04]), pc)
     with pytest.raises(InputError, match="differ in length"):
         score_fruits(tf[:-1], ts, pf, ts)
+
+
+def test_missed_fruit_covered_by_a_rejected_candidate_is_not_counted():
+    from orchard_yield.metrics import score_fruits
+
+    tf = np.repeat([1, 2], 10)
+    ts = np.full(20, APPLE)
+    pf = np.repeat([5, 0], 10)  # T1 counted; T2's instance 6 was a candidate the count stage rejected
+    cand = np.repeat([5, 6], 10)
+    r = score_fruits(tf, ts, pf, ts, candidate_fruit=cand).result()
+    assert r["tp"] == 1 and r["missed_by_cause"] == {"not_counted": 1}
+    assert score_fruits(tf, ts, pf, ts).result()["missed_by_cause"] == {"no_instance": 1}
