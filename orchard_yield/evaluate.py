@@ -2,7 +2,12 @@
 
 Every tile of ``<root>/<split>/<SENSOR>/*.ply`` is predicted (labels stripped first), its counts are
 accumulated per sensor (:class:`~orchard_yield.metrics.PanopticEvaluator`) and the scores are printed
-in the layout of the paper's Table III and written as JSON and CSV."""
+in the layout of the paper's Table III and written as JSON and CSV.
+
+``--through-stages`` (:func:`evaluate_through_stages`) instead runs every cloud through tile -> segment ->
+count --per-tree as users do and scores the counts per tree and per fruit
+(:func:`orchard_yield.metrics.score_trees`, :func:`orchard_yield.metrics.score_fruits`), written as
+``evaluation_stages.json|csv|md``."""
 
 from __future__ import annotations
 
@@ -96,6 +101,19 @@ def model_predictor(model_path: str | os.PathLike | None = None, device: str = "
     return predict, str(path)
 
 
+def _first_per_sensor(tiles: list[tuple[str, Path]], max_tiles: int | None) -> list[tuple[str, Path]]:
+    """At most ``max_tiles`` tiles of each sensor (all when None), in order."""
+    if max_tiles is None:
+        return tiles
+    per: dict[str, int] = {}
+    kept = []
+    for s, p in tiles:
+        if per.get(s, 0) < max_tiles:
+            kept.append((s, p))
+            per[s] = per.get(s, 0) + 1
+    return kept
+
+
 def evaluate_split(
     data_root: str | os.PathLike,
     split: str = "test",
@@ -109,15 +127,7 @@ def evaluate_split(
     """Predict and score every tile of a split; counts accumulate per sensor over all its tiles."""
     from .progress import bar
 
-    tiles = list_tiles(data_root, split, sensors)
-    if max_tiles is not None:
-        per: dict[str, int] = {}
-        kept = []
-        for s, p in tiles:
-            if per.get(s, 0) < max_tiles:
-                kept.append((s, p))
-                per[s] = per.get(s, 0) + 1
-        tiles = kept
+    tiles = _first_per_sensor(list_tiles(data_root, split, sensors), max_tiles)
     if predictor is None:
         predictor, name = model_predictor(model_path, device)
         model_name = model_name or name
@@ -428,10 +438,7 @@ def evaluate_through_stages(
     from .progress import bar
     from .segment import default_model
 
-    tiles = list_tiles(data_root, split, sensors)
-    if max_tiles is not None:
-        per: dict[str, int] = {}
-        tiles = [t for t in tiles if per.__setitem__(t[0], per.get(t[0], 0) + 1) or per[t[0]] <= max_tiles]
+    tiles = _first_per_sensor(list_tiles(data_root, split, sensors), max_tiles)
     if model_path is not None and not Path(model_path).is_file():
         raise InputError(f"model file {model_path} does not exist", "pass --model PATH to a trained .pt file")
     work = Path(work_dir)

@@ -2,7 +2,8 @@
 
 Fruits and trunks are clustered separately among the voxels predicted as each class (semantic
 consistency); trees are clustered over all voxels predicted fruit or trunk. Noise -> 0. Minimum cluster
-sizes default from the tile's voxel density (see ``density_min_size``) rather than fixed counts.
+sizes default from the tile's voxel density (see ``density_min_size``) rather than fixed counts. Fruit
+instances are then refined at point level from sphere-centre votes (``refine_fruit_instances``).
 
 Backend: ``hdbscan`` by default. ``fast_hdbscan`` gives the same clusters (ARI >= 0.99 on our embeddings)
 but was not faster on these 2 cores and costs ~2 minutes of numba compilation on a fresh machine
