@@ -191,14 +191,22 @@ def evaluate(
         int | None, typer.Option("--max-tiles", min=1, help="Score at most N tiles per sensor.")
     ] = None,
     device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "auto",
+    through_stages: Annotated[bool, typer.Option(
+        "--through-stages", help="Run tile → segment → count --per-tree on each cloud, score trees and fruits.")] = False,
+    work: Annotated[Path | None, typer.Option(
+        "--work", help="Workspaces of --through-stages (default OUT/stages, else a temporary folder).")] = None,
 ) -> None:
-    """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split."""
-    from .evaluate import run_evaluate
+    """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split; --through-stages: per tree and per fruit."""
+    from .evaluate import run_evaluate, run_evaluate_stages
 
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
     if device not in ("auto", "cpu", "cuda"):
         _fail(f"--device must be auto, cpu or cuda (got '{device}')", 2)
+    if through_stages:
+        run_cli(run_evaluate_stages, data, split, sensor or None, model_path=model, out_dir=out, work_dir=work,
+                max_tiles=max_tiles, device=device)
+        return
     run_cli(run_evaluate, data, split, sensor or None, model_path=model, out_dir=out, max_tiles=max_tiles,
             device=device)
 
@@ -288,6 +296,9 @@ def count(
     max_diameter: Annotated[float, typer.Option(help="Largest plausible fruit diameter (m).")] = 0.10,
     min_points: Annotated[int, typer.Option(help="Apple instances with fewer points are not counted.")] = 5,
     min_fruit_points: Annotated[int, typer.Option(help="Fruits with fewer points are flagged low-point.")] = 30,
+    min_p_fruit: Annotated[float | None, typer.Option(
+        help="Apple instances the fruit verifier gives a lower p_fruit are not counted (0 counts all; "
+        "default 0.3).")] = None,
     canopy_voxel: Annotated[float, typer.Option(help="Voxel edge for canopy volume (m).")] = 0.05,
     border_margin: Annotated[float, typer.Option(help="Trunk closer to the scan border is flagged (m).")] = 0.75,
     seed: Annotated[int, typer.Option(help="Random seed (sphere fits, bootstrap).")] = 0,
@@ -300,7 +311,7 @@ def count(
     opts = run_cli(
         CountOptions.checked, per_tree=per_tree, density=density,
         min_diameter=min_diameter, max_diameter=max_diameter, min_points=min_points, min_fruit_points=min_fruit_points,
-        canopy_voxel=canopy_voxel, border_margin=border_margin,
+        min_p_fruit=min_p_fruit, canopy_voxel=canopy_voxel, border_margin=border_margin,
         seed=seed, calibration=str(calibration) if calibration else None,
     )  # fmt: skip
     run_cli(run_count, workspace, opts, force=force, dry_run=dry_run)

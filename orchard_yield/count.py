@@ -26,12 +26,14 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError
+from .fruit_verify import DEFAULT_MIN_P
 from .labels import APPLE, CANOPY, TRUNK
 from .workspace import StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "4"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
-# delineation, count intervals; 4: noise-aware sizing, merged fruit, shrinkage, kg intervals, size classes
+CODE_VERSION = "5"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
+# delineation, count intervals; 4: noise-aware sizing, merged fruit, shrinkage, kg intervals, size classes;
+# 5: fruit verifier (p_fruit, n_fruits_expected, min_p_fruit)
 DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh as measured for apples
 
 
@@ -61,6 +63,7 @@ class CountOptions:
     orphan_fraction: float = 0.2  # more orphans nearby than this × n_fruits (and ≥ 3) → flagged
     low_confidence: float = 0.5
     uncertain_p: float = 0.8  # fruit whose tree assignment confidence is below this widen the count interval
+    min_p_fruit: float = DEFAULT_MIN_P  # apple instances the fruit verifier gives a lower p_fruit are not counted
     calibration_radius: float = 1.0  # m, hand-count position → nearest trunk
     seed: int = 0
     calibration: str | None = None  # hand-count CSV (hashed as an input, not an option)
@@ -85,7 +88,7 @@ class CountOptions:
                 f"(got --min-diameter {o.min_diameter}, --max-diameter {o.max_diameter})",
                 "apples are about 0.05–0.10 m",
             )
-        for name in ("low_point_fraction", "orphan_fraction", "low_confidence", "uncertain_p"):
+        for name in ("low_point_fraction", "orphan_fraction", "low_confidence", "uncertain_p", "min_p_fruit"):
             v = getattr(o, name)
             if not (math.isfinite(v) and 0 <= v <= 1):
                 raise InputError(f"--{name.replace('_', '-')} must be between 0 and 1 (got {v})")
@@ -585,8 +588,13 @@ def run_count(
         with run.timed("read"):
             pts = _read_labeled(labeled, opts)
             seg = read_segment_tables(seg_files)
+        with run.timed("verify"):  # p_fruit per apple instance; those below min_p_fruit leave pts
+            from .fruit_verify import verify_labeled
+
+            verified = verify_labeled(labeled, pts, opts.min_p_fruit, opts.chunk_points)
         with run.timed("count"):
             per_tree, fruits, summary, size_classes = count_trees(pts, opts, seg, cal_path)
+            verified.annotate(per_tree, fruits, summary)
         d = run.dir
         outs: dict[str, Path] = {}
         from .io import gis

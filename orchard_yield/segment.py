@@ -38,7 +38,8 @@ if TYPE_CHECKING:
     from .tiling import TileOptions
 
 STAGE = "segment"
-CODE_VERSION = "3"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure
+CODE_VERSION = "4"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
+# 4: fruit instances from sphere votes (postprocess.refine_fruit_instances)
 UNIT_FIELDS = ("point_index", "border_distance", "semantic", "confidence", "instance", "tree")
 PHASES = ("load", "voxelize", "network", "clustering", "stitching", "write")
 

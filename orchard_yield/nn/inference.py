@@ -12,8 +12,8 @@ import torch
 
 from ..errors import InputError
 from ..fsutil import atomic_path
-from ..labels import CLASS_NAMES, TRUNK
-from ..postprocess import cluster_instances
+from ..labels import APPLE, CLASS_NAMES, TRUNK
+from ..postprocess import cluster_instances, refine_fruit_instances
 from .config import ModelConfig
 from .model import HAPT3D
 from .preprocess import prepare_tile
@@ -166,6 +166,8 @@ def predict_tile(
         logits = out["semantic_logits"].float()
         if cfg.semantic_bias is not None:
             logits = logits + torch.tensor(cfg.semantic_bias, dtype=logits.dtype, device=logits.device)
+        if cfg.postprocess.apple_logit_offset:
+            logits[:, APPLE] += cfg.postprocess.apple_logit_offset
         prob = torch.softmax(logits, 1)
         conf, cls = prob[:, 1:].max(1)  # void is not a prediction
         sem_v = (cls + 1).to(torch.int32).cpu().numpy()
@@ -182,8 +184,9 @@ def predict_tile(
     t2 = time.perf_counter()
     vox_xyz = batch.positions.numpy().astype(np.float64) * batch.scale + batch.centre
     inst_v, tree_v, info = cluster_instances(sem_v, ie, te, vox_xyz, cfg.postprocess)
-    t3 = time.perf_counter()
     inv = batch.inverse.numpy()
+    inst_p = refine_fruit_instances(xyz_local, sem_v[inv], inst_v[inv], cfg.postprocess)
+    t3 = time.perf_counter()
     if timings is not None:
         timings.update(
             voxelize=t1 - t0, network=t2 - t1, clustering=t3 - t2, n_voxels=batch.n_voxels,
@@ -193,7 +196,7 @@ def predict_tile(
     return {
         "semantic": sem_v[inv],
         "confidence": conf_v[inv],
-        "instance": inst_v[inv],
+        "instance": inst_p,
         "tree": tree_v[inv],
         "tree_embed": te[inv],
         "inst_embed": ie[inv],
