@@ -173,10 +173,13 @@ def find_rows(
     centres = _profile_peaks(off, ws, sep)
     coefs = [np.array([c]) for c in centres]
     half = 0.5 * (row_spacing or (float(np.median(np.diff(centres))) if len(centres) > 1 else 4.0))
-    for _ in range(2):  # assign → fit curves → reassign
+    def nearest_curve(coefs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         res = np.stack([np.abs(off - np.polynomial.polynomial.polyval(s, c)) for c in coefs], axis=1)
         k = np.argmin(res, axis=1)
-        near = res[np.arange(len(s)), k] <= max(half, 0.75)
+        return k, res[np.arange(len(s)), k] <= max(half, 0.75)
+
+    for _ in range(2):  # assign → fit curves → reassign
+        k, near = nearest_curve(coefs)
         new = []
         for r in range(len(coefs)):
             m = near & (k == r)
@@ -187,9 +190,7 @@ def find_rows(
             degree = int(min(max_degree, length // 15.0))  # a straight line below 15 m of row
             new.append(_fit_offset(s[m], off[m], ws[m], degree))
         coefs = new
-    res = np.stack([np.abs(off - np.polynomial.polynomial.polyval(s, c)) for c in coefs], axis=1)
-    k = np.argmin(res, axis=1)
-    near = res[np.arange(len(s)), k] <= max(half, 0.75)
+    k, near = nearest_curve(coefs)
     lines = []
     for r in range(len(coefs)):
         m = near & (k == r)

@@ -27,6 +27,7 @@ from .scene import (
     _leaves,
     _MeshBuilder,
     ground_height,
+    lateral,
     tube,
 )  # fmt: skip
 
@@ -121,18 +122,13 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, d: Drawer, tree: Tree, for
         droop = rng.uniform(0.0, 0.25, n) * length
         rise = rng.uniform(0.0, 0.3, n) * length
         origins = _axis_at(ax, ts)
-        for i in range(n):
-            dv = np.array([np.cos(az[i]), np.sin(az[i]), 0.0])
-            lp = origins[i][None] + tt[:, None] * length[i] * dv[None]
-            lp[:, 2] += rise[i] * np.sin(np.pi * tt * 0.6) - droop[i] * tt**2
-            if half_thick is not None:  # hedge pruning: nothing beyond the wall's depth
+        def prune(lp: np.ndarray) -> None:  # hedge pruning: nothing beyond the wall's depth
+            if half_thick is not None:
                 lp[:, 1] = np.clip(lp[:, 1], base[1] - half_thick, base[1] + half_thick)
-            lr = np.maximum(0.003, 0.012 * (1 - 0.8 * tt)) * rng.uniform(0.7, 1.3)
-            v, t = tube(lp, lr, sides=5, cap=False)
-            mb.add(v, t, wood, CANOPY, 0, 0, MAT_BARK)
-            lat_samples.append(lp)
-            nc = max(2, int(length[i] / 0.06))
-            leaf_centres.append(lp[np.linspace(1, m - 1, nc).astype(int)] + rng.normal(0, 0.03, (nc, 3)))
+
+        for i in range(n):
+            lateral(mb, rng, origins[i], az[i], length[i], rise[i], droop[i], tt, wood, lat_samples, leaf_centres,
+                    prune)  # fmt: skip
         top = _axis_at(ax, np.linspace(0.75, 1.0, 5))
         leaf_centres.append(top + rng.normal(0, 0.05, top.shape))
         spurs = _axis_at(ax, np.linspace(t0, 1.0, max(2, int(ax_len * (1 - t0) / 0.1))))

@@ -279,16 +279,8 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, tree: Tree, cult: dict, in
     m = 6
     tt = np.linspace(0, 1, m)
     for i in range(nlat):
-        origin = leader_at(zrel[i : i + 1])[0]
-        d = np.array([np.cos(az[i]), np.sin(az[i]), 0.0])
-        lp = origin[None] + tt[:, None] * length[i] * d[None]
-        lp[:, 2] += rise[i] * np.sin(np.pi * tt * 0.6) - droop[i] * tt**2
-        lr = np.maximum(0.003, 0.012 * (1 - 0.8 * tt)) * rng.uniform(0.7, 1.3)
-        v, t = tube(lp, lr, sides=5, cap=False)
-        mb.add(v, t, wood, CANOPY, 0, 0, MAT_BARK)
-        lateral_samples.append(lp)
-        nc = max(2, int(length[i] / 0.06))
-        leaf_centres.append(lp[np.linspace(1, m - 1, nc).astype(int)] + rng.normal(0, 0.03, (nc, 3)))
+        lateral(mb, rng, leader_at(zrel[i : i + 1])[0], az[i], length[i], rise[i], droop[i], tt, wood,
+                lateral_samples, leaf_centres)  # fmt: skip
     # leaf clusters around the leader top as well
     top = leader_at(np.linspace(0.75, 1.0, 5))
     leaf_centres.append(top + rng.normal(0, 0.05, top.shape))
@@ -338,6 +330,23 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, tree: Tree, cult: dict, in
         apples_out.append((inst, tree.tree_id, c[0], c[1], c[2], r))
         tree.apples.append(inst)
     return inst_next
+
+
+def lateral(mb: _MeshBuilder, rng: np.random.Generator, origin: np.ndarray, az: float, length: float, rise: float,
+            droop: float, tt: np.ndarray, wood, samples: list, leaf_centres: list, clip=None) -> None:  # fmt: skip
+    """One lateral branch: a thin drooping tube from ``origin`` at azimuth ``az``, its axis appended to
+    ``samples`` and leaf-cluster centres along it to ``leaf_centres`` (``clip(lp)`` may bound the axis)."""
+    d = np.array([np.cos(az), np.sin(az), 0.0])
+    lp = origin[None] + tt[:, None] * length * d[None]
+    lp[:, 2] += rise * np.sin(np.pi * tt * 0.6) - droop * tt**2
+    if clip is not None:
+        clip(lp)
+    lr = np.maximum(0.003, 0.012 * (1 - 0.8 * tt)) * rng.uniform(0.7, 1.3)
+    v, t = tube(lp, lr, sides=5, cap=False)
+    mb.add(v, t, wood, CANOPY, 0, 0, MAT_BARK)
+    samples.append(lp)
+    nc = max(2, int(length / 0.06))
+    leaf_centres.append(lp[np.linspace(1, len(tt) - 1, nc).astype(int)] + rng.normal(0, 0.03, (nc, 3)))
 
 
 def _leaves(mb: _MeshBuilder, rng: np.random.Generator, centres: np.ndarray, cult: dict, density: float) -> None:
