@@ -337,6 +337,13 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
         pt = latest[b].data["trees"]
         if len(pt):
             ox, oy = math.floor(pt["x"].min() / 10) * 10, math.floor(pt["y"].min() / 10) * 10
+            for k, (_, g) in enumerate(pt[pt["row"] > 0].groupby("row", sort=True)):  # the rows found, through their trees
+                if len(g) >= 2:
+                    xy = g[["x", "y"]].to_numpy(float)
+                    u = np.linalg.svd(xy - xy.mean(0), full_matrices=False)[2][0]
+                    xy = xy[np.argsort(xy @ u, kind="stable")]
+                    ax.plot(xy[:, 0] - ox, xy[:, 1] - oy, color="#7a9a5a", lw=1.0, zorder=0,
+                            label="rows" if k == 0 else None)  # fmt: skip
             sc = ax.scatter(pt["x"] - ox, pt["y"] - oy, c=pt["n_fruits"], cmap="YlOrRd", s=70, edgecolors="#333",
                             linewidths=0.5, vmin=0)  # fmt: skip
             flagged = pt[pt[[c for c in pt.columns if c.startswith("flag_")]].any(axis=1)]
@@ -345,7 +352,7 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
             fig.colorbar(sc, ax=ax, label="fruits per tree")
             ax.set_xlabel(f"x − {ox:.0f} (m)")
             ax.set_ylabel(f"y − {oy:.0f} (m)")
-            if len(flagged):
+            if len(flagged) or pt["row"].gt(0).any():
                 ax.legend(loc="best", fontsize=8)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(f"Block {b}, {latest[b].date}")
@@ -482,8 +489,9 @@ def render_html(entries: list[Entry], title: str) -> str:
     # map
     parts.append("<h2>Map of trees</h2>")
     parts.append(
-        '<p class="note">Trunk positions coloured by detected fruit count; blue rings: trees with a quality '
-        "flag. Axes in metres from the rounded block corner (absolute coordinates in the tables).</p>"
+        '<p class="note">Tree positions coloured by detected fruit count, the rows found drawn through their '
+        "trees; blue rings: trees with a quality flag. Axes in metres from the rounded block corner (absolute "
+        "coordinates in the tables).</p>"
     )
     parts.append(_img("map", plots["map"], "map of trees coloured by fruit count"))
     # sizes

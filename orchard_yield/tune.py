@@ -52,7 +52,8 @@ class TuneResult:
     tree_offset_scale: float
     sweep: list[dict] = field(default_factory=list)  # {"step", "value", "score", ...}
     before: dict = field(default_factory=dict)  # metrics (percent) of the input model
-    after: dict = field(default_factory=dict)
+    after: dict = field(default_factory=dict)  # the written file through predict_tile
+    after_sweep: dict = field(default_factory=dict)  # the sweep's own estimate (voxel clustering)
     recalibrated: dict = field(default_factory=dict)  # after the BatchNorm recalibration, before the sweep
 
 
@@ -80,6 +81,20 @@ def _prepare(model, cfg, tiles, device) -> list[_Tile]:
             ))  # fmt: skip
             b.advance()
     return cache
+
+
+def _inference_metrics(model, cfg, tiles: list, device: str) -> dict:
+    from .hops import read_tile
+    from .metrics import PanopticEvaluator
+    from .nn.inference import predict_tile
+
+    ev = PanopticEvaluator()
+    for _, p in tiles:  # (sensor, path)
+        gt = read_tile(p)
+        f = gt.fields
+        pr = predict_tile(model, cfg, gt.xyz, gt.colors, device)
+        ev.add(f["semantic"], f["instance"], f["tree"], pr["semantic"], pr["instance"], pr["tree"])
+    return _metrics_pct(ev.result())
 
 
 def _semantic(t: _Tile, bias: np.ndarray) -> np.ndarray:
@@ -240,12 +255,15 @@ def tune_model(
                                    "tree_offset_scale": res.tree_offset_scale})  # fmt: skip
     bias = tuple(float(x) for x in -res.tau * logw) if res.tau else None
     new_cfg = cfg.model_copy(update={"semantic_bias": bias, "postprocess": new_pp})
+    # the sweep scores the network's own voxel clustering; the file is scored as it is used, through
+    # predict_tile (apple logit offset and point-level fruit instances included)
+    res.after_sweep, res.after = res.after, _inference_metrics(model, new_cfg, tiles, device)
     extra = dict(meta["extra"])
     extra["tuned"] = {"from": src.name, "split": split, "tiles": len(cache), "tau": res.tau,
                       "inst_offset_scale": res.inst_offset_scale, "trunk_offset_scale": res.trunk_offset_scale,
                       "tree_offset_scale": res.tree_offset_scale,
                       "bn_tiles": len(bn_paths), "sweep": res.sweep, "before": res.before,
-                      "recalibrated": res.recalibrated, "after": res.after}  # fmt: skip
+                      "recalibrated": res.recalibrated, "after_sweep": res.after_sweep, "after": res.after}  # fmt: skip
     save_model(out, model, new_cfg, extra=extra)
     if bn_paths:
         info(f"BatchNorm statistics from {len(bn_paths)} training tiles: mIoU {res.before['miou']:.1f} → "

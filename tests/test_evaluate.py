@@ -199,10 +199,13 @@ def test_cli_through_stages_on_a_tiny_synth_split(tmp_path):
     assert "fruit P / R / F1" in res.output
     js = json.loads((out / "evaluation_stages.json").read_text())
     s = js["per_sensor"]["TLS"]
-    counted = sum(len(pd.read_parquet(p)) for p in sorted((out / "stages" / "TLS").glob("*/count/fruits.parquet")))
+    fruit_tables = [pd.read_parquet(p) for p in sorted((out / "stages" / "TLS").glob("*/count/fruits.parquet"))]
+    counted = sum(len(t) for t in fruit_tables)  # instances
+    counted_k = sum(int(t["fruit_count_k"].sum()) for t in fruit_tables)  # fruits: a merged instance counts k
     truth = sum(int(pd.read_csv(p)["apples_visible"].sum()) for p in (tmp_path / "d" / "test" / "TLS").glob("*.csv"))
     f = s["fruits"]  # a counted fruit matching a true apple of < 5 points is neither right nor wrong
-    assert s["clouds"] == 2 and f["fruits_predicted"] + f["ignored_predictions"] == counted == s["trees"]["fruits_predicted"]
+    assert s["clouds"] == 2 and f["fruits_predicted"] + f["ignored_predictions"] == counted
+    assert counted_k == s["trees"]["fruits_predicted"]
     assert f["fruits_true"] == truth == s["trees"]["fruits_observable"]
     assert f["tp"] + f["false"] == f["fruits_predicted"] and f["tp"] + f["missed"] == f["fruits_true"]
     assert sum(f["false_by_cause"].values()) == f["false"] and sum(f["missed_by_cause"].values()) == f["missed"]
