@@ -32,7 +32,7 @@ SOURCES = ("trunk", "trunks_merged", "spacing", "canopy", "map")
 MERGE_FRACTION = 0.6  # trunk candidates closer than this × spacing are one tree
 DENSITY_BIN = 0.1  # m, along-row canopy profile bin
 DEFAULT_SPACING = 1.0  # m, only when nothing tells the spacing (one tree, no periodicity)
-VEG_VOXEL = 0.1  # m, canopy positions are counted per voxel of this edge (bounded memory, density kept)
+VEG_VOXEL = 0.05  # m, canopy positions are counted per voxel of this edge (bounded memory, density kept)
 
 
 @dataclass
@@ -452,7 +452,8 @@ def _reconcile_spacing(gaps, per_row, vs, veg_top, model) -> tuple[float | None,
     the trunks are few (fewer than 0.6 strong trunks per crown top: nadir views hide trunks, so their
     gaps are multiples of the spacing), else the trunks."""
     tg = np.concatenate(gaps) if gaps else np.zeros(0)
-    s_trunk = (comb_spacing(tg) or spacing_from_gaps(tg)) if len(tg) else None
+    s_comb = comb_spacing(tg) if len(tg) else None
+    s_trunk = s_comb or (spacing_from_gaps(tg) if len(tg) else None)
     n_tops, top_g = 0, []
     if veg_top is not None:
         for ri in range(len(model.rows)):
@@ -465,6 +466,10 @@ def _reconcile_spacing(gaps, per_row, vs, veg_top, model) -> tuple[float | None,
     n_trunks = sum(len(g) + 1 for g in gaps)
     if s_top is not None and (s_trunk is None or n_trunks < 0.6 * n_tops):
         return s_top, "crown tops"
+    if s_top is None and s_comb is None and len(cg):  # neither is regular alone: what explains most of both
+        s_both = comb_spacing(np.r_[tg, cg], min_fit=0.6)
+        if s_both is not None:
+            return s_both, "trunk gaps and crown tops"
     if s_top is not None and s_trunk is not None:
         r = s_trunk / s_top
         both = np.r_[tg, cg]

@@ -238,18 +238,21 @@ def _validate_stage_options(spec: PipelineSpec, path: Path | None) -> None:
 
 # ============================================================================ running
 def input_kind(path: Path) -> str:
-    """'images' for a folder of photos, 'cloud' for a point-cloud file."""
+    """'images' for a folder of photos or a video file (frames for `reconstruct`), 'cloud' for a point-cloud file."""
     from .io import SUPPORTED
+    from .reconstruct.video import is_video
 
     if not path.exists():
         raise InputError(f"input {path} does not exist", "pass a folder of images or a .ply/.las/.laz cloud")
+    if is_video(path):
+        return "images"
     if path.is_dir():
         if not any(p.suffix.lower() in IMAGE_SUFFIXES for p in path.iterdir()):
             raise InputError(f"{path} is a folder without images (.jpg/.png/.tif)", "pass a folder of photos")
         return "images"
     if path.suffix.lower() in SUPPORTED:
         return "cloud"
-    raise InputError(f"input {path} is neither a folder of images nor a .ply/.las/.laz cloud")
+    raise InputError(f"input {path} is neither a folder of images, a video nor a .ply/.las/.laz cloud")
 
 
 @dataclass

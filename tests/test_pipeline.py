@@ -150,3 +150,15 @@ def test_dask_local_cluster_gives_identical_bytes(setup, tmp_path):
     assert r.returncode == 0, r.stderr
     assert _bytes(ws, ("segment",)) == _bytes(ref, ("segment",))
     assert json.loads((ws / "segment" / "manifest.json").read_text())["counts"]["tiles"] >= 2
+
+
+def test_a_video_file_is_an_image_input(tmp_path):
+    """`run FLIGHT.mp4` starts with reconstruct (frames extracted there), like a folder of photos."""
+    from orchard_yield.errors import InputError
+    from orchard_yield.pipeline import input_kind
+
+    (tmp_path / "flight.MP4").write_bytes(b"\0")
+    assert input_kind(tmp_path / "flight.MP4") == "images"
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(InputError, match="neither a folder of images, a video nor"):
+        input_kind(tmp_path / "notes.txt")
