@@ -189,7 +189,7 @@ def _tile_options(d: dict[str, Any]):
 def _reconstruct_options(d: dict[str, Any]):
     from .reconstruct.stage import ReconstructOptions
 
-    return ReconstructOptions.from_config(**d)  # configs/stages/reconstruct.yaml, then the pipeline's keys
+    return ReconstructOptions.from_config(**d)  # orchard_yield/configs/reconstruct.yaml, then the pipeline's keys
 
 
 def _segment_options(d: dict[str, Any]):

@@ -20,7 +20,7 @@ from .images import GPS_SIDECAR, PhotoSet, scan_photos
 
 STAGE = "reconstruct"
 CODE_VERSION = "2"  # 2: CRS in report.json, cloud.ply and cloud.laz; GPS trust; video input
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "stages" / "reconstruct.yaml"
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "reconstruct.yaml"  # packaged: a wheel has the same defaults
 
 # parameters per COLMAP camera model (the ones worth offering)
 CAMERA_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8,
@@ -31,7 +31,7 @@ _RUNTIME = {"threads", "step_timeout_s"}
 
 
 class ReconstructOptions(BaseModel):
-    """Resolved options of the reconstruct stage (defaults: configs/stages/reconstruct.yaml)."""
+    """Resolved options of the reconstruct stage (defaults: orchard_yield/configs/reconstruct.yaml)."""
 
     model_config = ConfigDict(extra="forbid")
 
