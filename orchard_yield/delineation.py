@@ -265,6 +265,21 @@ def fits_comb(pos: np.ndarray, w: np.ndarray, spacing: float) -> np.ndarray:
     return keep
 
 
+def on_local_comb(pos: np.ndarray, spacing: float, reach: float = 3.5, tol: float = 0.3) -> np.ndarray:
+    """Candidates whose distances to their neighbours (within ``reach`` spacings, at least three of them)
+    are mostly not whole multiples of the spacing (median residual > ``tol`` spacing) stand between two
+    trees: a trellis pole or a branch labelled trunk, however many points it has."""
+    keep = np.ones(len(pos), bool)
+    for i in range(len(pos)):
+        d = np.abs(pos - pos[i])
+        nb = (d > 0.3 * spacing) & (d <= reach * spacing)
+        if nb.sum() < 3:
+            continue
+        r = np.abs(d[nb] - np.maximum(1, np.round(d[nb] / spacing)) * spacing)
+        keep[i] = float(np.median(r)) <= tol * spacing
+    return keep
+
+
 def row_tree_positions(
     trunk_s: np.ndarray, trunk_w: np.ndarray, veg_s: np.ndarray, veg_w: np.ndarray, spacing: float,
     s_lo: float, s_hi: float, tops: np.ndarray | None = None,
@@ -278,7 +293,7 @@ def row_tree_positions(
     hi = max(s_hi, float(trunk_s.max(initial=s_hi))) + spacing
     prof, p0 = _profile(veg_s, veg_w, lo, hi)
     pos, wt, cnt = merge_candidates(trunk_s, trunk_w, spacing)
-    keep = fits_comb(pos, wt, spacing)
+    keep = fits_comb(pos, wt, spacing) & on_local_comb(pos, spacing)
     pos, wt, cnt = pos[keep], wt[keep], cnt[keep]
     src = np.where(cnt > 1, "trunks_merged", "trunk").astype(object)
     if len(pos) == 0 and tops is not None and len(tops) >= 2:  # no trunk: the crowns' tops
