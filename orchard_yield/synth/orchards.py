@@ -19,13 +19,13 @@ from .scene import (
     _SPHERE_V,
     MAT_APPLE,
     MAT_BARK,
-    MAT_POLE,
     Scene,
     Tree,
     _grass_tufts,
     _ground,
     _leaves,
     _MeshBuilder,
+    _trellis,
     ground_height,
     lateral,
     tube,
@@ -180,27 +180,6 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, d: Drawer, tree: Tree, for
     return inst_next
 
 
-def _trellis(mb: _MeshBuilder, rng: np.random.Generator, g: dict, pole_xs: np.ndarray, x0: float, x1: float,
-             wire_zs: np.ndarray, top_h: float, r: float) -> None:
-    concrete = rng.uniform() < 0.5
-    col = (np.array([0.62, 0.62, 0.60]) if concrete else np.array([0.45, 0.33, 0.22])) * rng.uniform(0.85, 1.1)
-    for px in pole_xs:
-        py = rng.normal(0, 0.03)
-        gz = float(ground_height(g, np.array([px]), np.array([py]))[0])
-        lean = rng.normal(0, 0.03, 2)
-        s = np.linspace(0, 1, 4)
-        pts = np.column_stack([px + lean[0] * s, py + lean[1] * s, gz - 0.1 + (top_h + 0.1) * s])
-        v, t = tube(pts, np.full(4, r), sides=4 if concrete else 8)
-        mb.add(v, t, col, POLE, 0, 0, MAT_POLE)
-    xs = np.linspace(x0, x1, 24)
-    for wz in wire_zs:
-        gz = ground_height(g, xs, np.zeros_like(xs))
-        sag = 0.03 * np.sin(np.pi * (xs - x0) / max(x1 - x0, 1e-3))
-        pts = np.column_stack([xs, np.full_like(xs, 0.02 + rng.normal(0, 0.01)), gz + wz - sag])
-        v, t = tube(pts, np.full(len(xs), 0.0025), sides=4, cap=False)
-        mb.add(v, t, np.array([0.55, 0.56, 0.58]), POLE, 0, 0, MAT_POLE)
-
-
 def _hail_net(mb: _MeshBuilder, rng: np.random.Generator, g: dict, x0, x1, ymax, ridge_h: float, sag: float,
               cover: float, row_spacing: float) -> None:
     """A draped net over the rows (ridge over each row, lowest mid-alley) as 3 cm cells, of which the
@@ -307,7 +286,7 @@ def build_random_scene(ss: np.random.SeedSequence, ranges: dict, context_rows: i
         bz = float(np.mean([tr.base[2] for tr in trees]))
         if net:  # a net stands above the trees: its poles reach over the crowns
             pole_h = max(pole_h, top - bz + 0.1)
-        _trellis(mb, rng, g, pole_xs, wx0, wx1, wire_zs, pole_h, float(d.uniform("structure.pole_radius")))
+        _trellis(mb, rng, g, pole_xs, wx0, wx1, wire_zs, pole_h, float(d.uniform("structure.pole_radius")))  # scene's
         if net:
             ridge = pole_h + float(d.uniform("structure.net_height"))
             sag = min(1.0, max(0.2, ridge - 2.2))  # lowest mid-alley, above the alley's traffic

@@ -375,13 +375,16 @@ def _leaves(mb: _MeshBuilder, rng: np.random.Generator, centres: np.ndarray, cul
 
 
 # ----------------------------------------------------------------------------- trellis
-def _trellis(mb: _MeshBuilder, rng: np.random.Generator, g: dict, pole_xs: list[float], x0: float, x1: float,
-             wire_zs: np.ndarray) -> None:
+def _trellis(mb: _MeshBuilder, rng: np.random.Generator, g: dict, pole_xs, x0: float, x1: float,
+             wire_zs: np.ndarray, top_h: float | None = None, r: float | None = None) -> None:
+    """Poles (height ``top_h``, radius ``r``: drawn here when not given) and wires along the row."""
     concrete = rng.uniform() < 0.5
     col = np.array([0.62, 0.62, 0.60]) if concrete else np.array([0.45, 0.33, 0.22])
     col = col * rng.uniform(0.85, 1.1)
-    r = rng.uniform(0.04, 0.06)
-    top_h = rng.uniform(3.0, 3.6)
+    if r is None:  # drawn in this order: the default scenes keep their bytes
+        r = rng.uniform(0.04, 0.06)
+    if top_h is None:
+        top_h = rng.uniform(3.0, 3.6)
     for px in pole_xs:
         py = rng.normal(0, 0.03)
         gz = float(ground_height(g, np.array([px]), np.array([py]))[0])
