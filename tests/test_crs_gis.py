@@ -185,3 +185,14 @@ def test_not_metric_reconstruction_is_said_by_count(counted):
     assert s["metric"] is False and s["metric_note"] == "test: NOT metric"
     s = json.loads((counted["utm"] / "count" / "summary.json").read_text())
     assert s["metric"] is True and s["metric_note"] is None
+
+
+def test_enu_crs_from_numpy_scalars():
+    """GPS origins come as numpy scalars (a median of the photos' positions): the CRS must still build
+    (`make demo` stopped with "Invalid projection: +lat_0=np.float64(...)")."""
+    import numpy as np
+
+    from orchard_yield.io.crs import enu
+
+    rec = enu(np.float64(50.619000257), np.float64(6.991952631), np.float64(160.0))
+    assert "50.6190003" in rec["name"] and rec.get("wkt")

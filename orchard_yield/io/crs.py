@@ -137,6 +137,7 @@ def enu(lat: float, lon: float, alt: float) -> dict[str, Any]:
     projection on WGS 84 (EPSG method 9840) gives the tangent plane's east/north of points on the
     ellipsoid; ENU east/north of a point at ellipsoidal height h are larger by h/R (measured: 0.9 mm at
     55 m from an origin 100 m up; 3 cm at 200 m for an orchard 1000 m up); z is metres up from ``alt``."""
+    lat, lon, alt = float(lat), float(lon), float(alt)  # numpy scalars' repr is "np.float64(...)"
     crs = _pyproj().CRS.from_proj4(f"+proj=ortho +lat_0={lat!r} +lon_0={lon!r} +x_0=0 +y_0=0 +ellps=WGS84 "
                                    "+units=m +no_defs +type=crs")  # fmt: skip
     rec = record(crs, f"reconstruct: GPS → local ENU at {lat:.7f}, {lon:.7f}, {alt:.2f} m")
