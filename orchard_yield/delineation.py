@@ -5,17 +5,21 @@ CPU-trained model reaches PQ_T 14–49). An orchard is regular, and growers rely
 
 1. **Rows** (:mod:`orchard_yield.rows`) from all tree matter (canopy, fruit, trunk positions).
 2. **Tree positions** along each row from the trunk instances, checked against the in-row spacing
-   (block-wide, estimated from trunk gaps or the canopy's periodicity unless ``tree_spacing`` is
-   given): trunk fragments closer than 0.6 spacing are one tree (a trunk split in two, a pole beside
-   a trunk); a gap of k spacings with tree matter in it gets k−1 trees (hidden trunks); the row's
-   ends are extended by the spacing while tree matter continues; a row without any trunk (nadir
-   UAV) takes the peaks of its canopy density at the spacing. A grower's tree map replaces all of
-   this: its positions and IDs are the trees.
+   (block-wide unless ``tree_spacing`` is given: a comb search over the trunk gaps and the crown tops'
+   gaps, the largest spacing of which they are whole multiples, reconciled between the two —
+   :func:`comb_spacing`, :func:`_reconcile_spacing`): trunk fragments closer than 0.6 spacing are one
+   tree (a trunk split in two); candidates off the comb of their neighbours (a pole or branch
+   between two trees) are dropped; a gap of k spacings with tree matter in it gets k−1 trees (hidden
+   trunks); the row's ends are extended by the spacing while tree matter continues; trees no trunk
+   shows move to a nearby crown top (:func:`crown_tops`, the peaks of the row's height profile); a
+   row whose trunks are few against regular crown tops (nadir UAV) takes the tops. A grower's tree
+   map replaces all of this: its positions and IDs are the trees.
 3. **Assignment**: every fruit, trunk and canopy position goes to the nearest row (within
-   ``max_across`` of its curve) and, inside the row, to the tree whose along-row cell holds it (cell
-   borders halfway between neighbouring trees; the row's end trees reach one spacing beyond).
-   Its confidence falls to 0.5 at a cell border: ``p = 1 − ½·exp(−b / (0.1·spacing))`` for a
-   border distance b. Counts get an interval from the fruits near borders.
+   ``max_across`` of its curve) and, inside the row, to the nearest tree in (along, across)
+   coordinates (the row's end trees reach one spacing beyond). Its confidence falls to 0.5 at a cell
+   border: ``p = 1 − ½·exp(−b / (0.1·spacing))`` for a border distance b; the network's tree
+   clusters vote for fruit near borders (:func:`vote`). Counts get an interval from the fruits near
+   borders. docs/trees.md describes the method for users.
 
 Everything here is in local metres (the caller subtracts its offset); tables carry absolute XY."""
 
@@ -119,12 +123,6 @@ class Delineation:
         cols = ["row", "trees", "direction_x", "direction_y", "x", "y", "s_min", "s_max", "length_m",
                 "tree_spacing_m", "c0", "c1", "c2", "c3", "frame_x", "frame_y"]  # fmt: skip
         return trees, pd.DataFrame(recs, columns=cols)
-
-    def row_polyline(self, row: int, step: float = 0.5) -> np.ndarray:
-        """Absolute XY vertices along row ``row``'s curve (for maps and GIS lines)."""
-        line = next(rl for rl in self.rows.rows if rl.row == row)
-        n = max(2, int(np.ceil((line.s_max - line.s_min) / step)) + 1)
-        return line.xy_at(np.linspace(line.s_min, line.s_max, n)) + self.frame
 
 
 def from_tables(trees, rows, tree_spacing: float, max_across: float) -> Delineation:
