@@ -502,7 +502,8 @@ def run_segment(
         phase["stitching"] += time.perf_counter() - t0
         run.timings["stitching"] = time.perf_counter() - t0
         with run.timed("delineate"):
-            trees = _delineate(run, out, xyz_mm, n_points, opts, tree_map)
+            trees = write_delineation(run.dir, out["semantic"], out["instance"], out["tree"], xyz_mm, n_points, opts,
+                                      tree_map)  # fmt: skip
         with run.timed("write"):
             t0 = time.perf_counter()
             outputs = _write_outputs(run.dir, n_points, out, xyz_mm, rgb_mm, opts, cloud_info.get("crs"),
@@ -525,11 +526,6 @@ def run_segment(
         return outputs
 
     return run_stage(ws, STAGE, inputs, key_opts, body, CODE_VERSION, force=force, dry_run=dry_run)
-
-
-def _delineate(run: StageRun, out: dict[str, np.ndarray], xyz_mm: np.ndarray, n: int, opts: SegmentOptions,
-               tree_map) -> Any:  # fmt: skip
-    return write_delineation(run.dir, out["semantic"], out["instance"], out["tree"], xyz_mm, n, opts, tree_map)
 
 
 def write_delineation(d: Path, semantic, instance, tree_out, xyz, n: int, opts: SegmentOptions | None = None,
