@@ -1,11 +1,14 @@
 # Issue 16, default (colour) model on randomised orchards (docs/synth.md): the shipped recipe
 # (default_cpu.yaml: quarter width, k=3 stem, 2 cm voxels, var_tree 0.02) trained on
 # `synth --random` tiles at the density the model is applied to (150 k points instead of 40 k
-# subsamples), longer (60 epochs) and resumable (`train --resume`). Written by
-# scripts/build_models.sh, which also generates the data; not yet trained (CPU budget).
+# subsamples), resumable (`train --resume`). It starts from the shipped model's weights
+# (`init: default`, itself rebuilt by `scripts/build_models.sh shipped`) with the fine-tuning
+# learning rate, so that the CPU budget goes into adapting to the wider orchards rather than
+# relearning the classes. Run by scripts/build_models.sh, which also generates the data.
 #   orchard-yield train --data $ROOT/random --config configs/train/random_cpu.yaml --out $RUNS/random
 seed: 0
-epochs: 60
+init: default
+epochs: 12
 threads: 2
 device: auto
 validate_every: 2
@@ -19,7 +22,7 @@ model:
   var_inst: 0.0002
   var_trunk: 0.01
 optimizer:
-  lr: 0.005
+  lr: 0.002
   weight_decay: 0.01
 scheduler:
   gamma: 0.95
