@@ -27,7 +27,7 @@ def main() -> None:
 
     import torch
 
-    from orchard_yield.metrics import PanopticEvaluator
+    from orchard_yield.training.metrics import PanopticEvaluator
     from orchard_yield.nn.inference import default_model_path, load_model, predict_tile
     from orchard_yield.synth import generate_tile
 

@@ -3,7 +3,7 @@ the wrapper's overhead against calling pycolmap directly, and the CPU densifier 
 
     .venv/bin/python benchmarks/bench_reconstruct.py --sizes 20 40 --width 400 --threads 2
 
-Views come from orchard_yield.reconstruct.testscene (ray-cast textured scene, exact cameras), so
+Views come from reconstruct_scene (ray-cast textured scene, exact cameras), so
 accuracy is the camera-centre error after a similarity fit, relative to the 16 m scene extent."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 
 
 def _centre_error(rec, truth: dict) -> tuple[float, float]:
-    from orchard_yield.reconstruct.testscene import umeyama
+    from reconstruct_scene import umeyama
 
     est = {rec.images[i].name: np.asarray(rec.images[i].projection_center()) for i in rec.reg_image_ids()}
     names = [n for n in truth["centres"] if n in est]
@@ -69,7 +69,7 @@ def direct(images: Path, work: Path, threads: int, max_features: int, truth: dic
 
 
 def wrapped(images: Path, ws: Path, threads: int, max_features: int, dense: bool, dense_size: int) -> tuple[dict, float]:
-    from orchard_yield.reconstruct import ReconstructOptions, run_reconstruct
+    from orchard_yield.photogrammetry import ReconstructOptions, run_reconstruct
 
     opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, dense=dense,
                                           dense_max_image_size=dense_size)  # fmt: skip
@@ -86,8 +86,8 @@ def orchard(root: Path, kind: str, n: int, width: int, trees: int, threads: int,
     import pycolmap
 
     from orchard_yield.io import read_cloud
-    from orchard_yield.reconstruct import ReconstructOptions, run_reconstruct
-    from orchard_yield.reconstruct.testscene import umeyama
+    from orchard_yield.photogrammetry import ReconstructOptions, run_reconstruct
+    from reconstruct_scene import umeyama
     from orchard_yield.synth.images import render_views as synth_views
     from orchard_yield.synth.scene import build_scene
 
@@ -160,7 +160,7 @@ def main() -> None:
     import os
 
     os.environ.setdefault("ORCHARD_YIELD_QUIET", "1")
-    from orchard_yield.reconstruct.testscene import evaluate, render_views
+    from reconstruct_scene import evaluate, render_views
 
     root = a.out or Path(tempfile.mkdtemp(prefix="bench_rc_"))
     if a.orchard:

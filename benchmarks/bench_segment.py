@@ -129,11 +129,11 @@ def oracle(xyz_local, rgb, ground_z=None):
 
 
 def bench_one(n: int, predictor: str, model_path: Path | None, device: str, tmp: Path) -> dict:
-    from orchard_yield.fsutil import load_npz, save_npz
+    from orchard_yield.runtime.files import load_npz, save_npz
     from orchard_yield.io import write_cloud
-    from orchard_yield.segment import SegmentOptions, _write_outputs
-    from orchard_yield.stitch import TilePos, compact_labels, stitch
-    from orchard_yield.tiling import TileOptions, load_tile, run_tile
+    from orchard_yield.stages.segment import SegmentOptions, _write_outputs
+    from orchard_yield.geometry.stitch import TilePos, compact_labels, stitch
+    from orchard_yield.stages.tile import TileOptions, load_tile, run_tile
 
     cloud = orchard(n, encode=predictor == "oracle")
     n = len(cloud)
@@ -153,7 +153,7 @@ def bench_one(n: int, predictor: str, model_path: Path | None, device: str, tmp:
 
         from orchard_yield.nn.inference import load_model
         from orchard_yield.nn.preprocess import prepare_tile
-        from orchard_yield.postprocess import cluster_instances
+        from orchard_yield.nn.postprocess import cluster_instances
 
         net = load_model(model_path, device)
     rss = RssSampler()

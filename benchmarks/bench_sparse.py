@@ -213,7 +213,7 @@ def bench_hdbscan(rows: list) -> None:
     rng = np.random.default_rng(0)
     centres = rng.uniform(0, 1, (150, 3))
     x = np.concatenate([c + rng.normal(0, 0.004, (60, 3)) for c in centres] + [rng.uniform(0, 1, (3000, 3))])
-    from orchard_yield.postprocess import hdbscan_labels
+    from orchard_yield.nn.postprocess import hdbscan_labels
 
     t = time.perf_counter()
     import hdbscan  # noqa: F401

@@ -39,8 +39,8 @@ def main() -> None:
     import open3d as o3d
 
     from orchard_yield.io import read_cloud, write_cloud
-    from orchard_yield.tiling import TileOptions, run_tile
-    from orchard_yield.voxel import voxelize
+    from orchard_yield.stages.tile import TileOptions, run_tile
+    from orchard_yield.geometry.voxel import voxelize
 
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_tile_"))

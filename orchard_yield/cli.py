@@ -37,7 +37,7 @@ def _fail(message: str, code: int) -> None:
 
 def run_cli(fn, *args, **kwargs):
     """Call a library function and turn our errors into one line and an exit code."""
-    from .errors import OrchardError
+    from orchard_yield.errors import OrchardError
 
     try:
         return fn(*args, **kwargs)
@@ -79,7 +79,7 @@ def _main(
 @app.command()
 def version() -> None:
     """Print the version."""
-    from . import __version__
+    from orchard_yield import __version__
 
     typer.echo(__version__)
 
@@ -99,7 +99,7 @@ def tile(
     dry_run: DryRun = False,
 ) -> None:
     """Split a big cloud into overlapping tiles and voxelize each."""
-    from .tiling import TileOptions, run_tile
+    from orchard_yield.stages.tile import TileOptions, run_tile
 
     opts = run_cli(
         TileOptions.checked, tile_size=tile_size, overlap=overlap, voxel_size=voxel_size, chunk_points=chunk_points
@@ -135,7 +135,7 @@ def synth(
     preview: Annotated[bool, typer.Option("--preview", help="Write a PNG top/side view per tile.")] = False,
 ) -> None:
     """Generate labeled synthetic orchards in the HOPS layout (plus *.trees.csv ground truth)."""
-    from .synth.generate import generate
+    from orchard_yield.synth.generate import generate
 
     if ranges is not None and not random:
         _fail("--ranges needs --random", 2)
@@ -167,7 +167,7 @@ def train(
     ] = None,
 ) -> None:
     """Train a HAPT3D model on a HOPS-layout data root."""
-    from .train import run_train
+    from orchard_yield.training.train import run_train
 
     if skip is not None and skip.upper() not in ("A", "B", "C", "D"):
         _fail(f"--skip must be A, B, C or D (got '{skip}')", 2)
@@ -197,7 +197,7 @@ def evaluate(
         "--work", help="Workspaces of --through-stages (default OUT/stages, else a temporary folder).")] = None,
 ) -> None:
     """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split; --through-stages: per tree and per fruit."""
-    from .evaluate import run_evaluate, run_evaluate_stages
+    from orchard_yield.training.evaluate import run_evaluate, run_evaluate_stages
 
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
@@ -235,7 +235,7 @@ def tune(
     ] = 0,
 ) -> None:
     """Calibrate a trained model on labelled tiles: class prior correction and offset scales (no retraining)."""
-    from .tune import SCALES, TAUS, tune_model
+    from orchard_yield.training.tune import SCALES, TAUS, tune_model
 
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
@@ -271,7 +271,7 @@ def segment(
     delineated along the orchard's rows (or fixed by --tree-map)."""
     from pydantic import ValidationError
 
-    from .segment import SegmentOptions, run_segment
+    from orchard_yield.stages.segment import SegmentOptions, run_segment
 
     try:
         opts = SegmentOptions(model=str(model) if model else None, workers=workers, threads=threads, device=device,
@@ -306,7 +306,7 @@ def count(
     dry_run: DryRun = False,
 ) -> None:
     """Fruits per tree, sizes and estimated yield."""
-    from .count import CountOptions, run_count
+    from orchard_yield.stages.count import CountOptions, run_count
 
     opts = run_cli(
         CountOptions.checked, per_tree=per_tree, density=density,
@@ -327,7 +327,7 @@ def report(
     force: Force = False,
 ) -> None:
     """Batch reports (Parquet dataset, CSV, HTML) for many blocks, rows and dates."""
-    from .report import ReportOptions, run_report
+    from orchard_yield.stages.report import ReportOptions, run_report
 
     opts = ReportOptions(title=title, force=force)
     run_cli(run_report, workspaces or None, out, opts, batch=batch)
@@ -359,7 +359,7 @@ def reconstruct(
     dry_run: DryRun = False,
 ) -> None:
     """Images to a metric, coloured point cloud with pycolmap Structure-from-Motion."""
-    from .reconstruct.stage import ReconstructOptions, parse_camera_params, run_reconstruct
+    from orchard_yield.stages.reconstruct import ReconstructOptions, parse_camera_params, run_reconstruct
 
     params = run_cli(parse_camera_params, camera_params)
     opts = run_cli(ReconstructOptions.from_config, config, sensor=sensor, camera_params=params,
@@ -385,8 +385,8 @@ def run(
     dry_run: DryRun = False,
 ) -> None:
     """The whole flow: reconstruct (images) or a cloud, then tile, segment, count and report."""
-    from .pipeline import load_pipeline, run_batch, run_pipeline
-    from .progress import info
+    from orchard_yield.pipeline import load_pipeline, run_batch, run_pipeline
+    from orchard_yield.runtime.progress import info
 
     if batch is not None:
         if input is not None or workspace is not None:

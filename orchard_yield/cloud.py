@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
+from orchard_yield.errors import InputError
 
 
 def _as_field(values: np.ndarray, n: int, name: str) -> np.ndarray:

@@ -28,8 +28,8 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
-from .errors import InputError, OrchardError
-from .workspace import Workspace
+from orchard_yield.errors import InputError, OrchardError
+from orchard_yield.runtime.workspace import Workspace
 
 STAGES = ("reconstruct", "tile", "segment", "count", "report")
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
@@ -181,31 +181,31 @@ def _stage_error(path: Path | None, stage: str, exc: Exception) -> InputError:
 
 
 def _tile_options(d: dict[str, Any]):
-    from .tiling import TileOptions
+    from orchard_yield.stages.tile import TileOptions
 
     return TileOptions.checked(**d)
 
 
 def _reconstruct_options(d: dict[str, Any]):
-    from .reconstruct.stage import ReconstructOptions
+    from orchard_yield.stages.reconstruct import ReconstructOptions
 
     return ReconstructOptions.from_config(**d)  # orchard_yield/configs/reconstruct.yaml, then the pipeline's keys
 
 
 def _segment_options(d: dict[str, Any]):
-    from .segment import SegmentOptions
+    from orchard_yield.stages.segment import SegmentOptions
 
     return SegmentOptions(**d)
 
 
 def _count_options(d: dict[str, Any]):
-    from .count import CountOptions
+    from orchard_yield.stages.count import CountOptions
 
     return CountOptions.checked(**d)
 
 
 def _report_options(d: dict[str, Any]):
-    from .report import ReportOptions
+    from orchard_yield.stages.report import ReportOptions
 
     return ReportOptions(**d)
 
@@ -239,8 +239,8 @@ def _validate_stage_options(spec: PipelineSpec, path: Path | None) -> None:
 # ============================================================================ running
 def input_kind(path: Path) -> str:
     """'images' for a folder of photos or a video file (frames for `reconstruct`), 'cloud' for a point-cloud file."""
-    from .io import SUPPORTED
-    from .reconstruct.video import is_video
+    from orchard_yield.io import SUPPORTED
+    from orchard_yield.photogrammetry.video import is_video
 
     if not path.exists():
         raise InputError(f"input {path} does not exist", "pass a folder of images or a .ply/.las/.laz cloud")
@@ -320,7 +320,7 @@ def run_pipeline(
     client: Any = None,
 ) -> RunResult:
     """Run the stages of ``spec`` on one workspace (see the module docstring)."""
-    from .progress import info
+    from orchard_yield.runtime.progress import info
 
     _check_stage(rerun_from, "--rerun-from")
     _check_stage(end_with, "--end-with")
@@ -373,11 +373,11 @@ def run_pipeline(
 def _run_one(stage, ws, spec, spec_path, input_path, kind, force, dry_run, client, result):
     opts = stage_options(spec, stage, spec_path)
     if stage == "reconstruct":
-        from .reconstruct.stage import run_reconstruct
+        from orchard_yield.stages.reconstruct import run_reconstruct
 
         return run_reconstruct(input_path, ws.root, opts, force=force, dry_run=dry_run)
     if stage == "tile":
-        from .tiling import run_tile
+        from orchard_yield.stages.tile import run_tile
 
         cloud = input_path if kind == "cloud" else None
         if cloud is None:
@@ -389,18 +389,18 @@ def _run_one(stage, ws, spec, spec_path, input_path, kind, force, dry_run, clien
             cloud = ws.output("reconstruct", "cloud_ply") if "cloud_ply" in m["outputs"] else _first_cloud(ws, m)
         return run_tile(cloud, ws.root, opts, force=force, dry_run=dry_run)
     if stage == "segment":
-        from .segment import run_segment
+        from orchard_yield.stages.segment import run_segment
 
         kwargs = {}
         if client is not None:
             kwargs["executor"] = client.get_executor()
         return run_segment(ws.root, opts, force=force, dry_run=dry_run, **kwargs)
     if stage == "count":
-        from .count import run_count
+        from orchard_yield.stages.count import run_count
 
         return run_count(ws.root, opts, force=force, dry_run=dry_run)
     if stage == "report":
-        from .report import run_report
+        from orchard_yield.stages.report import run_report
 
         if dry_run:
             return None
@@ -448,7 +448,7 @@ def run_batch(
     dry_run: bool = False, dask: str | None = None, out: str | os.PathLike | None = None,
 ) -> BatchResult:  # fmt: skip
     """Run every unit of a batch file (in parallel on Dask when given), then one report of all."""
-    from .progress import info, warn
+    from orchard_yield.runtime.progress import info, warn
 
     batch_file = Path(batch_file)
     spec = load_yaml_model(batch_file, BatchSpec)
@@ -475,7 +475,7 @@ def run_batch(
     report = None
     ok = [u for u, r in results if r == "ok"]
     if ok and not dry_run and end_with in (None, "report"):
-        from .report import ReportOptions, run_report
+        from orchard_yield.stages.report import ReportOptions, run_report
 
         entries = [{"block": u.block, "date": u.date, "workspace": base / u.workspace, "rows": u.rows} for u in ok]
         out_dir = Path(out) if out else base / spec.out

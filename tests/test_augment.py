@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orchard_yield.augment import (
+from orchard_yield.training.augment import (
     AugmentConfig,
     affine_matrix,
     augment_tile,

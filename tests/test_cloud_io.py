@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import make_cloud, shared_path
 
-from orchard_yield import hops
+from orchard_yield.io import hops
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError
 from orchard_yield.io import iter_cloud, point_count, read_cloud, write_cloud

@@ -93,10 +93,10 @@ def write_segment(ws_root: Path, xyz_local: np.ndarray, fields: dict, offset=OFF
     """A finished `segment` stage in ``ws_root`` from labels: the segment stage's own delineation of
     the trees (its ``tree`` field replaces the labels'), labeled.ply, instances/trees/rows.parquet."""
     from orchard_yield.cloud import PointCloud
-    from orchard_yield.count import write_table
+    from orchard_yield.stages.count import write_table
     from orchard_yield.io.ply import write_ply
-    from orchard_yield.segment import SegmentOptions, write_delineation
-    from orchard_yield.workspace import Workspace, run_stage
+    from orchard_yield.stages.segment import SegmentOptions, write_delineation
+    from orchard_yield.runtime.workspace import Workspace, run_stage
 
     ws = Workspace(ws_root)
     fields = dict(fields)
@@ -107,7 +107,7 @@ def write_segment(ws_root: Path, xyz_local: np.ndarray, fields: dict, offset=OFF
     def body(run):
         tree_map = None
         if seg_opts.get("tree_map"):
-            from orchard_yield.delineation import read_tree_map
+            from orchard_yield.orchard.delineation import read_tree_map
 
             a = cloud.absolute
             tree_map = read_tree_map(seg_opts["tree_map"], a.min(axis=0), a.max(axis=0))[:2]
@@ -143,7 +143,7 @@ def scene():
 
 @pytest.fixture(scope="module")
 def counted(tmp_path_factory, scene):
-    from orchard_yield.count import run_count
+    from orchard_yield.stages.count import run_count
 
     xyz, fields, gt_tree, gt_fruit = scene
     ws = write_segment(tmp_path_factory.mktemp("ws") / "blockA", xyz, fields)
@@ -154,7 +154,7 @@ def counted(tmp_path_factory, scene):
 # ============================================================================ sphere fit
 @pytest.mark.parametrize("max_angle,tol_mm", [(180, 1.0), (90, 2.0), (60, 5.0)])
 def test_sphere_fit_partial_views(max_angle, tol_mm):
-    from orchard_yield.spherefit import fit_sphere
+    from orchard_yield.geometry.spherefit import fit_sphere
 
     rng = np.random.default_rng(3)
     errs = []
@@ -168,7 +168,7 @@ def test_sphere_fit_partial_views(max_angle, tol_mm):
 
 
 def test_sphere_fit_ignores_outliers_and_uses_the_prior():
-    from orchard_yield.spherefit import fit_sphere, fit_sphere_algebraic
+    from orchard_yield.geometry.spherefit import fit_sphere, fit_sphere_algebraic
 
     rng = np.random.default_rng(5)
     p = _sphere_cap(rng, np.array([0.0, 0.0, 0.0]), 0.075, 200, max_angle=90)
@@ -190,7 +190,7 @@ def test_sphere_fit_ignores_outliers_and_uses_the_prior():
 
 # ============================================================================ rows
 def test_rows_from_trunks_any_orientation():
-    from orchard_yield.rows import find_rows
+    from orchard_yield.orchard.rows import find_rows
 
     rng = np.random.default_rng(1)
     xs, ys = np.meshgrid(np.arange(12) * 0.9, np.arange(4) * 3.6)
@@ -210,7 +210,7 @@ def test_rows_from_trunks_any_orientation():
 
 # ============================================================================ calibration
 def test_calibration_factor_interval_and_bad_csv(tmp_path):
-    from orchard_yield.calibration import fit_calibration, read_hand_counts
+    from orchard_yield.orchard.calibration import fit_calibration, read_hand_counts
     from orchard_yield.errors import InputError
 
     rng = np.random.default_rng(0)
@@ -279,7 +279,7 @@ def test_count_matches_ground_truth(counted, scene):
 
 
 def test_count_is_deterministic_and_skips_when_up_to_date(counted):
-    from orchard_yield.count import run_count
+    from orchard_yield.stages.count import run_count
 
     before = {p.name: p.read_bytes() for p in (counted / "count").glob("*.*") if p.name != "manifest.json"}
     assert run_count(counted).run is False  # up to date
@@ -289,7 +289,7 @@ def test_count_is_deterministic_and_skips_when_up_to_date(counted):
 
 
 def test_count_with_calibration(tmp_path, counted, scene):
-    from orchard_yield.count import CountOptions, run_count
+    from orchard_yield.stages.count import CountOptions, run_count
 
     pt = pd.read_parquet(counted / "count" / "per_tree.parquet")
     sample = pt.iloc[[0, 2, 4, 6, 8]]
@@ -363,8 +363,8 @@ def test_counts_on_synth_ground_truth(tmp_path):
 
     Semantics and instances are the generator's own, so this measures the delineation and the count
     stage (assignment, minimum points, trunk bases), not the segmenter."""
-    from orchard_yield.count import run_count
-    from orchard_yield.hops import read_tile
+    from orchard_yield.stages.count import run_count
+    from orchard_yield.io.hops import read_tile
 
     (path,) = _synth_generate()(tmp_path / "synth", sensor="TLS", tiles=1, seed=0, split="test")
     cloud = read_tile(path)

@@ -31,9 +31,9 @@ def _utm32() -> dict:
 def counted(tmp_path_factory):
     """{"utm": WS, "none": WS, "not_metric": WS}: the same scene with and without a CRS, and as an unscaled
     reconstruction would come, tiled, segmented and counted."""
-    from orchard_yield.count import run_count
-    from orchard_yield.segment import SegmentOptions, run_segment
-    from orchard_yield.tiling import TileOptions
+    from orchard_yield.stages.count import run_count
+    from orchard_yield.stages.segment import SegmentOptions, run_segment
+    from orchard_yield.stages.tile import TileOptions
 
     out = {}
     scene = make_scene()

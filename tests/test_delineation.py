@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orchard_yield.delineation import delineate, delineate_from_map, read_tree_map, spacing_from_gaps
+from orchard_yield.orchard.delineation import delineate, delineate_from_map, read_tree_map, spacing_from_gaps
 from orchard_yield.errors import InputError
-from orchard_yield.rows import find_rows
+from orchard_yield.orchard.rows import find_rows
 
 
 def layout(seed=0, rows=3, trees=8, spacing=1.0, row_spacing=3.5, curve=0.0, angle=20.0, missing=(),

@@ -10,8 +10,8 @@ import pytest
 
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError
-from orchard_yield.evaluate import evaluate_split, report_csv, results_table, write_report
-from orchard_yield.hops import write_tile
+from orchard_yield.training.evaluate import evaluate_split, report_csv, results_table, write_report
+from orchard_yield.io.hops import write_tile
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE, TRUNK, VOID
 
 
@@ -162,7 +162,7 @@ def test_through_stages_with_an_oracle_scores_perfectly(tmp_path):
     without trees.csv; an oracle segmenter through tile -> segment -> count must score 1 everywhere."""
     from test_stitch import OraclePredictor, make_scene
 
-    from orchard_yield.evaluate import evaluate_through_stages, staged_markdown, write_staged_report
+    from orchard_yield.training.evaluate import evaluate_through_stages, staged_markdown, write_staged_report
 
     scene = make_scene()
     write_tile(tmp_path / "data" / "test" / "TLS" / "rows.ply", scene)

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from test_count import make_scene, write_segment
 
-from orchard_yield.fruit_verify import (
+from orchard_yield.orchard.fruit_verify import (
     DEFAULT_MIN_P,
     FEATURES,
     Verifier,
@@ -89,7 +89,7 @@ def test_reliability_and_scores_hand_computed():
 
 
 def test_count_outputs_p_fruit_and_expected_counts(tmp_path):
-    from orchard_yield.count import CountOptions, run_count
+    from orchard_yield.stages.count import CountOptions, run_count
 
     xyz, fields, gt_tree, _ = make_scene(0)
     ws = write_segment(tmp_path / "ws", xyz, fields)
@@ -112,7 +112,7 @@ def test_count_outputs_p_fruit_and_expected_counts(tmp_path):
 
 
 def test_bad_min_p_fruit_and_verifier_file(tmp_path):
-    from orchard_yield.count import CountOptions
+    from orchard_yield.stages.count import CountOptions
     from orchard_yield.errors import InputError
 
     with pytest.raises(InputError, match="min-p-fruit"):

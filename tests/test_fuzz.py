@@ -216,7 +216,7 @@ def test_chunked_reading_equals_whole_reading(tmp_path, xyz, chunk, ext, binary)
 @given(xyz=coords, vs=st.floats(0.005, 2.0), dup=st.integers(1, 4))
 def test_voxels_are_small_and_counts_match(xyz, vs, dup):
     """Points sharing a voxel lie within one voxel edge per axis; duplicates share their voxel; counts add up."""
-    from orchard_yield.voxel import voxelize
+    from orchard_yield.geometry.voxel import voxelize
 
     pts = np.repeat(xyz, dup, axis=0)
     v = voxelize(pts, vs)

@@ -84,8 +84,8 @@ def _kill_at(args: list, delay: float) -> bool:
 
 def assert_nothing_half_written_trusted(ws: Path) -> None:
     """Every manifest the workspace trusts describes outputs that are complete (size and hash)."""
-    from orchard_yield.fsutil import hash_file
-    from orchard_yield.workspace import Workspace
+    from orchard_yield.runtime.files import hash_file
+    from orchard_yield.runtime.workspace import Workspace
 
     if not (ws / "workspace.json").exists():
         return
@@ -218,7 +218,7 @@ def train_setup(tmp_path_factory):
     sys.path.insert(0, str(Path(__file__).parent))
     from test_train import toy_tile
 
-    from orchard_yield.hops import write_tile
+    from orchard_yield.io.hops import write_tile
 
     d = tmp_path_factory.mktemp("killtrain")
     for split, n in (("train", 2), ("val", 1)):
@@ -289,7 +289,7 @@ RECON_CFG = "threads: 1\nmax_num_features: 1500\nmax_image_size: 320\ndense_max_
 @pytest.fixture(scope="module")
 def recon_setup(tmp_path_factory):
     pytest.importorskip("pycolmap")
-    from orchard_yield.reconstruct.testscene import render_views
+    from reconstruct_scene import render_views
 
     d = tmp_path_factory.mktemp("killrec")
     truth = render_views(d, "uav", 8, 320, 240, seed=0)
@@ -342,7 +342,7 @@ def test_second_run_on_a_busy_workspace_stops_at_once(flow, tmp_path):
     ws = tmp_path / "ws"
     shutil.copytree(flow["before"]["segment"], ws)
     env = dict(os.environ, ORCHARD_YIELD_QUIET="1")
-    holder_code = ("import sys, time\nfrom orchard_yield.workspace import Workspace\n"
+    holder_code = ("import sys, time\nfrom orchard_yield.runtime.workspace import Workspace\n"
                    "with Workspace(sys.argv[1]).lock('orchard-yield segment'):\n"
                    "    print('locked', flush=True)\n    time.sleep(120)\n")  # fmt: skip
     holder = subprocess.Popen([sys.executable, "-c", holder_code, str(ws)], stdout=subprocess.PIPE,

@@ -164,7 +164,7 @@ def test_bad_pipeline_wrong_types_and_unknown_keys(good, tmp_path):
 @pytest.fixture(scope="module")
 def photos(tmp_path_factory):
     pytest.importorskip("pycolmap")
-    from orchard_yield.reconstruct.testscene import render_views
+    from reconstruct_scene import render_views
 
     root = tmp_path_factory.mktemp("ph")
     render_views(root, "uav", 3, 160, 120, seed=0)
@@ -172,7 +172,7 @@ def photos(tmp_path_factory):
 
 
 def test_zero_byte_truncated_and_garbage_exif_jpegs(photos, tmp_path):
-    from orchard_yield.reconstruct.images import scan_photos
+    from orchard_yield.photogrammetry.images import scan_photos
 
     d = tmp_path / "imgs"
     d.mkdir()
@@ -239,7 +239,7 @@ def test_hand_edited_manifest_is_never_trusted(edit, good, tmp_path):
 
 def test_output_edited_by_hand_same_size_is_detected_by_dependants(good, tmp_path):
     """An output's bytes changed behind the manifest's back: the next stage's key (input hashes) changes."""
-    from orchard_yield.workspace import Workspace
+    from orchard_yield.runtime.workspace import Workspace
 
     d, ws0 = good
     ws = tmp_path / "ws"
@@ -292,7 +292,7 @@ def test_real_world_las_variants_tile_with_their_fields(case, bad_dir, tmp_path)
     """LAS 1.4 formats 6-10, all-zero classification, extra bytes, huge coordinates, odd scales (#17):
     `tile` succeeds, read in small chunks, and every point keeps its fields and coordinates."""
     from orchard_yield.io import read_cloud
-    from orchard_yield.tiling import load_tile
+    from orchard_yield.stages.tile import load_tile
 
     p = corpus.REAL_LAS_CASES[case](bad_dir)
     ws = tmp_path / "ws"

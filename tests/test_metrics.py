@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from orchard_yield.errors import InputError
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE, TRUNK, VOID
-from orchard_yield.metrics import PanopticEvaluator, SplitMetrics, match_segments, sensor_average
+from orchard_yield.training.metrics import PanopticEvaluator, SplitMetrics, match_segments, sensor_average
 
 
 def tile(*rows):
@@ -239,7 +239,7 @@ def test_prediction_equal_to_gt_up_to_relabelling_is_perfect_on_present_classes(
 
 # ----------------------------------------------------------------------------- counting metrics
 def test_tree_spacing_and_one_to_one_matching():
-    from orchard_yield.metrics import match_by_distance, tree_spacing
+    from orchard_yield.training.metrics import match_by_distance, tree_spacing
 
     assert tree_spacing(np.array([[0, 0], [1, 0], [2.5, 0]])) == pytest.approx(1.0)  # NN 1, 1, 1.5 -> median 1
     assert np.isnan(tree_spacing(np.zeros((1, 2))))
@@ -255,7 +255,7 @@ def test_tree_spacing_and_one_to_one_matching():
 
 
 def test_score_trees_hand_computed():
-    from orchard_yield.metrics import score_trees
+    from orchard_yield.training.metrics import score_trees
 
     true_xy = np.array([[0, 0], [1, 0], [2, 0], [3, 0]], float)  # spacing 1 -> match within 0.5 m
     true_n = np.array([10, 20, 0, 5])
@@ -289,7 +289,7 @@ def _fruit_case():
 
 
 def test_score_fruits_hand_computed_with_causes():
-    from orchard_yield.metrics import FruitCounts, score_fruits
+    from orchard_yield.training.metrics import FruitCounts, score_fruits
 
     tf, ts, pf, ps = _fruit_case()
     c = score_fruits(tf, ts, pf, ps)
@@ -308,7 +308,7 @@ def test_score_fruits_hand_computed_with_causes():
 
 
 def test_score_fruits_perfect_and_by_centre():
-    from orchard_yield.metrics import score_fruits
+    from orchard_yield.training.metrics import score_fruits
 
     tf = np.repeat([0, 4, 9], 10)
     ts = np.where(tf > 0, APPLE, CANOPY)
@@ -327,7 +327,7 @@ def test_score_fruits_perfect_and_by_centre():
 
 
 def test_missed_fruit_covered_by_a_rejected_candidate_is_not_counted():
-    from orchard_yield.metrics import score_fruits
+    from orchard_yield.training.metrics import score_fruits
 
     tf = np.repeat([1, 2], 10)
     ts = np.full(20, APPLE)

@@ -25,6 +25,6 @@ def test_wheel_has_the_packaged_defaults_models_and_templates(tmp_path):
               for p in pkg.glob(pat)]  # fmt: skip
     assert "orchard_yield/configs/reconstruct.yaml" in needed
     assert not [n for n in needed if n not in names]
-    from orchard_yield.reconstruct.stage import CONFIG
+    from orchard_yield.stages.reconstruct import CONFIG
 
     assert CONFIG.is_relative_to(pkg)  # read from inside the package, as an installed wheel does

@@ -6,7 +6,7 @@ import numpy as np
 
 from orchard_yield.labels import APPLE, CANOPY, GROUND, TRUNK
 from orchard_yield.nn.config import PostprocessConfig
-from orchard_yield.postprocess import cluster_instances, density_min_size, min_cluster_sizes
+from orchard_yield.nn.postprocess import cluster_instances, density_min_size, min_cluster_sizes
 
 
 def _sphere(rng, centre, r, n):
@@ -125,8 +125,8 @@ def _touching(rng, n_apples, n_points=150, noise=0.001, r=0.035):
 
 
 def test_touching_apples_are_separated_by_their_sphere_votes():
-    from orchard_yield.metrics import score_fruits
-    from orchard_yield.postprocess import hdbscan_labels, refine_fruit_instances
+    from orchard_yield.training.metrics import score_fruits
+    from orchard_yield.nn.postprocess import hdbscan_labels, refine_fruit_instances
 
     rng = np.random.default_rng(3)
     for n in range(2, 7):
@@ -141,7 +141,7 @@ def test_touching_apples_are_separated_by_their_sphere_votes():
 
 
 def test_votes_and_embedding_split_where_either_splits_and_join_small_pieces():
-    from orchard_yield.postprocess import intersect_instances
+    from orchard_yield.nn.postprocess import intersect_instances
 
     votes = np.array([1, 1, 1, 1, 2, 2, 2, 2, 0, 0, 3, 1, 4])
     emb = np.array([5, 5, 5, 5, 5, 5, 5, 6, 7, 7, 0, 8, 8])
@@ -153,7 +153,7 @@ def test_votes_and_embedding_split_where_either_splits_and_join_small_pieces():
     # with min_size 4, (2,5) joins (1,5), the largest big piece of its embedding instance
     assert intersect_instances(votes, emb, min_size=4).tolist()[:8] == [1] * 7 + [2]
     trunk_kept = np.array([TRUNK, APPLE, APPLE])
-    from orchard_yield.postprocess import refine_fruit_instances
+    from orchard_yield.nn.postprocess import refine_fruit_instances
 
     out = refine_fruit_instances(np.zeros((3, 3)), trunk_kept, np.array([9, 0, 0]), PostprocessConfig())
     assert out.tolist() == [1, 0, 0]  # too few apple points for a fruit; the trunk renumbered after the fruits
@@ -166,8 +166,8 @@ def test_real_fuji_apples_counted_as_separate_instances():
     step alone (no canopy, no network): 215 +- 5 % instances, most matching one apple at IoU > 0.5."""
     from conftest import shared_path
 
-    from orchard_yield.metrics import score_fruits
-    from orchard_yield.postprocess import refine_fruit_instances
+    from orchard_yield.training.metrics import score_fruits
+    from orchard_yield.nn.postprocess import refine_fruit_instances
 
     d = np.load(shared_path("data", "clouds", "fuji_sfm_apples_instances_vox1cm.npz"))
     xyz, truth = d["xyz"].astype(np.float64), d["apple_id"].astype(np.int64) + 1

@@ -11,8 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from orchard_yield.cli import app
-from orchard_yield.reconstruct import ReconstructOptions, run_reconstruct
-from orchard_yield.reconstruct.testscene import evaluate, render_views
+from orchard_yield.photogrammetry import ReconstructOptions, run_reconstruct
+from reconstruct_scene import evaluate, render_views
 
 pycolmap = pytest.importorskip("pycolmap")
 
@@ -65,7 +65,7 @@ def test_uav_registers_and_matches_truth(uav):
 
 def test_scale_from_distance_is_metric(uav):
     root, ws, _ = uav
-    from orchard_yield.reconstruct.testscene import umeyama
+    from reconstruct_scene import umeyama
 
     truth = json.loads((root / "truth" / "uav" / "centres.json").read_text())["centres"]
     rec = pycolmap.Reconstruction(str(ws / "reconstruct" / "sparse"))
@@ -79,8 +79,8 @@ def test_scale_from_distance_is_metric(uav):
 def test_gps_alignment_to_enu(uav):
     """EXIF-like GPS (from the true centres) → model aligned to local ENU metres."""
     root, ws, _ = uav
-    from orchard_yield.reconstruct.georef import align_to_gps
-    from orchard_yield.reconstruct.images import Photo
+    from orchard_yield.photogrammetry.georef import align_to_gps
+    from orchard_yield.photogrammetry.images import Photo
 
     truth = json.loads((root / "truth" / "uav" / "centres.json").read_text())["centres"]
     lat0, lon0, alt0 = 44.5, 11.3, 40.0
@@ -102,7 +102,7 @@ def test_exif_gps_and_sidecar(tmp_path, uav):
 
     from PIL import Image
 
-    from orchard_yield.reconstruct.images import scan_photos
+    from orchard_yield.photogrammetry.images import scan_photos
 
     src = uav[0] / "images" / "uav"
     for k in range(3):
@@ -202,8 +202,8 @@ def test_ugv_sequence_with_fixed_intrinsics(tmp_path):
     ev = evaluate(tmp_path / "ws" / "reconstruct", tmp_path / "truth" / "ugv", seed=3)
     assert ev["registered_fraction"] >= 0.9 and ev["centre_error_max_rel"] <= 0.01
     # GPS along a straight row cannot fix the roll: it must be levelled by the ground and said so
-    from orchard_yield.reconstruct.georef import align_to_gps
-    from orchard_yield.reconstruct.images import Photo
+    from orchard_yield.photogrammetry.georef import align_to_gps
+    from orchard_yield.photogrammetry.images import Photo
 
     c = json.loads((tmp_path / "truth" / "ugv" / "centres.json").read_text())["centres"]
     names = sorted(c)
@@ -238,7 +238,7 @@ def test_real_photos_sceaux(tmp_path):
 
 
 def _gps_photos(truth: dict, noise: float = 0.0, stated: float | None = None, seed: int = 0):
-    from orchard_yield.reconstruct.images import Photo
+    from orchard_yield.photogrammetry.images import Photo
 
     names = sorted(truth)
     enu = np.array([truth[n] for n in names]) + np.random.default_rng(seed).normal(0, noise, (len(names), 3))
@@ -253,7 +253,7 @@ def test_gps_trust_decides_metric(uav, noise, stated, metric):
     """GPS fixes the scale only when its error (residual, or the receiver's stated error) is small against
     the spread of the camera centres (about 6 × 4.4 m here): 4 m noise, or a phone's stated 10 m, is not."""
     root, ws, _ = uav
-    from orchard_yield.reconstruct.georef import align_to_gps
+    from orchard_yield.photogrammetry.georef import align_to_gps
 
     truth = json.loads((root / "truth" / "uav" / "centres.json").read_text())["centres"]
     rec = pycolmap.Reconstruction(str(ws / "reconstruct" / "sparse"))
@@ -271,7 +271,7 @@ def test_gps_trust_decides_metric(uav, noise, stated, metric):
 
 def _scale_vs_truth(rec, truth) -> float:
     """Scale of the (aligned) model's camera centres against the true ones: 1 when metric."""
-    from orchard_yield.reconstruct.testscene import umeyama
+    from reconstruct_scene import umeyama
 
     est = {rec.images[i].name: rec.images[i].projection_center() for i in rec.reg_image_ids()}
     names = sorted(set(est) & set(truth))
@@ -281,7 +281,7 @@ def _scale_vs_truth(rec, truth) -> float:
 def test_stated_gps_error_from_exif_xmp_and_sidecar(tmp_path, uav):
     from PIL import Image
 
-    from orchard_yield.reconstruct.images import scan_photos
+    from orchard_yield.photogrammetry.images import scan_photos
 
     src = uav[0] / "images" / "uav"
     for k in range(4):

@@ -19,7 +19,7 @@ from test_count import make_scene, write_segment  # noqa: E402  (the same labele
 
 
 def _counted(root: Path, name: str, seed: int, calibration: bool = False) -> Path:
-    from orchard_yield.count import CountOptions, run_count
+    from orchard_yield.stages.count import CountOptions, run_count
 
     xyz, fields, _, _ = make_scene(seed)
     ws = write_segment(root / name, xyz, fields)
@@ -48,7 +48,7 @@ def _files(d: Path) -> dict[str, bytes]:
 
 
 def test_report_dataset_csv_html_idempotent(blocks, tmp_path):
-    from orchard_yield.report import read_dataset, run_report
+    from orchard_yield.stages.report import read_dataset, run_report
 
     out = tmp_path / "rep"
     html_path = run_report([blocks["a1"], blocks["a2"], blocks["b"]], out)
@@ -92,7 +92,7 @@ def test_report_dataset_csv_html_idempotent(blocks, tmp_path):
 def test_report_batch_yaml_rows_and_dates(blocks, tmp_path):
     from conftest import run_cli
 
-    from orchard_yield.report import read_dataset
+    from orchard_yield.stages.report import read_dataset
 
     root = blocks["root"]
     y = root / "batch.yaml"
@@ -119,7 +119,7 @@ blocks:
     text = (out / "report.html").read_text()
     assert "<title>Test farm 2026</title>" in text and 'id="date-table"' in text
     # --out overrides the file's out
-    from orchard_yield.report import run_report
+    from orchard_yield.stages.report import run_report
 
     assert run_report(y, tmp_path / "o2") == tmp_path / "o2" / "report.html"
     assert (
@@ -129,7 +129,7 @@ blocks:
 
 
 def test_report_entries_as_dicts(blocks, tmp_path):
-    from orchard_yield.report import Entry, read_dataset, run_report
+    from orchard_yield.stages.report import Entry, read_dataset, run_report
 
     run_report([{"block": "N", "date": "2026-09-01", "workspace": blocks["a1"], "rows": [1]},
                 Entry("S", "2026-09-02", blocks["b"])], tmp_path / "r")  # fmt: skip
@@ -140,8 +140,8 @@ def test_report_entries_as_dicts(blocks, tmp_path):
 
 
 def test_report_single_workspace_is_a_stage(blocks):
-    from orchard_yield.report import run_report
-    from orchard_yield.workspace import Workspace
+    from orchard_yield.stages.report import run_report
+    from orchard_yield.runtime.workspace import Workspace
 
     ws = blocks["b"]
     p = run_report(ws)
@@ -198,7 +198,7 @@ def test_report_renders_in_chromium(blocks, tmp_path):
     """Headless Chromium screenshot: not blank, and the plots' colours are on the page."""
     import cv2
 
-    from orchard_yield.report import run_report
+    from orchard_yield.stages.report import run_report
 
     html_path = run_report([blocks["a1"], blocks["a2"], blocks["b"]], tmp_path / "rep")
     shot = Path(os.environ.get("REPORT_SCREENSHOT_DIR", tmp_path)) / "report_screenshot.png"

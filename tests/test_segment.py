@@ -20,8 +20,8 @@ from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError
 from orchard_yield.io import read_cloud, write_cloud
 from orchard_yield.labels import CLASS_COLORS, LAS_CLASSIFICATION
-from orchard_yield.segment import SegmentOptions, run_segment
-from orchard_yield.tiling import TileOptions
+from orchard_yield.stages.segment import SegmentOptions, run_segment
+from orchard_yield.stages.tile import TileOptions
 
 HAS_NN = importlib.util.find_spec("orchard_yield.nn.inference") is not None
 OUTPUTS = ("labeled.ply", "labeled.laz", "instances.parquet", "preview_semantic.ply", "preview_instances.ply")
@@ -111,7 +111,7 @@ def test_stitched_equals_untiled_through_the_stage(segmented, tmp_path) -> None:
 def test_tile_borders_through_trees_give_the_per_tree_counts_of_no_border(segmented, tmp_path) -> None:
     """2 m tiles put a border through every tree (trees at x = 1..5, rows at y = 0 and 2); one 50 m tile
     cuts nothing: the per-tree counts, positions and rows are the same."""
-    from orchard_yield.count import run_count
+    from orchard_yield.stages.count import run_count
 
     ws, cloud, path = segmented
     ws1 = tmp_path / "whole"
@@ -132,7 +132,7 @@ def test_tile_borders_through_trees_give_the_per_tree_counts_of_no_border(segmen
 
 
 def test_tree_map_fixes_the_trees_and_their_ids(segmented, tmp_path) -> None:
-    from orchard_yield.count import run_count
+    from orchard_yield.stages.count import run_count
 
     ws, cloud, path = segmented
     off = np.array([360000.0, 5600010.0])

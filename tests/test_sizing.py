@@ -1,4 +1,4 @@
-"""Noise-aware fruit sizing (orchard_yield/sizing.py, spherefit.fit_sphere_noisy): generated caps at
+"""Noise-aware fruit sizing (orchard_yield/orchard/sizing.py, spherefit.fit_sphere_noisy): generated caps at
 1–10 mm noise and 30°–180° visibility, merged pairs and triples, a 5-point fruit, the shrinkage on a
 hand-checked example, size classes, and the count stage end to end on a small synthetic workspace."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from orchard_yield.count import CountOptions
+from orchard_yield.stages.count import CountOptions
 
 
 def _cap(rng, d, n, cap_deg, noise, centre=np.zeros(3), view=np.array([0.0, -1.0, 0.3]), los=False):
@@ -33,7 +33,7 @@ OPTS_ISO = CountOptions.checked(noise_model="isotropic")
 
 
 def _size_many(noise_mm, cap_deg, n, reps=16, seed=0, los=False):
-    from orchard_yield.sizing import size_fruit
+    from orchard_yield.orchard.sizing import size_fruit
 
     rng = np.random.default_rng(seed)
     err, sized, at_bound = [], [], 0
@@ -82,7 +82,7 @@ def test_line_of_sight_caps_sized_within_bounds(noise_mm, cap_deg, n, max_bias, 
 def test_line_of_sight_bias_on_a_small_cap_is_reduced_not_removed():
     """5 mm of line-of-sight noise on a 120° cap: the plain fit is ~10 mm small; the bootstrap removes a
     third of that, not all (its copies start from the biased fit) — the limit docs/benchmarks.md reports."""
-    from orchard_yield.sizing import Noise, _fit_part
+    from orchard_yield.orchard.sizing import Noise, _fit_part
 
     rng = np.random.default_rng(0)
     err = {0: [], 8: []}
@@ -105,7 +105,7 @@ def test_tiny_or_noisy_caps_are_unsized(noise_mm, cap_deg, n, los):
 
 def test_noise_aware_fit_removes_the_noise_inflation():
     """Least squares returns about r + σ²/r on a noisy sphere; the likelihood with the noise does not."""
-    from orchard_yield.spherefit import fit_sphere_noisy
+    from orchard_yield.geometry.spherefit import fit_sphere_noisy
 
     rng = np.random.default_rng(2)
     p = _cap(rng, 0.07, 3000, 360, 0.01)
@@ -117,7 +117,7 @@ def test_noise_aware_fit_removes_the_noise_inflation():
 
 
 def test_noise_estimated_from_the_apples():
-    from orchard_yield.sizing import estimate_noise
+    from orchard_yield.orchard.sizing import estimate_noise
 
     rng = np.random.default_rng(4)
     for noise in (0.002, 0.006):
@@ -127,7 +127,7 @@ def test_noise_estimated_from_the_apples():
 
 
 def test_five_point_fruit_is_counted_not_sized():
-    from orchard_yield.sizing import size_fruit
+    from orchard_yield.orchard.sizing import size_fruit
 
     p = _cap(np.random.default_rng(1), 0.07, 5, 120, 0.001)
     f = size_fruit(p, 0.001, OPTS)
@@ -138,7 +138,7 @@ def test_five_point_fruit_is_counted_not_sized():
 @pytest.mark.parametrize("k", [2, 3])
 def test_merged_fruit_recovered(k):
     """Touching apples in one instance: k found, each sized."""
-    from orchard_yield.sizing import size_fruit
+    from orchard_yield.orchard.sizing import size_fruit
 
     rng = np.random.default_rng(10 + k)
     found = []
@@ -165,7 +165,7 @@ def test_merged_fruit_recovered(k):
 
 def test_shrinkage_hand_checked():
     """Two trees; τw, ω floors aside the posterior is the textbook normal–normal mix."""
-    from orchard_yield.sizing import _paule_mandel, shrink
+    from orchard_yield.orchard.sizing import _paule_mandel, shrink
 
     x = np.array([70.0, 74.0, 80.0, np.nan])
     sd = np.array([2.0, 2.0, 2.0, np.nan])
@@ -191,7 +191,7 @@ def test_shrinkage_hand_checked():
 
 
 def test_size_classes_counts():
-    from orchard_yield.sizing import class_labels, size_class_table
+    from orchard_yield.orchard.sizing import class_labels, size_class_table
 
     edges = (60.0, 70.0, 80.0)
     assert class_labels(edges) == ["<60", "60-70", "70-80", ">80"]
@@ -216,8 +216,8 @@ def test_count_stage_end_to_end_on_synth(tmp_path):
     """A small synthetic TLS tile through `count` on its true labels: sizes, kg, intervals, size classes."""
     from test_count import write_segment
 
-    from orchard_yield.count import run_count
-    from orchard_yield.hops import read_tile
+    from orchard_yield.stages.count import run_count
+    from orchard_yield.io.hops import read_tile
     from orchard_yield.synth.generate import generate, tile_scene
 
     (path,) = generate(tmp_path / "synth", sensor="TLS", tiles=1, seed=3, split="test", n_points=120_000)
@@ -251,7 +251,7 @@ def test_count_stage_end_to_end_on_synth(tmp_path):
     assert sc[sc.level == "block"]["fruits"].sum() == pytest.approx(s["fruits_on_trees"], abs=0.01)
     assert 1.0 < s["sizing"]["noise_mm"] < 2.5 and "size_classes" in json.loads((d / "manifest.json").read_text())["outputs"]
     # the report shows the kg interval, the size table and the size-class plot and table
-    from orchard_yield.report import run_report
+    from orchard_yield.stages.report import run_report
 
     html = run_report([ws], tmp_path / "rep").read_text()
     assert 'id="class-table"' in html and 'id="plot-size_classes"' in html and 'id="size-table"' in html

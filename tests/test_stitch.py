@@ -1,4 +1,4 @@
-"""Overlap resolution and instance stitching (orchard_yield.stitch), with an oracle predictor.
+"""Overlap resolution and instance stitching (orchard_yield.geometry.stitch), with an oracle predictor.
 
 The oracle returns ground-truth labels renumbered per tile (as a network numbers its clusters),
 so these tests check the stitching, not the network."""
@@ -10,8 +10,8 @@ import pytest
 
 from orchard_yield.cloud import PointCloud
 from orchard_yield.labels import APPLE, CANOPY, GROUND, TRUNK
-from orchard_yield.segment import segment_tile
-from orchard_yield.stitch import (
+from orchard_yield.stages.segment import segment_tile
+from orchard_yield.geometry.stitch import (
     TilePos,
     UnionFind,
     claim,

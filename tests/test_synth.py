@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from orchard_yield.hops import read_tile
+from orchard_yield.io.hops import read_tile
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE, TRUNK, VOID
 from orchard_yield.synth import generate, generate_tile, tile_scene
 

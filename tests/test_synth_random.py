@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from orchard_yield.hops import read_tile
+from orchard_yield.io.hops import read_tile
 from orchard_yield.labels import APPLE
 from orchard_yield.synth import generate
 from orchard_yield.synth.generate import generate_random_tile

@@ -17,8 +17,8 @@ from conftest import make_cloud, run_cli
 
 from orchard_yield.errors import InputError, WorkspaceLockedError
 from orchard_yield.io import write_cloud
-from orchard_yield.tiling import TileOptions, load_tile, run_tile
-from orchard_yield.workspace import Workspace
+from orchard_yield.stages.tile import TileOptions, load_tile, run_tile
+from orchard_yield.runtime.workspace import Workspace
 
 
 def _outputs(ws: Path) -> dict[str, bytes]:
@@ -63,7 +63,7 @@ def test_every_point_in_one_core_and_overlap_shared(tmp_path, cloud_file):
 @pytest.mark.parametrize("span, expect", [((10.0, 6.0), (1, 1)), ((15.9, 3.0), (1, 1)), ((16.1, 3.0), (2, 1)),
                                           ((50.0, 33.0), (4, 3))])  # fmt: skip
 def test_grid_is_centred_and_a_cloud_that_fits_is_one_tile(span, expect):
-    from orchard_yield.tiling import plan_grid
+    from orchard_yield.stages.tile import plan_grid
 
     lo = np.array([-3.3, 5_620_000.7])  # anywhere: the old grid at multiples of 8 m cut a 6 m cloud here in 4
     g = plan_grid(lo, lo + span, TileOptions())

@@ -10,7 +10,7 @@ import pytest
 
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError
-from orchard_yield.hops import write_tile
+from orchard_yield.io.hops import write_tile
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE, TRUNK
 
 REPO = Path(__file__).resolve().parents[1]
@@ -81,7 +81,7 @@ def tiny_cfg(tmp_path_factory):
 
 
 def test_shipped_recipes_validate():
-    from orchard_yield.train import load_train_config
+    from orchard_yield.training.train import load_train_config
 
     ref = load_train_config(REPO / "configs/train/reference.yaml")
     assert (ref.optimizer.lr, ref.optimizer.weight_decay, ref.scheduler.gamma) == (5e-3, 0.01, 0.99)
@@ -94,7 +94,7 @@ def test_shipped_recipes_validate():
 
 
 def test_bad_config_names_the_key(tmp_path):
-    from orchard_yield.train import load_train_config
+    from orchard_yield.training.train import load_train_config
 
     p = tmp_path / "bad.yaml"
     p.write_text("optimizer: {lr: 0.01, momentum: 0.9}\n")
@@ -111,7 +111,7 @@ def test_bad_config_names_the_key(tmp_path):
 
 
 def test_class_weights_are_total_over_count():
-    from orchard_yield.train import class_weights
+    from orchard_yield.training.train import class_weights
 
     sem = np.array([0] * 7 + [1] * 50 + [2] * 40 + [3] * 5 + [4] * 5)
     c = PointCloud(np.zeros((len(sem), 3)), fields={"semantic": sem})
@@ -121,7 +121,7 @@ def test_class_weights_are_total_over_count():
 
 
 def test_empty_or_malformed_root_is_one_clear_error(tmp_path, tiny_cfg):
-    from orchard_yield.train import load_train_config, train
+    from orchard_yield.training.train import load_train_config, train
 
     cfg = load_train_config(tiny_cfg)
     with pytest.raises(InputError, match="does not exist"):
@@ -142,7 +142,7 @@ def _weights(run: Path) -> dict:
 
 
 def test_same_seed_same_weights_and_resume_matches_straight_run(data_root, tiny_cfg, tmp_path):
-    from orchard_yield.train import load_train_config, train
+    from orchard_yield.training.train import load_train_config, train
 
     cfg = load_train_config(tiny_cfg)
     a = train(data_root, cfg, tmp_path / "a")
@@ -195,7 +195,7 @@ def test_train_cli_runs_and_reports_bad_skip(data_root, tiny_cfg, tmp_path):
 def test_kill_during_validation_keeps_the_epoch(data_root, tiny_cfg, tmp_path):
     """last.pt is written before validation (flagged pending); a resume validates that epoch first and
     then goes on exactly as a straight run."""
-    from orchard_yield.train import load_train_config, save_checkpoint, train
+    from orchard_yield.training.train import load_train_config, save_checkpoint, train
 
     cfg = load_train_config(tiny_cfg)
     train(data_root, cfg, tmp_path / "a")
@@ -221,7 +221,7 @@ def test_kill_during_validation_keeps_the_epoch(data_root, tiny_cfg, tmp_path):
 def test_init_starts_from_given_weights(data_root, tiny_cfg, tmp_path):
     from orchard_yield.nn.inference import load_model, save_model
     from orchard_yield.nn.model import HAPT3D
-    from orchard_yield.train import init_from, load_train_config, train
+    from orchard_yield.training.train import init_from, load_train_config, train
 
     cfg = load_train_config(tiny_cfg, epochs=1)
     torch.manual_seed(9)
@@ -239,10 +239,10 @@ def test_init_starts_from_given_weights(data_root, tiny_cfg, tmp_path):
 
 
 def test_batchnorm_recalibration_is_the_plain_average(data_root, tiny_cfg):
-    from orchard_yield.hops import list_tiles
+    from orchard_yield.io.hops import list_tiles
     from orchard_yield.nn.model import HAPT3D
     from orchard_yield.nn.preprocess import prepare_tile
-    from orchard_yield.train import load_train_config, recalibrate_batchnorm, recalibration_tiles
+    from orchard_yield.training.train import load_train_config, recalibrate_batchnorm, recalibration_tiles
 
     cfg = load_train_config(tiny_cfg)
     torch.manual_seed(0)
@@ -261,7 +261,7 @@ def test_batchnorm_recalibration_is_the_plain_average(data_root, tiny_cfg):
     recalibrate_batchnorm(model, cfg.model, paths[::-1], "cpu")  # order and earlier stats do not matter
     assert all(torch.allclose(v, model.state_dict()[k], atol=1e-6) for k, v in first.items())
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in weights.items())
-    from orchard_yield.hops import read_tile
+    from orchard_yield.io.hops import read_tile
 
     c = read_tile(paths[0])
     assert prepare_tile(c.xyz, c.colors, cfg.model).n_voxels > 0

@@ -9,14 +9,14 @@ from conftest import run_cli
 from test_train import TINY, toy_tile
 
 from orchard_yield.errors import InputError
-from orchard_yield.hops import read_tile, write_tile
+from orchard_yield.io.hops import read_tile, write_tile
 
 torch = pytest.importorskip("torch")
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    from orchard_yield.train import load_train_config, train
+    from orchard_yield.training.train import load_train_config, train
 
     d = tmp_path_factory.mktemp("tune")
     for split, n in (("train", 2), ("val", 2)):
@@ -28,9 +28,9 @@ def trained(tmp_path_factory):
 
 
 def test_sweep_picks_the_best_and_the_file_reproduces_it(trained):
-    from orchard_yield.metrics import PanopticEvaluator
+    from orchard_yield.training.metrics import PanopticEvaluator
     from orchard_yield.nn.inference import load_model, predict_tile
-    from orchard_yield.tune import tune_model
+    from orchard_yield.training.tune import tune_model
 
     d = trained
     res = tune_model(d / "run" / "best.pt", d / "data", d / "tuned.pt", taus=(0.0, 0.5, 1.0), scales=(0.0, 1.0),
@@ -71,7 +71,7 @@ def meta_bn(path) -> int:
 
 
 def test_bad_use_is_one_clear_error(trained, tmp_path):
-    from orchard_yield.tune import tune_model
+    from orchard_yield.training.tune import tune_model
 
     d = trained
     with pytest.raises(InputError, match="is the input model"):

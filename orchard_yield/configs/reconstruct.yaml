@@ -1,4 +1,4 @@
-# Defaults of `orchard-yield reconstruct` (orchard_yield/reconstruct/stage.py: ReconstructOptions).
+# Defaults of `orchard-yield reconstruct` (orchard_yield/stages/reconstruct.py: ReconstructOptions).
 # Command-line options override these. Pass a copy with your changes via --config.
 reconstruct:
   sensor: uav                 # uav | ugv (UGV: sequential matching; give --camera-params)

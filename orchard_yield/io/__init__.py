@@ -6,8 +6,8 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
-from ..cloud import PointCloud
-from ..errors import InputError
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError
 
 SUPPORTED = (".ply", ".las", ".laz")
 
@@ -34,10 +34,10 @@ def read_cloud(path: str | os.PathLike) -> PointCloud:
     ext = _kind(path)
     _exists(path)
     if ext == ".ply":
-        from .ply import read_ply
+        from orchard_yield.io.ply import read_ply
 
         return read_ply(path)
-    from .las import read_las
+    from orchard_yield.io.las import read_las
 
     return read_las(path)
 
@@ -48,11 +48,11 @@ def iter_cloud(path: str | os.PathLike, chunk_points: int = 2_000_000) -> Iterat
     ext = _kind(path)
     _exists(path)
     if ext == ".ply":
-        from .ply import iter_ply
+        from orchard_yield.io.ply import iter_ply
 
         yield from iter_ply(path, chunk_points)
     else:
-        from .las import iter_las
+        from orchard_yield.io.las import iter_las
 
         yield from iter_las(path, chunk_points)
 
@@ -63,10 +63,10 @@ def point_count(path: str | os.PathLike) -> int:
     ext = _kind(path)
     _exists(path)
     if ext == ".ply":
-        from .ply import ply_point_count
+        from orchard_yield.io.ply import ply_point_count
 
         return ply_point_count(path)
-    from .las import las_point_count
+    from orchard_yield.io.las import las_point_count
 
     return las_point_count(path)
 
@@ -76,11 +76,11 @@ def write_cloud(path: str | os.PathLike, cloud: PointCloud, **kwargs) -> None:
     path = Path(path)
     ext = _kind(path)
     if ext == ".ply":
-        from .ply import write_ply
+        from orchard_yield.io.ply import write_ply
 
         write_ply(path, cloud, **kwargs)
     else:
-        from .las import write_las
+        from orchard_yield.io.las import write_las
 
         write_las(path, cloud, **kwargs)
 

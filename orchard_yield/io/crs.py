@@ -96,7 +96,7 @@ def read_crs(path: str | os.PathLike) -> dict[str, Any] | None:
         with laspy.open(path) as r:
             return las_header_crs(r.header, path)
     if ext == ".ply":
-        from .ply import read_header
+        from orchard_yield.io.ply import read_header
 
         return ply_comment_crs(read_header(path).comments)
     return None
@@ -189,7 +189,7 @@ def read_scale(path: str | os.PathLike) -> dict[str, Any] | None:
     path = Path(path)
     ext = path.suffix.lower()
     if ext == ".ply":
-        from .ply import read_header
+        from orchard_yield.io.ply import read_header
 
         return ply_comment_scale(read_header(path).comments)
     if ext in (".las", ".laz"):

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cloud import PointCloud
-from ..errors import InputError
-from ..fsutil import atomic_path
-from ..labels import LAS_CLASSIFICATION
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError
+from orchard_yield.runtime.files import atomic_path
+from orchard_yield.labels import LAS_CLASSIFICATION
 
 _STANDARD = {
     "X", "Y", "Z", "x", "y", "z", "red", "green", "blue", "intensity", "return_number",
@@ -235,7 +235,7 @@ def make_header(lo: np.ndarray, hi: np.ndarray, extras: list[tuple[str, type]], 
     header.creation_date = datetime.date(2000, 1, 1)
     if extras:
         header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=dt) for name, dt in extras])
-    from .crs import add_scale_to_las_header, add_to_las_header
+    from orchard_yield.io.crs import add_scale_to_las_header, add_to_las_header
 
     add_to_las_header(header, crs)
     add_scale_to_las_header(header, scale)

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cloud import PointCloud, choose_offset
-from ..errors import InputError
-from ..fsutil import atomic_path
+from orchard_yield.cloud import PointCloud, choose_offset
+from orchard_yield.errors import InputError
+from orchard_yield.runtime.files import atomic_path
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -291,7 +291,7 @@ def write_ply(
     for k in names:
         rec[k] = cloud.fields[k]
     lines = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0"]
-    from .crs import ply_comments, scale_ply_comments
+    from orchard_yield.io.crs import ply_comments, scale_ply_comments
 
     lines += [f"comment {c}" for c in (comments or []) + ply_comments(crs) + scale_ply_comments(scale)]
     lines.append(f"element vertex {n}")

@@ -8,8 +8,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from ..errors import InputError
-from ..labels import CLASS_NAMES
+from orchard_yield.errors import InputError
+from orchard_yield.labels import CLASS_NAMES
 
 SkipScheme = Literal["A", "B", "C", "D"]
 

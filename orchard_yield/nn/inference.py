@@ -10,14 +10,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..errors import InputError
-from ..fsutil import atomic_path
-from ..labels import APPLE, CLASS_NAMES, TRUNK
-from ..postprocess import cluster_instances, refine_fruit_instances
-from .config import ModelConfig
-from .model import HAPT3D
-from .preprocess import prepare_tile
-from .sparse import compute_dtype
+from orchard_yield.errors import InputError
+from orchard_yield.runtime.files import atomic_path
+from orchard_yield.labels import APPLE, CLASS_NAMES, TRUNK
+from orchard_yield.nn.postprocess import cluster_instances, refine_fruit_instances
+from orchard_yield.nn.config import ModelConfig
+from orchard_yield.nn.model import HAPT3D
+from orchard_yield.nn.preprocess import prepare_tile
+from orchard_yield.nn.sparse import compute_dtype
 
 _PROBE: dict[str, torch.dtype | None] = {}
 
@@ -37,7 +37,7 @@ def _compute_dtype(precision: str, device: str | torch.device) -> torch.dtype | 
 
 
 def _probe_bfloat16(device: str | torch.device) -> torch.dtype | None:
-    from .sparse import gather_mm
+    from orchard_yield.nn.sparse import gather_mm
 
     g = torch.Generator().manual_seed(0)
     n, k, c = 8_000, 27, 96

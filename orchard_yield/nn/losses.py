@@ -11,7 +11,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..labels import APPLE, NUM_CLASSES, TRUNK, VOID
+from orchard_yield.labels import APPLE, NUM_CLASSES, TRUNK, VOID
 
 # Reference class weights (total / count over the HOPS training set) for [void, ground, canopy, fruit, trunk, pole].
 REFERENCE_CLASS_WEIGHTS = (1.0, 2.021, 2.164, 57.866, 77.478, 102.966)

@@ -7,8 +7,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from .config import ModelConfig
-from .sparse import (
+from orchard_yield.nn.config import ModelConfig
+from orchard_yield.nn.sparse import (
     KernelMapCache,
     SparseBatchNorm,
     SparseConv,

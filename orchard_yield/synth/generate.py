@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..cloud import PointCloud
-from ..errors import InputError
-from ..fsutil import atomic_write_text
-from ..hops import SPLITS, write_tile
-from ..labels import APPLE
-from .scene import Scene, build_scene
-from .sensors import SENSOR_NAMES, simulate
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError
+from orchard_yield.runtime.files import atomic_write_text
+from orchard_yield.io.hops import SPLITS, write_tile
+from orchard_yield.labels import APPLE
+from orchard_yield.synth.scene import Scene, build_scene
+from orchard_yield.synth.sensors import SENSOR_NAMES, simulate
 
 VISIBLE_MIN_POINTS = 5
 TREES_COLUMNS = ["tree_id", "trunk_instance", "trunk_base_x", "trunk_base_y", "trunk_base_z", "apples_total",
@@ -82,7 +82,7 @@ def random_tile_scene(seed: int, ranges: dict, split: str = "train", index: int 
                       context_rows: int | None = None, ground_margin: float = 1.0) -> Scene:
     """The randomised scene of one tile: drawn from ``ranges`` (a ``load_ranges`` dict); the seed mixes
     in the ranges' name, so training and shifted tiles of one seed differ."""
-    from .orchards import build_random_scene
+    from orchard_yield.synth.orchards import build_random_scene
 
     scene_ss, _ = _seeds(seed, split, index, sensor)
     ss = np.random.SeedSequence([*scene_ss.entropy, zlib.crc32(ranges["name"].encode())])
@@ -98,7 +98,7 @@ def generate_random_tile(seed: int, ranges: dict, sensor: str = "TLS", n_points:
                          split: str = "train", index: int = 0, intensity: bool = True) -> tuple[PointCloud, pd.DataFrame, dict]:
     """One tile with scene and sensor effects drawn from ``ranges``: (cloud, trees table, params).
     ``params`` holds every drawn value under its ranges path (``draws``) and the per-tree truth."""
-    from .ranges import Drawer
+    from orchard_yield.synth.ranges import Drawer
 
     sensor = sensor.upper()
     if sensor not in SENSOR_NAMES:
@@ -175,7 +175,7 @@ def generate(out: str | os.PathLike, sensor: str = "TLS", tiles: int = 1, seed: 
         raise InputError("--tiles must be at least 1")
     rdict = None
     if ranges is not None:
-        from .ranges import load_ranges
+        from orchard_yield.synth.ranges import load_ranges
 
         _, rdict, rhash = load_ranges(ranges)
     out = Path(out)
@@ -195,14 +195,14 @@ def generate(out: str | os.PathLike, sensor: str = "TLS", tiles: int = 1, seed: 
         write_tile(p, cloud, color=color)
         write_trees_csv(d / f"{name}.trees.csv", df)
         if preview:
-            from .preview import write_preview
+            from orchard_yield.synth.preview import write_preview
 
             write_preview(d / f"{name}.preview.png", cloud, title=f"{name} ({len(cloud):,} points)")
         paths.append(p)
         if progress is not None:
             progress(i + 1, tiles)
     if images:
-        from .images import render_views
+        from orchard_yield.synth.images import render_views
 
         scene = tile_scene(seed, split, 0, "UAV", context_rows=2, ground_margin=30.0)
         w, h = image_size

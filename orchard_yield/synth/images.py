@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..fsutil import atomic_path, atomic_write_text
-from .scene import Scene
-from .sensors import Hits, cast, surface_color
+from orchard_yield.errors import InputError
+from orchard_yield.runtime.files import atomic_path, atomic_write_text
+from orchard_yield.synth.scene import Scene
+from orchard_yield.synth.sensors import Hits, cast, surface_color
 
 GPS_ORIGIN = (50.6190, 6.9920, 160.0)  # lat, lon, alt (m) of local (0, 0, 0); an arbitrary orchard site
 

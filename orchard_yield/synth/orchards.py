@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..labels import APPLE, CANOPY, POLE, TRUNK
-from .ranges import Drawer
-from .scene import (
+from orchard_yield.labels import APPLE, CANOPY, POLE, TRUNK
+from orchard_yield.synth.ranges import Drawer
+from orchard_yield.synth.scene import (
     _SPHERE_T,
     _SPHERE_V,
     MAT_APPLE,

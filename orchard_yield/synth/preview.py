@@ -6,9 +6,9 @@ import os
 
 import numpy as np
 
-from ..cloud import PointCloud
-from ..fsutil import atomic_path
-from ..labels import CLASS_COLORS, CLASS_NAMES
+from orchard_yield.cloud import PointCloud
+from orchard_yield.runtime.files import atomic_path
+from orchard_yield.labels import CLASS_COLORS, CLASS_NAMES
 
 
 def write_preview(path: str | os.PathLike, cloud: PointCloud, title: str = "", max_points: int = 150_000) -> None:

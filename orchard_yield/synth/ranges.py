@@ -15,7 +15,7 @@ from typing import Annotated
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 
-from ..errors import InputError
+from orchard_yield.errors import InputError
 
 HERE = Path(__file__).parent
 SHIPPED = {"train": HERE / "ranges.yaml", "default": HERE / "ranges.yaml", "shifted": HERE / "ranges_shifted.yaml"}

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..labels import APPLE, CANOPY, GROUND, POLE, TRUNK
-from .texture import fbm
+from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE, TRUNK
+from orchard_yield.synth.texture import fbm
 
 ROW_SPACING = 3.2  # m between rows
 ROW_HALF_WIDTH = ROW_SPACING / 2  # tile extent across the row (m)

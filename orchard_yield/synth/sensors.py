@@ -16,11 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..cloud import PointCloud
-from ..errors import InputError
-from ..labels import APPLE, GROUND, VOID
-from .scene import MATERIALS, Scene
-from .texture import fbm, value_noise
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError
+from orchard_yield.labels import APPLE, GROUND, VOID
+from orchard_yield.synth.scene import MATERIALS, Scene
+from orchard_yield.synth.texture import fbm, value_noise
 
 SENSOR_NAMES = ("TLS", "UAV", "UGV", "SFM")
 SUN = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
@@ -426,7 +426,7 @@ def mixed_pixels(scene: Scene, h: Hits, rng: np.random.Generator, p: float, dive
     3 cm apart in range, a share ``p`` of the returns lands between them, on the ray, at a random
     mix of the two ranges (when that stays inside the tile); the point takes the labels of the
     surface it lies nearer to."""
-    from .scene import _frame
+    from orchard_yield.synth.scene import _frame
 
     n = len(h.t)
     if n == 0:
@@ -483,8 +483,8 @@ def lidar_intensity(scene: Scene, h: Hits, par: dict, sensor: str, rng: np.rando
     ground blends soil and grass by the surface colour, with the material's texture) x
     cos(incidence)^incidence_exponent x (1 + r / r0)^-range_exponent x (1 + noise N(0, 1)), clipped:
     r0 = 5 m for ground sensors, 30 m for the UAV."""
-    from .orchards import MAT_NET
-    from .scene import MAT_APPLE, MAT_BARK, MAT_GRASS, MAT_GROUND, MAT_LEAF, MAT_POLE
+    from orchard_yield.synth.orchards import MAT_NET
+    from orchard_yield.synth.scene import MAT_APPLE, MAT_BARK, MAT_GRASS, MAT_GROUND, MAT_LEAF, MAT_POLE
 
     ref = par["reflectance"]
     n = len(h.t)

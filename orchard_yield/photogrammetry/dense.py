@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cloud import PointCloud
-from ..fsutil import load_npz, save_npz
-from . import sfm
+from orchard_yield.cloud import PointCloud
+from orchard_yield.runtime.files import load_npz, save_npz
+from orchard_yield.photogrammetry import sfm
 
 
 def _pose(img) -> tuple[np.ndarray, np.ndarray]:
@@ -173,7 +173,7 @@ def _cpu_dense(run, rec, undist: Path, opts, timings: dict[str, float]) -> tuple
             cache[i] = cv2.cvtColor(cv2.imread(str(undist / "images" / rec.images[i].name)), cv2.COLOR_BGR2RGB)
         return cache[i]
 
-    from ..progress import bar
+    from orchard_yield.runtime.progress import bar
 
     parts_xyz, parts_rgb = [], []
     t0 = time.perf_counter()
@@ -225,7 +225,7 @@ def densify(run, rec, image_dir: Path, sparse_dir: Path, opts, log: Path, offset
     """(PointCloud, info) of the dense cloud; ``rec`` is the georeferenced sparse model in ``sparse_dir``."""
     import pycolmap
 
-    from ..progress import info
+    from orchard_yield.runtime.progress import info
 
     timings: dict[str, float] = {}
     undist = run.work / "undistorted"
@@ -243,7 +243,7 @@ def densify(run, rec, image_dir: Path, sparse_dir: Path, opts, log: Path, offset
         fused = run.work / "fused.ply"
         info("reconstruct: CUDA patch-match stereo and fusion")
         sfm.run_step("patch_match", log, opts.step_timeout_s, workspace=str(undist), output_ply=str(fused))
-        from ..io import read_cloud
+        from orchard_yield.io import read_cloud
 
         c = read_cloud(fused)
         xyz, rgb = c.absolute, (c.rgb if c.rgb is not None else np.zeros((len(c), 3), np.uint8))

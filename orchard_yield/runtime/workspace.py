@@ -32,9 +32,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .errors import InputError, OrchardError, WorkspaceLockedError
-from .fsutil import _json_default, atomic_write_json, hash_file, hash_json
+from orchard_yield import __version__
+from orchard_yield.errors import InputError, OrchardError, WorkspaceLockedError
+from orchard_yield.runtime.files import _json_default, atomic_write_json, hash_file, hash_json
 
 WORKSPACE_FORMAT = 1
 
@@ -364,7 +364,7 @@ def run_stage(
     """Run ``body`` unless the stage is up to date; write the manifest last.
 
     ``body`` writes its outputs atomically under ``run.dir`` and returns {name: path}."""
-    from .progress import info
+    from orchard_yield.runtime.progress import info
 
     ins = {k: _as_paths(v) for k, v in inputs.items()}
     with ws.lock(f"orchard-yield {stage}"):

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError, ProcessingError
+from orchard_yield.errors import InputError, ProcessingError
 
 
 def _centres(rec) -> dict[str, np.ndarray]:
@@ -176,7 +176,7 @@ def gps_local(photos, crs: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
 def crs_of(georef: dict[str, Any]) -> dict[str, Any] | None:
     """The CRS record (io.crs) of a georeferenced model: WGS 84 / UTM zone, or the local ENU frame at the
     origin; None for a model levelled without GPS (local coordinates)."""
-    from ..io import crs
+    from orchard_yield.io import crs
 
     o = georef.get("origin")
     if not o:

@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
-from .labels import APPLE as APPLE_CLASS
-from .labels import CLASS_NAMES, NUM_CLASSES, STUFF_CLASSES, THING_CLASSES, VOID
+from orchard_yield.errors import InputError
+from orchard_yield.labels import APPLE as APPLE_CLASS
+from orchard_yield.labels import CLASS_NAMES, NUM_CLASSES, STUFF_CLASSES, THING_CLASSES, VOID
 
 EVAL_CLASSES = (1, 2, 3, 4, 5)
 MATCH_IOU = 0.5
@@ -267,7 +267,7 @@ def sensor_average(per_sensor: dict[str, SplitMetrics]) -> dict[str, float]:
 
 # ============================================================================ counting metrics
 # Per-tree and per-fruit scores of what the count stage delivers (``evaluate --through-stages``).
-# Pure functions of arrays: the staged runner in :mod:`orchard_yield.evaluate` feeds them.
+# Pure functions of arrays: the staged runner in :mod:`orchard_yield.training.evaluate` feeds them.
 
 FEW_POINTS = 20  # a missed true fruit with fewer points than this is "missed, few points"
 OVERLAP_SHARE = 0.2  # a prediction "covers" a true fruit holding >= this share of the true fruit's points

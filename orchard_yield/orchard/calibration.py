@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import InputError
+from orchard_yield.errors import InputError
 
 if TYPE_CHECKING:
     import pandas as pd

@@ -5,15 +5,15 @@ and the canopy's voxel set) and writes ``WS/count/``: ``per_tree.parquet|csv``,
 ``fruits.parquet|csv``, ``size_classes.parquet|csv`` and ``summary.json``. Columns and units: docs/reports.md.
 
 - Trees, their positions and rows are the segment stage's delineation (``segment/trees.parquet``,
-  ``rows.parquet``; :mod:`orchard_yield.delineation`). A fruit is an apple instance; its tree is the
+  ``rows.parquet``; :mod:`orchard_yield.orchard.delineation`). A fruit is an apple instance; its tree is the
   ``tree`` label of its points (the same delineation), with the assignment confidence from
   ``segment/instances.parquet``; fruit outside every row's trees are orphans (tree 0).
-- Diameter, mass, size statistics, kg intervals, size classes: :mod:`orchard_yield.sizing`.
+- Diameter, mass, size statistics, kg intervals, size classes: :mod:`orchard_yield.orchard.sizing`.
 - Canopy: canopy voxels go to trees by the same delineation; height is the top of the tree's
   canopy or fruit above the trunk base, volume the convex hull of its voxels.
 - Count interval: a tree's fruits whose assignment confidence is below ``uncertain_p`` may belong
   to the neighbour across the nearest cell border (and the neighbours' to it): ``n_fruits_low`` /
-  ``n_fruits_high``. Calibration by hand counts (:mod:`orchard_yield.calibration`)."""
+  ``n_fruits_high``. Calibration by hand counts (:mod:`orchard_yield.orchard.calibration`)."""
 
 from __future__ import annotations
 
@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
-from .fruit_verify import DEFAULT_MIN_P
-from .labels import APPLE, CANOPY, TRUNK
-from .workspace import StageRun, Workspace, run_stage
+from orchard_yield.errors import InputError
+from orchard_yield.orchard.fruit_verify import DEFAULT_MIN_P
+from orchard_yield.labels import APPLE, CANOPY, TRUNK
+from orchard_yield.runtime.workspace import StageRun, Workspace, run_stage
 
 STAGE = "count"
 CODE_VERSION = "5"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
@@ -110,7 +110,7 @@ class CountOptions:
         if not (math.isfinite(o.merge_extent) and 1 < o.merge_extent <= 10) or not 1 <= o.max_merged <= 10:
             raise InputError(f"merged fruit: need 1 < merge_extent ≤ 10 and 1 ≤ max_merged ≤ 10 "
                              f"(got {o.merge_extent}, {o.max_merged})")  # fmt: skip
-        from .sizing import validate_classes
+        from orchard_yield.orchard.sizing import validate_classes
 
         o = replace(o, size_classes=validate_classes(o.size_classes))
         if o.chunk_points < 1000:
@@ -141,7 +141,7 @@ class _Points:
 
 
 def _read_labeled(path: Path, opts: CountOptions) -> _Points:
-    from .io import iter_cloud
+    from orchard_yield.io import iter_cloud
 
     keep: dict[str, list[np.ndarray]] = {k: [] for k in ("xyz", "semantic", "instance", "tree", "confidence")}
     vox: list[np.ndarray] = []
@@ -212,7 +212,7 @@ class SegmentTables:
     instances: Any  # DataFrame, segment/instances.parquet
 
     def delineation(self):
-        from .delineation import from_tables
+        from orchard_yield.orchard.delineation import from_tables
 
         spacing = float(self.rows["block_tree_spacing_m"].iloc[0]) if len(self.rows) else 1.0
         across = float(self.rows["max_across_m"].iloc[0]) if len(self.rows) else 2.0
@@ -224,8 +224,7 @@ def count_trees(pts: _Points, opts: CountOptions, seg: SegmentTables, calibratio
     import pandas as pd
     from scipy.spatial import cKDTree
 
-    from . import sizing
-
+    from orchard_yield.orchard import sizing
     off = pts.offset
     # ---------------------------------------------------------------- trees (segment's delineation)
     trees_df = seg.trees
@@ -392,7 +391,7 @@ def count_trees(pts: _Points, opts: CountOptions, seg: SegmentTables, calibratio
     # ---------------------------------------------------------------- calibration
     cal = None
     if calibration_csv is not None:
-        from .calibration import fit_calibration, match_hand_counts, read_hand_counts
+        from orchard_yield.orchard.calibration import fit_calibration, match_hand_counts, read_hand_counts
 
         hand = read_hand_counts(calibration_csv)
         xy_abs = per_tree[["x", "y"]].to_numpy(dtype=np.float64) if nt else np.zeros((0, 2))
@@ -553,7 +552,7 @@ def read_segment_tables(found: dict[str, Path]) -> SegmentTables:
 
 def write_table(df, path: Path) -> None:
     """Atomic Parquet (or CSV, by extension) with deterministic bytes."""
-    from .fsutil import atomic_path
+    from orchard_yield.runtime.files import atomic_path
 
     with atomic_path(path) as tmp:
         if path.suffix == ".csv":
@@ -570,8 +569,8 @@ def run_count(
     calibration: str | Path | None = None,
 ):
     """Count fruits per tree in ``WS/segment/labeled.ply`` → ``WS/count/`` (see module docstring)."""
-    from .fsutil import atomic_write_json
-    from .progress import info
+    from orchard_yield.runtime.files import atomic_write_json
+    from orchard_yield.runtime.progress import info
 
     opts = options or CountOptions()
     ws = Workspace(workspace, create=False)
@@ -580,7 +579,7 @@ def run_count(
     calibration = calibration or opts.calibration
     cal_path = Path(calibration).absolute() if calibration else None
     if cal_path is not None:
-        from .calibration import read_hand_counts
+        from orchard_yield.orchard.calibration import read_hand_counts
 
         read_hand_counts(cal_path)  # validate before any work
 
@@ -589,7 +588,7 @@ def run_count(
             pts = _read_labeled(labeled, opts)
             seg = read_segment_tables(seg_files)
         with run.timed("verify"):  # p_fruit per apple instance; those below min_p_fruit leave pts
-            from .fruit_verify import verify_labeled
+            from orchard_yield.orchard.fruit_verify import verify_labeled
 
             verified = verify_labeled(labeled, pts, opts.min_p_fruit, opts.chunk_points)
         with run.timed("count"):
@@ -597,8 +596,8 @@ def run_count(
             verified.annotate(per_tree, fruits, summary)
         d = run.dir
         outs: dict[str, Path] = {}
-        from .io import gis
-        from .io.crs import describe, read_crs, read_scale
+        from orchard_yield.io import gis
+        from orchard_yield.io.crs import describe, read_crs, read_scale
 
         crs = read_crs(labeled)  # the input cloud's CRS and scale, carried by tile → segment (io/crs.py)
         summary["crs"] = None if crs is None else {k: crs[k] for k in ("name", "epsg", "source")}
@@ -606,7 +605,7 @@ def run_count(
         scale = read_scale(labeled) or {"metric": True, "note": None}  # no record: a scan, metric
         summary["metric"], summary["metric_note"] = bool(scale["metric"]), scale.get("note")
         if not summary["metric"]:
-            from .progress import warn
+            from orchard_yield.runtime.progress import warn
 
             warn(f"count: the cloud is NOT metric ({scale.get('note') or 'unscaled'}): diameters and kg are wrong")
         with run.timed("write"):

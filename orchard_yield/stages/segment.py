@@ -6,7 +6,7 @@ and tree ids. Tiles run in this process or in ``--workers`` spawned processes, e
 ``threads`` torch threads per tile (CPU float sums depend on the thread count, so it is fixed,
 not derived from the worker count): a tile's result depends only on the tile, and any number of
 workers gives the same bytes. Then
-:func:`orchard_yield.stitch.stitch` streams over the units (one or two at a time) into per-point
+:func:`orchard_yield.geometry.stitch.stitch` streams over the units (one or two at a time) into per-point
 memmaps of N, and the outputs are written from those memmaps in chunks: memory stays bounded by a
 tile plus chunks, whatever the cloud size.
 
@@ -28,14 +28,14 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .errors import InputError
-from .fsutil import atomic_path, atomic_write_json, load_npz, save_npz
-from .labels import APPLE, CLASS_COLORS, LAS_CLASSIFICATION, TRUNK
-from .stitch import TilePos, compact_labels, stitch
-from .workspace import Plan, StageRun, Workspace, run_stage
+from orchard_yield.errors import InputError
+from orchard_yield.runtime.files import atomic_path, atomic_write_json, load_npz, save_npz
+from orchard_yield.labels import APPLE, CLASS_COLORS, LAS_CLASSIFICATION, TRUNK
+from orchard_yield.geometry.stitch import TilePos, compact_labels, stitch
+from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 if TYPE_CHECKING:
-    from .tiling import TileOptions
+    from orchard_yield.stages.tile import TileOptions
 
 STAGE = "segment"
 CODE_VERSION = "4"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
@@ -110,7 +110,7 @@ class NetworkPredictor:
         return f"network:{Path(self.model_path).name}"
 
     def load(self) -> tuple[Any, Any, Any]:
-        from .nn.inference import load_model
+        from orchard_yield.nn.inference import load_model
 
         k = (self.model_path, self.device)
         if k not in _MODEL_CACHE:
@@ -121,7 +121,7 @@ class NetworkPredictor:
     def __call__(
         self, xyz_local: np.ndarray, rgb: np.ndarray, ground_z: float | None = None
     ) -> dict[str, Any]:
-        from .nn.inference import predict_tile
+        from orchard_yield.nn.inference import predict_tile
 
         model, cfg, _ = self.load()
         timings: dict[str, Any] = {}
@@ -132,7 +132,7 @@ class NetworkPredictor:
 def default_model() -> Path:
     """The shipped model (``orchard_yield/models/default.pt``)."""
     try:
-        from .nn.inference import default_model_path
+        from orchard_yield.nn.inference import default_model_path
     except ImportError:  # the network package is optional until it lands
         return Path(__file__).parent / "models" / "default.pt"
     return Path(default_model_path())
@@ -180,7 +180,7 @@ def _unit_done(unit: Path, meta: Path) -> bool:
 
 def _run_unit(tile_file: str, unit_file: str, meta_file: str, predictor: Predictor) -> dict[str, Any]:
     """Segment one tile file into a unit file (runs in a worker process or in-process)."""
-    from .tiling import load_tile
+    from orchard_yield.stages.tile import load_tile
 
     t0 = time.perf_counter()
     tile = load_tile(tile_file)
@@ -235,7 +235,7 @@ class _PlyStream:
 
     def __init__(self, fh, n: int, desc: list[tuple[str, str]], crs: dict | None = None,
                  scale: dict | None = None) -> None:  # fmt: skip
-        from .io.crs import ply_comments, scale_ply_comments
+        from orchard_yield.io.crs import ply_comments, scale_ply_comments
 
         self.dtype = np.dtype([(a, "<" + t) for a, t in desc])
         lines = ["ply", "format binary_little_endian 1.0", "comment orchard-yield segment"]
@@ -271,7 +271,7 @@ def instance_colors(ids: np.ndarray) -> np.ndarray:
 
 def _las_header(lo: np.ndarray, hi: np.ndarray, crs: dict | None = None, scale: dict | None = None):
     """The header ``io.las.write_las`` makes (0.1 mm, labels as extra bytes, the input's CRS and scale)."""
-    from .io.las import make_header
+    from orchard_yield.io.las import make_header
 
     return make_header(lo, hi, [("semantic", np.int32), ("instance", np.int32), ("tree", np.int32),
                                 ("confidence", np.float32)], crs, scale)  # fmt: skip
@@ -283,7 +283,7 @@ def _chunks(n: int, size: int) -> Iterator[tuple[int, int]]:
 
 
 def _fit_diameter(xyz: np.ndarray, seed: int) -> float:
-    from .spherefit import fit_sphere
+    from orchard_yield.geometry.spherefit import fit_sphere
 
     c = xyz.mean(axis=0)
     fit = fit_sphere(xyz - c, seed=seed)
@@ -386,7 +386,7 @@ def run_segment(
     device, picklable for ``workers`` > 1); its ``key`` attribute then stands for the model.
     ``executor`` (any ``concurrent.futures.Executor``, e.g. a Dask ``Client.get_executor()``) runs the
     tiles instead of local processes; the workers must see the workspace's files. Same bytes either way."""
-    from .progress import bar, info
+    from orchard_yield.runtime.progress import bar, info
 
     opts = options or SegmentOptions()
     if cloud is None:
@@ -411,7 +411,7 @@ def run_segment(
             "predictor": str(getattr(predictor, "key", type(predictor).__name__)),
         }
     if cloud is not None:
-        from .tiling import TileOptions, run_tile
+        from orchard_yield.stages.tile import TileOptions, run_tile
 
         plan = run_tile(cloud, workspace, tile_options or TileOptions(), force=force, dry_run=dry_run)
         if dry_run and plan.run:
@@ -425,14 +425,14 @@ def run_segment(
         inputs["model"] = model_path
     tree_map = None
     if opts.tree_map:
-        from .delineation import read_tree_map
+        from orchard_yield.orchard.delineation import read_tree_map
 
         inputs["tree_map"] = Path(opts.tree_map).absolute()
         tree_map = read_tree_map(opts.tree_map, np.array(cloud_info["min"]), np.array(cloud_info["max"]))[:2]
     n_points = int(cloud_info["points"])
     has_rgb = bool(cloud_info.get("has_rgb"))
     if not has_rgb and isinstance(predictor, NetworkPredictor) and not dry_run:
-        from .progress import warn
+        from orchard_yield.runtime.progress import warn
 
         warn("the cloud has no colours: the network sees uniform grey and will segment poorly")
 
@@ -487,7 +487,7 @@ def run_segment(
         xyz_mm = mm("xyz", np.float64, (n_points, 3))
         xyz_mm[:] = np.nan
         rgb_mm = mm("rgb", np.uint8, (n_points, 3)) if has_rgb else None
-        from .tiling import load_tile
+        from orchard_yield.stages.tile import load_tile
 
         def on_owned(k: int, unit: dict[str, np.ndarray], mine: np.ndarray) -> None:
             t = load_tile(tile_files[k])
@@ -530,10 +530,10 @@ def run_segment(
 
 def write_delineation(d: Path, semantic, instance, tree_out, xyz, n: int, opts: SegmentOptions | None = None,
                       tree_map=None) -> Any:  # fmt: skip
-    """Trees from the orchard's structure (orchard_yield.delineation) of a stitched cloud (arrays or
+    """Trees from the orchard's structure (orchard_yield.orchard.delineation) of a stitched cloud (arrays or
     memmaps of ``n``; ``xyz`` absolute): rewrites ``tree_out``, writes ``d/trees.parquet`` and
-    ``d/rows.parquet``, returns the :class:`~orchard_yield.delineation.CloudTrees`."""
-    from .delineation import delineate_cloud, write_tree_field
+    ``d/rows.parquet``, returns the :class:`~orchard_yield.orchard.delineation.CloudTrees`."""
+    from orchard_yield.orchard.delineation import delineate_cloud, write_tree_field
 
     opts = opts or SegmentOptions()
     ct = delineate_cloud(semantic, instance, xyz, n, opts.chunk_points, opts.tree_spacing, opts.row_spacing,
@@ -589,7 +589,7 @@ def _run_on(executor, threads, todo, tile_files, units, metas, predictor, done) 
         except Exception as exc:  # a failing tile fails alone; finished tiles are kept for the rerun
             errors.append((k, exc))
     if errors:
-        from .errors import ProcessingError
+        from orchard_yield.errors import ProcessingError
 
         k, exc = errors[0]
         raise ProcessingError(f"{len(errors)} of {len(todo)} tiles failed on the cluster (first: tile file "
@@ -697,7 +697,7 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
                          cat["confidence"].astype(np.float32), lambda rows: np.asarray(xyz_mm[rows]),
                          instance_tree)  # fmt: skip
     paths["instances"] = d / "instances.parquet"
-    from .io.gis import write_parquet
+    from orchard_yield.io.gis import write_parquet
 
     write_parquet(df, paths["instances"], crs)
     return {**paths, "_table": df}

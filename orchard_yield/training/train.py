@@ -24,13 +24,13 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .augment import AugmentConfig, augment_tile
-from .cloud import PointCloud
-from .errors import InputError, ProcessingError
-from .fsutil import atomic_path, atomic_write_text
-from .labels import NUM_CLASSES
-from .metrics import SplitMetrics
-from .nn.config import ModelConfig
+from orchard_yield.training.augment import AugmentConfig, augment_tile
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError, ProcessingError
+from orchard_yield.runtime.files import atomic_path, atomic_write_text
+from orchard_yield.labels import NUM_CLASSES
+from orchard_yield.training.metrics import SplitMetrics
+from orchard_yield.nn.config import ModelConfig
 
 CHECKPOINT_VERSION = 1
 
@@ -149,8 +149,8 @@ class TrainData:
 
 def find_data(root: str | os.PathLike, cfg: TrainConfig) -> TrainData:
     """Training and validation tiles of a HOPS-layout root (validation optional, with a warning)."""
-    from .hops import list_tiles
-    from .progress import warn
+    from orchard_yield.io.hops import list_tiles
+    from orchard_yield.runtime.progress import warn
 
     root = Path(root)
     train = list_tiles(root, "train", cfg.data.train_sensors)
@@ -171,8 +171,8 @@ def find_data(root: str | os.PathLike, cfg: TrainConfig) -> TrainData:
 
 def load_tile(path: Path, max_points: int | None, seed: int) -> PointCloud:
     """A training tile, subsampled (seeded by the file name) when it has more than ``max_points``."""
-    from .fsutil import hash_bytes
-    from .hops import read_tile
+    from orchard_yield.runtime.files import hash_bytes
+    from orchard_yield.io.hops import read_tile
 
     c = read_tile(path)
     if len(c) == 0:
@@ -186,7 +186,7 @@ def load_tile(path: Path, max_points: int | None, seed: int) -> PointCloud:
 
 def class_weights(tiles: list[PointCloud]) -> np.ndarray:
     """``w_k = total / count_k`` over the labelled (non-void) training points; void and absent classes 1."""
-    from .nn.losses import class_weights_from_counts
+    from orchard_yield.nn.losses import class_weights_from_counts
 
     counts = np.zeros(NUM_CLASSES, dtype=np.int64)
     for c in tiles:
@@ -282,7 +282,7 @@ def _resumable(cfg: dict) -> dict:
 
 def init_from(model, cfg: TrainConfig) -> None:
     """Load the weights of ``cfg.init`` (a model file) into ``model``; the architectures must match."""
-    from .nn.inference import default_model_path, load_model
+    from orchard_yield.nn.inference import default_model_path, load_model
 
     path = default_model_path() if cfg.init == "default" else Path(cfg.init)
     src, src_cfg, _ = load_model(path)
@@ -298,8 +298,8 @@ def train_step(model, optimizer, cloud: PointCloud, cfg: TrainConfig, weights, d
     """One optimisation step on one (augmented) tile; returns the loss parts."""
     import torch
 
-    from .nn.losses import hapt3d_loss
-    from .nn.preprocess import prepare_tile
+    from orchard_yield.nn.losses import hapt3d_loss
+    from orchard_yield.nn.preprocess import prepare_tile
 
     f = cloud.fields
     batch = prepare_tile(cloud.xyz, cloud.colors, cfg.model,
@@ -336,8 +336,8 @@ def recalibrate_batchnorm(model, model_cfg: ModelConfig, paths: list[Path], devi
     right after a run of UAV tiles sees the wrong statistics on TLS (measured: val mIoU 66.4 -> 78.6)."""
     import torch
 
-    from .hops import read_tile
-    from .nn.preprocess import prepare_tile
+    from orchard_yield.io.hops import read_tile
+    from orchard_yield.nn.preprocess import prepare_tile
 
     bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     if not paths or not bns:
@@ -359,9 +359,9 @@ def recalibrate_batchnorm(model, model_cfg: ModelConfig, paths: list[Path], devi
 
 def validate(model, model_cfg: ModelConfig, val: list[tuple[str, Path]], device) -> SplitMetrics:
     """Validation metrics (counts pooled over all validation tiles) of the model in eval mode."""
-    from .hops import read_tile
-    from .metrics import PanopticEvaluator
-    from .nn.inference import predict_tile
+    from orchard_yield.io.hops import read_tile
+    from orchard_yield.training.metrics import PanopticEvaluator
+    from orchard_yield.nn.inference import predict_tile
 
     ev = PanopticEvaluator()
     for _, path in val:
@@ -383,8 +383,8 @@ def train(
     import torch
     import yaml
 
-    from .nn.model import HAPT3D
-    from .progress import bar, info
+    from orchard_yield.nn.model import HAPT3D
+    from orchard_yield.runtime.progress import bar, info
 
     run = Path(run_dir)
     last = run / "last.pt"
@@ -472,7 +472,7 @@ def train(
         row.update(val_miou=m.miou, val_pq=m.pq, val_pq_tree=m.pq_tree, val_mpq=m.mpq)
         row["best"] = int(best_mpq is None or m.mpq > best_mpq)
         if row["best"]:
-            from .nn.inference import save_model
+            from orchard_yield.nn.inference import save_model
 
             best_mpq, best_epoch = m.mpq, start
             save_model(run / "best.pt", model, cfg.model, extra={
@@ -518,7 +518,7 @@ def train(
             row["best"] = int(is_best)
             history.append(row)
             if is_best:
-                from .nn.inference import save_model
+                from orchard_yield.nn.inference import save_model
 
                 save_model(run / "best.pt", model, cfg.model, extra={
                     "epoch": epoch + 1, "val_mpq": row.get("val_mpq"), "train_loss": row["loss"],
@@ -543,7 +543,7 @@ def run_train(
     max_tiles: int | None = None,
 ) -> TrainResult:
     """The ``train`` command: load the recipe, apply the command-line overrides, train."""
-    from .progress import info
+    from orchard_yield.runtime.progress import info
 
     overrides = {"model.skip_scheme": skip, "epochs": epochs,
                  "data.max_train_tiles": max_tiles, "data.max_val_tiles": max_tiles}

@@ -11,8 +11,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import InputError
-from ..fsutil import hash_file
+from orchard_yield.errors import InputError
+from orchard_yield.runtime.files import hash_file
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"}
 GPS_SIDECAR = "gps.csv"  # optional name,lat,lon,alt per image (for photos without EXIF GPS)

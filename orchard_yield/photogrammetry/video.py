@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
-from ..fsutil import atomic_write_json, hash_json
+from orchard_yield.errors import InputError
+from orchard_yield.runtime.files import atomic_write_json, hash_json
 
 VIDEO_EXTS = {".mp4", ".mov", ".avi", ".mkv", ".m4v", ".mts", ".webm"}
 

@@ -16,9 +16,9 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import ProcessingError
-from .labels import APPLE, TRUNK
-from .nn.config import PostprocessConfig
+from orchard_yield.errors import ProcessingError
+from orchard_yield.labels import APPLE, TRUNK
+from orchard_yield.nn.config import PostprocessConfig
 
 Backend = Literal["auto", "hdbscan", "fast_hdbscan"]
 _DENSITY_SAMPLE = 2000
@@ -174,7 +174,7 @@ def cluster_fruit_points(
     fruit seen in fragments and are joined. Ids are numbered by first point (deterministic)."""
     from scipy.spatial import cKDTree
 
-    from .stitch import compact_labels
+    from orchard_yield.geometry.stitch import compact_labels
 
     xyz = np.asarray(xyz, dtype=np.float64)
     n = len(xyz)
@@ -220,7 +220,7 @@ def intersect_instances(votes: np.ndarray, embedding: np.ndarray, min_size: int)
     instance, or, when the embedding left it unclustered, of its vote cluster; a piece with no such
     partner stays on its own (an embedding instance the votes did not split is never merged away).
     Deterministic."""
-    from .stitch import compact_labels
+    from orchard_yield.geometry.stitch import compact_labels
 
     a = np.asarray(votes, dtype=np.int64)
     b = np.asarray(embedding, dtype=np.int64)
@@ -273,7 +273,7 @@ def refine_fruit_instances(xyz: np.ndarray, semantic: np.ndarray, instance: np.n
     k = int(lab.max()) if len(lab) else 0
     trunk = (semantic == TRUNK) & (instance > 0)
     if trunk.any():
-        from .stitch import compact_labels
+        from orchard_yield.geometry.stitch import compact_labels
 
         out[trunk] = compact_labels(instance[trunk]) + k
     return out

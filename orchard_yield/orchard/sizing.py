@@ -1,5 +1,5 @@
 """Fruit sizes that hold on noisy clouds: noise model, per-fruit uncertainty, merged fruit, shrinkage,
-yield intervals and size classes (used by the `count` stage, :mod:`orchard_yield.count`).
+yield intervals and size classes (used by the `count` stage, :mod:`orchard_yield.stages.count`).
 
 1. Noise: one scale σ per workspace, the robust spread (lower quartile of |residual| / 0.3186, corrected
    for the 4 fitted parameters) of the apple points about their own fitted spheres (:func:`estimate_noise`);
@@ -8,8 +8,8 @@ yield intervals and size classes (used by the `count` stage, :mod:`orchard_yield
    a seeded parametric bootstrap (:func:`_debias`; line of sight: σ ≥ 2 mm, along each cap's axis;
    isotropic: the axial part ≥ 2 mm) removes part of the bias such noise gives a one-sided cap's fit.
 2. Per fruit (:func:`size_fruit`): RANSAC start, a sphere fitted under that noise with no diameter prior —
-   ``noise_model`` "line_of_sight" (default; :func:`orchard_yield.spherefit.fit_sphere_los`: noise along the
-   rays is radial on a seen cap, no σ²/r correction) or "isotropic" (:func:`~orchard_yield.spherefit.
+   ``noise_model`` "line_of_sight" (default; :func:`orchard_yield.geometry.spherefit.fit_sphere_los`: noise along the
+   rays is radial on a seen cap, no σ²/r correction) or "isotropic" (:func:`~orchard_yield.geometry.spherefit.
    fit_sphere_noisy`, the exact non-central-χ likelihood), the cap's
    angular extent, and the diameter's standard deviation from the likelihood's curvature. A fruit is
    *sized* only when the fit is plausible (within 0.5 × min … 1.5 × max of the diameter range), its cap
@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .spherefit import MIN_POINTS, fit_sphere, fit_sphere_los, fit_sphere_noisy
+from orchard_yield.geometry.spherefit import MIN_POINTS, fit_sphere, fit_sphere_los, fit_sphere_noisy
 
 YIELD_DRAWS = 400  # Monte-Carlo draws for the kg intervals
 NOISE_FLOOR = 0.0005  # m, below this the scanner's noise is not resolved by ~1000 residuals anyway
@@ -531,7 +531,7 @@ def size_class_table(tree: np.ndarray, row: np.ndarray, post_mean: np.ndarray, p
 
 def validate_classes(edges) -> tuple[float, ...]:
     """Strictly increasing finite edges in mm (at least one)."""
-    from .errors import InputError
+    from orchard_yield.errors import InputError
 
     try:
         e = tuple(float(v) for v in edges)

@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .cloud import PointCloud
-from .labels import GROUND
+from orchard_yield.cloud import PointCloud
+from orchard_yield.labels import GROUND
 
 
 class AugmentConfig(BaseModel):

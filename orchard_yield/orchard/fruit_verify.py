@@ -19,7 +19,7 @@ Instances with ``p_fruit`` below ``min_p`` are not counted; the expected count o
 of ``p_fruit`` over its candidates, rejected ones included (a calibrated p makes that sum an unbiased
 count of the real fruits among them).
 
-Training: ``python -m orchard_yield.fruit_verify train --data ROOT --work DIR --out FILE`` (see
+Training: ``python -m orchard_yield.orchard.fruit_verify train --data ROOT --work DIR --out FILE`` (see
 :func:`main`). Logistic regression rather than gradient boosting: 15 coefficients ship as text and
 evaluate with numpy, and on the synthetic val tiles it scored F1 0.855 at p >= 0.5 against 0.876 for ``HistGradientBoostingClassifier``."""
 
@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
-from .labels import APPLE, CANOPY, GROUND, POLE
+from orchard_yield.errors import InputError
+from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE
 
 VERIFIER_PATH = Path(__file__).parent / "models" / "fruit_verifier.json"
 DEFAULT_MIN_P = 0.3  # F1-best of 0.2-0.5 on the synth val tiles (0.5: 0.554, 0.3: 0.567 mean over sensors)
@@ -147,7 +147,7 @@ class _Accumulator:
 def _features(acc: _Accumulator) -> Candidates:
     from scipy.spatial import cKDTree
 
-    from .spherefit import fit_sphere_algebraic
+    from orchard_yield.geometry.spherefit import fit_sphere_algebraic
 
     a = {k: (np.concatenate(v) if v else np.zeros((0, 3) if k in ("xyz", "rgb") else 0)) for k, v in acc.apple.items()}
     inst = a["inst"].astype(np.int64)
@@ -225,7 +225,7 @@ def _features(acc: _Accumulator) -> Candidates:
 
 def candidates_from_labeled(path: str | os.PathLike, chunk_points: int = 2_000_000) -> Candidates:
     """Features of every apple instance of a ``segment/labeled.ply`` (one streamed pass)."""
-    from .io import iter_cloud
+    from orchard_yield.io import iter_cloud
 
     acc = _Accumulator()
     for c in iter_cloud(path, chunk_points):
@@ -330,10 +330,10 @@ def verify_labeled(path: str | os.PathLike, pts, min_p: float = DEFAULT_MIN_P, c
 # ============================================================================ training
 def labelled_candidates(workspace: str | os.PathLike, truth) -> tuple[Candidates, np.ndarray]:
     """Features of a workspace's apple instances and whether each is a real fruit (IoU > 0.5 with an
-    observable true apple); ``truth`` an :class:`orchard_yield.evaluate.CloudTruth`."""
-    from .io import read_cloud
-    from .metrics import matched_predictions
-    from .workspace import Workspace
+    observable true apple); ``truth`` an :class:`orchard_yield.training.evaluate.CloudTruth`."""
+    from orchard_yield.io import read_cloud
+    from orchard_yield.training.metrics import matched_predictions
+    from orchard_yield.runtime.workspace import Workspace
 
     ws = Workspace(workspace, create=False)
     lab_path = ws.output("segment", "labeled_ply")
@@ -346,8 +346,8 @@ def labelled_candidates(workspace: str | os.PathLike, truth) -> tuple[Candidates
 
 
 def _collect(data_root, split: str, work: Path, min_points: int, model=None) -> tuple[np.ndarray, np.ndarray, list]:
-    from .evaluate import cloud_truth, run_stages_on
-    from .hops import list_tiles
+    from orchard_yield.training.evaluate import cloud_truth, run_stages_on
+    from orchard_yield.io.hops import list_tiles
 
     xs, ys, names = [], [], []
     for sensor, path in list_tiles(data_root, split):
@@ -391,8 +391,8 @@ def train(data_root: str | os.PathLike, work: str | os.PathLike, out: str | os.P
     ``calib_split``, write ``out`` and return its info (scores and reliability on the calibration split)."""
     from sklearn.linear_model import LogisticRegression
 
-    from .count import CountOptions
-    from .fsutil import atomic_write_json
+    from orchard_yield.stages.count import CountOptions
+    from orchard_yield.runtime.files import atomic_write_json
 
     work = Path(work)
     mp = CountOptions().min_points
@@ -417,7 +417,7 @@ def train(data_root: str | os.PathLike, work: str | os.PathLike, out: str | os.P
 def score(data_root: str | os.PathLike, work: str | os.PathLike, split: str = "test", model=None,
           verifier: Verifier | None = None) -> dict:  # fmt: skip
     """The verifier's own precision/recall (and reliability) on ``split`` run through tile -> segment."""
-    from .count import CountOptions
+    from orchard_yield.stages.count import CountOptions
 
     x, y, names = _collect(data_root, split, Path(work), CountOptions().min_points, model)
     p = (verifier or Verifier.load()).predict(x)
@@ -427,11 +427,11 @@ def score(data_root: str | os.PathLike, work: str | os.PathLike, split: str = "t
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m orchard_yield.fruit_verify train --data ROOT --work DIR [--out FILE]`` (fit on
+    """``python -m orchard_yield.orchard.fruit_verify train --data ROOT --work DIR [--out FILE]`` (fit on
     ROOT/train, calibrate on ROOT/val) or ``... score --data ROOT --work DIR [--split test]``."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m orchard_yield.fruit_verify")
+    ap = argparse.ArgumentParser(prog="python -m orchard_yield.orchard.fruit_verify")
     sub = ap.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train", help="fit on ROOT/train, calibrate on ROOT/val (both run through the stages)")
     s = sub.add_parser("score", help="the verifier's precision/recall on a split run through the stages")

@@ -3,7 +3,7 @@
 The network's learnt tree embedding alone merges neighbouring trees and splits big ones (a
 CPU-trained model reaches PQ_T 14–49). An orchard is regular, and growers rely on it:
 
-1. **Rows** (:mod:`orchard_yield.rows`) from all tree matter (canopy, fruit, trunk positions).
+1. **Rows** (:mod:`orchard_yield.orchard.rows`) from all tree matter (canopy, fruit, trunk positions).
 2. **Tree positions** along each row from the trunk instances, checked against the in-row spacing
    (block-wide unless ``tree_spacing`` is given: a comb search over the trunk gaps and the crown tops'
    gaps, the largest spacing of which they are whole multiples, reconciled between the two —
@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
-from .rows import RowLine, RowModel, find_rows
+from orchard_yield.errors import InputError
+from orchard_yield.orchard.rows import RowLine, RowModel, find_rows
 
 SOURCES = ("trunk", "trunks_merged", "spacing", "canopy", "map")
 MERGE_FRACTION = 0.6  # trunk candidates closer than this × spacing are one tree
@@ -672,7 +672,7 @@ def delineate_cloud(
     ``tree_map`` is (absolute XY, IDs) from :func:`read_tree_map`. ``learnt_tree`` (per point, the
     network's stitched tree clusters) votes for fruit near a cell border (:func:`vote`). Reads the
     arrays in chunks: memory is the fruit and trunk points plus one canopy voxel per 10 cm."""
-    from .labels import APPLE, CANOPY, TRUNK
+    from orchard_yield.labels import APPLE, CANOPY, TRUNK
 
     sel_idx, vox = [], []
     frame = None
@@ -784,7 +784,7 @@ def vote(tid: np.ndarray, p: np.ndarray, other: np.ndarray, learnt: np.ndarray, 
 def write_tree_field(tree_out, semantic, instance, n: int, instance_tree: dict, chunk: int = 2_000_000) -> None:
     """Set the per-point ``tree`` field from the delineation: an instance's tree on its fruit and trunk
     points, 0 elsewhere (as in HOPS: tree instances are trunks and their fruit)."""
-    from .labels import APPLE, TRUNK
+    from orchard_yield.labels import APPLE, TRUNK
 
     if instance_tree:
         keys = np.array(sorted(instance_tree), dtype=np.int64)

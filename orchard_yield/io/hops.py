@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .cloud import PointCloud
-from .errors import InputError
-from .labels import hops_raw_to_train, train_to_hops_raw
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError
+from orchard_yield.labels import hops_raw_to_train, train_to_hops_raw
 
 SPLITS = ("train", "val", "test")
 SENSORS = ("TLS", "UAV", "UGV", "SFM")
@@ -46,7 +46,7 @@ def read_tile(path: str | os.PathLike) -> PointCloud:
     Fields: ``semantic`` (training ids 0..5), ``instance`` (fruit/trunk id, 0 none), ``tree``
     (tree id from ``instance_h``, 0 none), ``semantic_raw`` (the file's raw ids), and ``intensity``
     (float) when the file has it. A tile without red/green/blue reads with ``rgb`` None."""
-    from .io import read_cloud
+    from orchard_yield.io import read_cloud
 
     cloud = read_cloud(path)
     missing = [f for f in ("semantic", "instance", "instance_h") if f not in cloud.fields]
@@ -71,7 +71,7 @@ def write_tile(path: str | os.PathLike, cloud: PointCloud, color: bool = True) -
     """Write a tile exactly in the HOPS layout from a cloud with training-id fields
     ``semantic``, ``instance`` and ``tree`` (float xyz, uchar rgb, four double label fields), plus
     a float ``intensity`` after the labels when the cloud has one; ``color=False`` leaves out rgb."""
-    from .io.ply import write_ply
+    from orchard_yield.io.ply import write_ply
 
     for f in ("semantic", "instance", "tree"):
         if f not in cloud.fields:

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..errors import ProcessingError
+from orchard_yield.errors import ProcessingError
 
 MAX_IMAGE_ID = 2147483647  # COLMAP pair_id = id1 * MAX_IMAGE_ID + id2
 
@@ -41,7 +41,7 @@ def run_step(step: str, log_path: Path, timeout: float | None = None, **kwargs: 
     """Run ``STEPS[step](**kwargs)`` in a child Python; any failure becomes a one-line ProcessingError.
 
     A subprocess (not multiprocessing's spawn, which re-runs an unguarded ``__main__`` script) running
-    ``python -m orchard_yield.reconstruct.worker STEP ARGS.json RESULT.json``."""
+    ``python -m orchard_yield.photogrammetry.worker STEP ARGS.json RESULT.json``."""
     log_path = Path(log_path)
     log_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = log_path.parent / ".steps"
@@ -53,7 +53,7 @@ def run_step(step: str, log_path: Path, timeout: float | None = None, **kwargs: 
         fh.write(f"==== {step} {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
         fh.flush()
         try:
-            proc = subprocess.run([sys.executable, "-m", "orchard_yield.reconstruct.worker", step, str(args), str(result)],
+            proc = subprocess.run([sys.executable, "-m", "orchard_yield.photogrammetry.worker", step, str(args), str(result)],
                                   stdin=subprocess.DEVNULL, stdout=fh, stderr=fh, timeout=timeout)  # fmt: skip
         except subprocess.TimeoutExpired:
             raise ProcessingError(f"pycolmap {step} did not finish within {timeout:.0f} s", f"see {log_path}") from None
@@ -134,7 +134,7 @@ def sync_database(db_path: Path, hashes: dict[str, str], state_path: Path) -> di
 
 
 def record_hashes(state_path: Path, db_path: Path, hashes: dict[str, str]) -> None:
-    from ..fsutil import atomic_write_json
+    from orchard_yield.runtime.files import atomic_write_json
 
     have = db_images(db_path)
     atomic_write_json(state_path, {"hashes": {n: h for n, h in sorted(hashes.items()) if n in have}})

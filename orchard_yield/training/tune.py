@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .labels import TRUNK
+from orchard_yield.errors import InputError
+from orchard_yield.labels import TRUNK
 
 TAUS = (0.0, 0.25, 0.5, 0.75, 1.0)
 SCALES = (0.0, 0.5, 1.0, 1.5)
@@ -60,9 +60,9 @@ class TuneResult:
 def _prepare(model, cfg, tiles, device) -> list[_Tile]:
     import torch
 
-    from .hops import read_tile
-    from .nn.preprocess import prepare_tile
-    from .progress import bar
+    from orchard_yield.io.hops import read_tile
+    from orchard_yield.nn.preprocess import prepare_tile
+    from orchard_yield.runtime.progress import bar
 
     cache = []
     with bar("tune: network", len(tiles)) as b:
@@ -84,9 +84,9 @@ def _prepare(model, cfg, tiles, device) -> list[_Tile]:
 
 
 def _inference_metrics(model, cfg, tiles: list, device: str) -> dict:
-    from .hops import read_tile
-    from .metrics import PanopticEvaluator
-    from .nn.inference import predict_tile
+    from orchard_yield.io.hops import read_tile
+    from orchard_yield.training.metrics import PanopticEvaluator
+    from orchard_yield.nn.inference import predict_tile
 
     ev = PanopticEvaluator()
     for _, p in tiles:  # (sensor, path)
@@ -102,7 +102,7 @@ def _semantic(t: _Tile, bias: np.ndarray) -> np.ndarray:
 
 
 def _score(cache: list[_Tile], sems: list[np.ndarray], insts=None, trees=None):
-    from .metrics import PanopticEvaluator
+    from orchard_yield.training.metrics import PanopticEvaluator
 
     ev = PanopticEvaluator()
     for k, t in enumerate(cache):
@@ -115,7 +115,7 @@ def _score(cache: list[_Tile], sems: list[np.ndarray], insts=None, trees=None):
 
 
 def _things(t: _Tile, sem: np.ndarray, sizes: dict, scale: float, pp, trunk_scale: float | None = None) -> np.ndarray:
-    from .postprocess import cluster_things
+    from orchard_yield.nn.postprocess import cluster_things
 
     s = np.full((len(sem), 1), scale, np.float32)
     if trunk_scale is not None:
@@ -125,7 +125,7 @@ def _things(t: _Tile, sem: np.ndarray, sizes: dict, scale: float, pp, trunk_scal
 
 
 def _trees(t: _Tile, sem: np.ndarray, sizes: dict, scale: float, pp) -> np.ndarray:
-    from .postprocess import cluster_trees
+    from orchard_yield.nn.postprocess import cluster_trees
 
     return cluster_trees(sem, t.pos + np.float32(scale) * t.tree_off, sizes, _backend(pp))
 
@@ -153,9 +153,9 @@ def tune_model(
 ) -> TuneResult:
     """Choose tau, the instance and the tree offset scale on ``split`` and write the tuned model to
     ``out_path`` (the weights are unchanged; the sweep is recorded in the file's ``extra``)."""
-    from .hops import list_tiles
-    from .nn.inference import default_model_path, load_model, save_model
-    from .progress import bar, info
+    from orchard_yield.io.hops import list_tiles
+    from orchard_yield.nn.inference import default_model_path, load_model, save_model
+    from orchard_yield.runtime.progress import bar, info
 
     src = Path(model_path) if model_path is not None else default_model_path()
     out = Path(out_path)
@@ -176,7 +176,7 @@ def tune_model(
         tiles = tiles[:max_tiles]
     bn_paths: list[Path] = []
     if bn_tiles:
-        from .train import recalibration_tiles
+        from orchard_yield.training.train import recalibration_tiles
 
         bn_paths = recalibration_tiles(list_tiles(data_root, "train"), bn_tiles)
     cache = _prepare(model, cfg, tiles, device)
@@ -187,7 +187,7 @@ def tune_model(
     total = len(taus) + 2 * len(scales) + 4 + (2 if bn_paths else 0)
     with bar("tune: sweep", total * len(cache)) as b:
 
-        from .postprocess import min_cluster_sizes
+        from orchard_yield.nn.postprocess import min_cluster_sizes
 
         memo: dict[int, tuple[list, list[dict]]] = {}
 
@@ -213,7 +213,7 @@ def tune_model(
         res.before = _metrics_pct(_score(cache, sems0, things(sems0, pp.inst_offset_scale, pp.trunk_offset_scale),
                                          trees(sems0, pp.tree_offset_scale)))  # fmt: skip
         if bn_paths:
-            from .train import recalibrate_batchnorm
+            from orchard_yield.training.train import recalibrate_batchnorm
 
             recalibrate_batchnorm(model, cfg, bn_paths, device)
             model.eval()

@@ -156,7 +156,7 @@ def evaluate(stage_dir: str | Path, truth_dir: str | Path, seed: int = 0, tol: f
     import open3d as o3d
     import pycolmap
 
-    from ..io import read_cloud
+    from orchard_yield.io import read_cloud
 
     truth = json.loads((Path(truth_dir) / "centres.json").read_text())
     rec = pycolmap.Reconstruction(str(Path(stage_dir) / "sparse"))

@@ -1,12 +1,12 @@
 """Evaluate a model on a HOPS-layout split: per-sensor mIoU, PQ, PQ_T, mPQ and the paper's "Average".
 
 Every tile of ``<root>/<split>/<SENSOR>/*.ply`` is predicted (labels stripped first), its counts are
-accumulated per sensor (:class:`~orchard_yield.metrics.PanopticEvaluator`) and the scores are printed
+accumulated per sensor (:class:`~orchard_yield.training.metrics.PanopticEvaluator`) and the scores are printed
 in the layout of the paper's Table III and written as JSON and CSV.
 
 ``--through-stages`` (:func:`evaluate_through_stages`) instead runs every cloud through tile -> segment ->
 count --per-tree as users do and scores the counts per tree and per fruit
-(:func:`orchard_yield.metrics.score_trees`, :func:`orchard_yield.metrics.score_fruits`), written as
+(:func:`orchard_yield.training.metrics.score_trees`, :func:`orchard_yield.training.metrics.score_fruits`), written as
 ``evaluation_stages.json|csv|md``."""
 
 from __future__ import annotations
@@ -23,12 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from .cloud import PointCloud
-from .errors import InputError, ProcessingError
-from .fsutil import atomic_write_json, atomic_write_text
-from .hops import SENSORS, list_tiles, read_tile
-from .labels import CLASS_NAMES
-from .metrics import EVAL_CLASSES, PanopticEvaluator, SplitMetrics, sensor_average
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError, ProcessingError
+from orchard_yield.runtime.files import atomic_write_json, atomic_write_text
+from orchard_yield.io.hops import SENSORS, list_tiles, read_tile
+from orchard_yield.labels import CLASS_NAMES
+from orchard_yield.training.metrics import EVAL_CLASSES, PanopticEvaluator, SplitMetrics, sensor_average
 
 # A predictor maps an unlabelled tile to per-point (semantic 0..5, instance id, tree id).
 Predictor = Callable[[PointCloud], tuple[np.ndarray, np.ndarray, np.ndarray]]
@@ -86,7 +86,7 @@ def model_predictor(model_path: str | os.PathLike | None = None, device: str = "
         raise InputError(f"model file {model_path} does not exist", "pass --model PATH to a trained .pt file")
     import torch
 
-    from .nn.inference import default_model_path, load_model, predict_tile
+    from orchard_yield.nn.inference import default_model_path, load_model, predict_tile
 
     path = Path(model_path) if model_path is not None else Path(default_model_path())
     if not path.is_file():
@@ -125,7 +125,7 @@ def evaluate_split(
     device: str = "auto",
 ) -> EvaluationReport:
     """Predict and score every tile of a split; counts accumulate per sensor over all its tiles."""
-    from .progress import bar
+    from orchard_yield.runtime.progress import bar
 
     tiles = _first_per_sensor(list_tiles(data_root, split, sensors), max_tiles)
     if predictor is None:
@@ -256,7 +256,7 @@ def run_evaluate(
     """The ``evaluate`` command: score, print the tables (stdout) and write JSON/CSV when asked."""
     from rich.console import Console
 
-    from .progress import info
+    from orchard_yield.runtime.progress import info
 
     report = evaluate_split(data_root, split, sensors, model_path=model_path, max_tiles=max_tiles, device=device)
     con = Console()
@@ -293,7 +293,7 @@ class CloudTruth:
 
 
 def _observable_min() -> int:
-    from .count import CountOptions
+    from orchard_yield.stages.count import CountOptions
 
     return CountOptions().min_points  # the count stage's "not counted below" is also "not observable"
 
@@ -303,8 +303,8 @@ def cloud_truth(path: str | os.PathLike) -> CloudTruth:
     when present, else derived from the labels (trunk base = mean of a trunk's lowest 5 cm)."""
     import pandas as pd
 
-    from .labels import APPLE, TRUNK
-    from .spherefit import fit_sphere
+    from orchard_yield.labels import APPLE, TRUNK
+    from orchard_yield.geometry.spherefit import fit_sphere
 
     path = Path(path)
     gt = read_tile(path)
@@ -352,10 +352,10 @@ def score_workspace(truth: CloudTruth, workspace: str | os.PathLike) -> dict[str
     {"trees": TreeCounts, "fruits": FruitCounts, "panoptic": PanopticEvaluator}."""
     import pandas as pd
 
-    from .io import read_cloud
-    from .labels import APPLE
-    from .metrics import score_fruits, score_trees
-    from .workspace import Workspace
+    from orchard_yield.io import read_cloud
+    from orchard_yield.labels import APPLE
+    from orchard_yield.training.metrics import score_fruits, score_trees
+    from orchard_yield.runtime.workspace import Workspace
 
     ws = Workspace(workspace, create=False)
     lab = read_cloud(ws.output("segment", "labeled_ply"))
@@ -412,9 +412,9 @@ def run_stages_on(cloud: str | os.PathLike, workspace: str | os.PathLike, model_
                   predictor=None, count: bool = True) -> None:  # fmt: skip
     """tile -> segment -> count --per-tree on one cloud, each stage with the CLI's defaults (resumable:
     a finished stage with unchanged inputs is skipped); ``count=False`` stops after segment."""
-    from .count import CountOptions, run_count
-    from .segment import SegmentOptions, run_segment
-    from .tiling import TileOptions, run_tile
+    from orchard_yield.stages.count import CountOptions, run_count
+    from orchard_yield.stages.segment import SegmentOptions, run_segment
+    from orchard_yield.stages.tile import TileOptions, run_tile
 
     run_tile(cloud, workspace, TileOptions())
     opts = SegmentOptions(model=str(model_path) if model_path else None, device=device)
@@ -434,9 +434,9 @@ def evaluate_through_stages(
     predictor=None,
 ) -> StagedReport:
     """Run every cloud of a split through the stages into ``work_dir/<SENSOR>/<name>/`` and score it."""
-    from .metrics import FruitCounts, TreeCounts
-    from .progress import bar
-    from .segment import default_model
+    from orchard_yield.training.metrics import FruitCounts, TreeCounts
+    from orchard_yield.runtime.progress import bar
+    from orchard_yield.stages.segment import default_model
 
     tiles = _first_per_sensor(list_tiles(data_root, split, sensors), max_tiles)
     if model_path is not None and not Path(model_path).is_file():
@@ -472,7 +472,7 @@ def evaluate_through_stages(
         ff.add(a[1])
         pp.merge(a[2])
     name = str(model_path) if model_path else (getattr(predictor, "key", None) or str(default_model()))
-    from .tiling import TileOptions
+    from orchard_yield.stages.tile import TileOptions
 
     return StagedReport(split=split, model=name, per_sensor=per_sensor,
                         overall=_summarise(tt, ff, pp, len(tiles)), clouds=clouds,
@@ -588,7 +588,7 @@ def run_evaluate_stages(
     import shutil
     import tempfile
 
-    from .progress import info
+    from orchard_yield.runtime.progress import info
 
     tmp = None
     if work_dir is None:

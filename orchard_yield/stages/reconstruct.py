@@ -12,11 +12,11 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from ..errors import InputError, ProcessingError
-from ..fsutil import atomic_write_json, hash_json
-from ..workspace import Plan, StageRun, Workspace, run_stage
-from . import sfm
-from .images import GPS_SIDECAR, PhotoSet, scan_photos
+from orchard_yield.errors import InputError, ProcessingError
+from orchard_yield.runtime.files import atomic_write_json, hash_json
+from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
+from orchard_yield.photogrammetry import sfm
+from orchard_yield.photogrammetry.images import GPS_SIDECAR, PhotoSet, scan_photos
 
 STAGE = "reconstruct"
 CODE_VERSION = "2"  # 2: CRS in report.json, cloud.ply and cloud.laz; GPS trust; video input
@@ -88,7 +88,7 @@ class ReconstructOptions(BaseModel):
                                  f"params, got {n}")  # fmt: skip
         if self.camera_model is None:
             self.camera_model = "SIMPLE_RADIAL"
-        from .georef import parse_scale_from
+        from orchard_yield.photogrammetry.georef import parse_scale_from
 
         try:
             parse_scale_from(self.scale_from)
@@ -157,7 +157,7 @@ def _feature_key(opts: ReconstructOptions) -> str:
 
 
 def _extract(run: StageRun, photos: PhotoSet, opts: ReconstructOptions, db: Path, log: Path) -> dict[str, Any]:
-    from ..progress import info
+    from orchard_yield.runtime.progress import info
 
     state = db.parent / "images.json"
     hashes = {p.name: p.hash for p in photos.photos}
@@ -213,7 +213,7 @@ def _stats(rec) -> dict[str, Any]:
 
 def sparse_cloud(rec, offset: np.ndarray):
     """The sparse points as a coloured PointCloud (absolute = local + offset)."""
-    from ..cloud import PointCloud
+    from orchard_yield.cloud import PointCloud
 
     pts = list(rec.points3D.values())
     xyz = np.array([p.xyz for p in pts], float).reshape(-1, 3)
@@ -247,17 +247,17 @@ def run_reconstruct(
     force: bool = False, dry_run: bool = False,
 ) -> Plan:  # fmt: skip
     """Photos in ``images_dir`` → ``WS/reconstruct/``: ``sparse/``, ``cloud.ply``, ``cloud.laz``, ``report.json``."""
-    from ..progress import info, warn
+    from orchard_yield.runtime.progress import info, warn
 
     opts = options or ReconstructOptions.from_config()
     ws = Workspace(workspace)
     t0 = time.perf_counter()
-    from .video import frames_done, is_video
+    from orchard_yield.photogrammetry.video import frames_done, is_video
 
     video: Path | None = Path(images_dir) if is_video(Path(images_dir)) else None
     video_info: dict[str, Any] | None = None
     if video is not None:  # frames once per (video, fps, sharpness) in WS/reconstruct/frames/, then as photos
-        from .video import extract_frames
+        from orchard_yield.photogrammetry.video import extract_frames
 
         vhash, frames_root = ws.file_hash(video), ws.root / STAGE / "frames"
         if dry_run and not frames_done(frames_root, vhash, opts.video_fps, opts.video_min_sharpness):
@@ -348,7 +348,7 @@ def run_reconstruct(
         report["left_out"] += unreg
         report["other_models"] = [{"registered": m["registered"], "names": m["names"]} for m in models[1:]]
         with run.timed("georef"):
-            from . import georef
+            from orchard_yield.photogrammetry import georef
 
             offset = np.zeros(3)
             scale_spec = georef.parse_scale_from(opts.scale_from)
@@ -397,7 +397,7 @@ def run_reconstruct(
         _write_model(rec, sparse_dir)
         cloud = None
         if opts.dense:
-            from .dense import densify
+            from orchard_yield.photogrammetry.dense import densify
 
             with run.timed("dense"):
                 cloud, dinfo = densify(run, rec, photos.folder, sparse_dir, opts, log, offset)
@@ -411,7 +411,7 @@ def run_reconstruct(
                  if not gr.get("metric") else None, "source": "reconstruct"}  # fmt: skip
         report["metric"] = scale["metric"]
         with run.timed("write"):
-            from ..io import write_cloud
+            from orchard_yield.io import write_cloud
 
             write_cloud(run.dir / "cloud.ply", cloud, crs=crs, scale=scale)
             write_cloud(run.dir / "cloud.laz", cloud, crs=crs, scale=scale)

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from orchard_yield.errors import InputError
 
 STAGE = "report"
 CODE_VERSION = "1"
@@ -143,7 +143,7 @@ def load_batch(path: str | Path) -> tuple[list[Entry], dict[str, Any]]:
 
 def entry_for_workspace(ws: str | Path) -> Entry:
     """Block and date of a workspace named on the command line: from its folder name, else its count."""
-    from .count import load_count
+    from orchard_yield.stages.count import load_count
 
     ws = Path(ws).expanduser().absolute()
     data = load_count(ws)
@@ -164,7 +164,7 @@ def entry_for_workspace(ws: str | Path) -> Entry:
 
 # ============================================================================ tables
 def _load(e: Entry) -> None:
-    from .count import load_count
+    from orchard_yield.stages.count import load_count
 
     if not e.data:
         e.data = load_count(e.workspace)
@@ -190,8 +190,8 @@ def _fruit_sizes(fr) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _size_classes(e: Entry) -> tuple[list[str], np.ndarray]:
     """(class labels, expected fruits on trees per class) of an entry, from each fruit's posterior size."""
-    from .count import CountOptions
-    from .sizing import class_labels, class_probabilities
+    from orchard_yield.stages.count import CountOptions
+    from orchard_yield.orchard.sizing import class_labels, class_probabilities
 
     edges = (e.data["summary"].get("sizing") or {}).get("size_classes_mm") or CountOptions().size_classes
     fr = e.data["fruit_rows"]
@@ -447,7 +447,7 @@ def _range(lo: float, mid: float, hi: float, nd: int = 0) -> str:
 def render_html(entries: list[Entry], title: str) -> str:
     from importlib.resources import files
 
-    from . import __version__
+    from orchard_yield import __version__
 
     plots = _plots(entries)
     es = sorted(entries, key=lambda e: (e.block, e.date))
@@ -578,8 +578,8 @@ def render_html(entries: list[Entry], title: str) -> str:
 def _write_report(entries: list[Entry], out: Path, title: str) -> dict[str, Path]:
     import pandas as pd
 
-    from .count import write_table
-    from .fsutil import atomic_write_json, atomic_write_text
+    from orchard_yield.stages.count import write_table
+    from orchard_yield.runtime.files import atomic_write_json, atomic_write_text
 
     out.mkdir(parents=True, exist_ok=True)
     seen: set[tuple[str, str]] = set()
@@ -643,7 +643,7 @@ def run_report(
     first argument) to ``out``; returns the HTML path. Each workspace is a path (block and date
     from its folder name), an :class:`Entry` or a dict ``{block, date, workspace[, rows]}``. One workspace and no ``out``: ``WS/report/``,
     run as a stage (skipped when its count is unchanged)."""
-    from .progress import info
+    from orchard_yield.runtime.progress import info
 
     opts = options or ReportOptions()
     if isinstance(workspaces, str | Path):
@@ -695,7 +695,7 @@ def _as_entry(w: str | Path | Entry | dict[str, Any]) -> Entry:
 
 
 def _run_as_stage(e: Entry, title: str, opts: ReportOptions) -> Path:
-    from .workspace import StageRun, Workspace, run_stage
+    from orchard_yield.runtime.workspace import StageRun, Workspace, run_stage
 
     ws = Workspace(e.workspace, create=False)
     m = ws.require("count")

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .cloud import PointCloud
-from .errors import InputError
-from .fsutil import atomic_write_json, load_npz, save_npz
-from .voxel import voxel_coords, voxelize_coords
-from .workspace import StageRun, Workspace, run_stage
+from orchard_yield.cloud import PointCloud
+from orchard_yield.errors import InputError
+from orchard_yield.runtime.files import atomic_write_json, load_npz, save_npz
+from orchard_yield.geometry.voxel import voxel_coords, voxelize_coords
+from orchard_yield.runtime.workspace import StageRun, Workspace, run_stage
 
 STAGE = "tile"
 CODE_VERSION = "3"  # 2: cloud.json records the input CRS and scale; 3: centred grid, one tile when the cloud fits, 2 m buffers
@@ -124,7 +124,7 @@ def _scan_las_header(path: Path) -> dict | None:
     The fields are the ones ``io.las.iter_las`` yields for this point format (same helper)."""
     import laspy
 
-    from .io.las import check_scales, las_fields, las_point_count
+    from orchard_yield.io.las import check_scales, las_fields, las_point_count
 
     n = las_point_count(path)
     with laspy.open(path) as r:
@@ -140,7 +140,7 @@ def _scan_las_header(path: Path) -> dict | None:
 
 
 def _scan(path: Path, chunk: int) -> dict:
-    from .io import iter_cloud
+    from orchard_yield.io import iter_cloud
 
     if path.suffix.lower() in (".las", ".laz"):
         hdr = _scan_las_header(path)
@@ -185,8 +185,8 @@ def _check_span(path: Path, lo: np.ndarray, hi: np.ndarray) -> None:
 
 def _partition(run: StageRun, path: Path, grid: TileGrid, scan: dict, opts: TileOptions) -> dict[str, int]:
     """Stream the cloud into per-tile spill files; a completed partition is recorded in done.json."""
-    from .io import iter_cloud
-    from .progress import bar
+    from orchard_yield.io import iter_cloud
+    from orchard_yield.runtime.progress import bar
 
     done = run.work / "partition.json"
     if done.exists():
@@ -268,9 +268,9 @@ def run_tile(
     """Tile ``cloud`` into ``WS/tile/``: ``tiles/<id>.npz``, ``tiles.parquet`` and ``manifest.json``."""
     import pandas as pd
 
-    from .io import point_count
-    from .io.crs import read_crs, read_scale
-    from .progress import bar, info, warn
+    from orchard_yield.io import point_count
+    from orchard_yield.io.crs import read_crs, read_scale
+    from orchard_yield.runtime.progress import bar, info, warn
 
     opts = opts or TileOptions()
     cloud = Path(cloud)
@@ -322,7 +322,7 @@ def run_tile(
         # explicit column order: rows of resumed tiles come back from JSON with sorted keys
         df = pd.DataFrame(rows, columns=list(INDEX_COLUMNS))
         index = run.dir / "tiles.parquet"
-        from .fsutil import atomic_path
+        from orchard_yield.runtime.files import atomic_path
 
         with atomic_path(index) as tmp:
             df.to_parquet(tmp, index=False)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
+from orchard_yield.errors import InputError
 
 _BITS = 21  # per axis in a packed int64 key: 2 097 152 voxels per axis
 _MASK = (1 << _BITS) - 1
