@@ -27,9 +27,9 @@ def main() -> None:
 
     import torch
 
-    from orchard_yield.training.metrics import PanopticEvaluator
     from orchard_yield.nn.inference import default_model_path, load_model, predict_tile
     from orchard_yield.synth import generate_tile
+    from orchard_yield.training.metrics import PanopticEvaluator
 
     torch.set_num_threads(args.threads)
     tile, _ = generate_tile(seed=500, sensor="TLS", n_points=args.points, split="test")

@@ -69,7 +69,7 @@ def direct(images: Path, work: Path, threads: int, max_features: int, truth: dic
 
 
 def wrapped(images: Path, ws: Path, threads: int, max_features: int, dense: bool, dense_size: int) -> tuple[dict, float]:
-    from orchard_yield.photogrammetry import ReconstructOptions, run_reconstruct
+    from orchard_yield.stages.reconstruct import ReconstructOptions, run_reconstruct
 
     opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, dense=dense,
                                           dense_max_image_size=dense_size)  # fmt: skip
@@ -84,10 +84,10 @@ def orchard(root: Path, kind: str, n: int, width: int, trees: int, threads: int,
     """Dense vs sparse on a rendered orchard (orchard_yield.synth): points, error to the mesh, apples covered."""
     import open3d as o3d
     import pycolmap
+    from reconstruct_scene import umeyama
 
     from orchard_yield.io import read_cloud
-    from orchard_yield.photogrammetry import ReconstructOptions, run_reconstruct
-    from reconstruct_scene import umeyama
+    from orchard_yield.stages.reconstruct import ReconstructOptions, run_reconstruct
     from orchard_yield.synth.images import render_views as synth_views
     from orchard_yield.synth.scene import build_scene
 

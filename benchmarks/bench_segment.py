@@ -129,10 +129,10 @@ def oracle(xyz_local, rgb, ground_z=None):
 
 
 def bench_one(n: int, predictor: str, model_path: Path | None, device: str, tmp: Path) -> dict:
-    from orchard_yield.runtime.files import load_npz, save_npz
-    from orchard_yield.io import write_cloud
-    from orchard_yield.stages.segment import SegmentOptions, _write_outputs
     from orchard_yield.geometry.stitch import TilePos, compact_labels, stitch
+    from orchard_yield.io import write_cloud
+    from orchard_yield.runtime.files import load_npz, save_npz
+    from orchard_yield.stages.segment import SegmentOptions, _write_outputs
     from orchard_yield.stages.tile import TileOptions, load_tile, run_tile
 
     cloud = orchard(n, encode=predictor == "oracle")
@@ -152,8 +152,8 @@ def bench_one(n: int, predictor: str, model_path: Path | None, device: str, tmp:
         import torch
 
         from orchard_yield.nn.inference import load_model
-        from orchard_yield.nn.preprocess import prepare_tile
         from orchard_yield.nn.postprocess import cluster_instances
+        from orchard_yield.nn.preprocess import prepare_tile
 
         net = load_model(model_path, device)
     rss = RssSampler()

@@ -42,11 +42,11 @@ def _truth_workspace(ws: Path, cloud) -> Path:
     segment stage's own code, as for a model's output), so that `count` runs on true fruit instances."""
     import pandas as pd
 
-    from orchard_yield.stages.count import write_table
     from orchard_yield.io.ply import write_ply
     from orchard_yield.labels import APPLE
-    from orchard_yield.stages.segment import write_delineation
     from orchard_yield.runtime.workspace import Workspace, run_stage
+    from orchard_yield.stages.count import write_table
+    from orchard_yield.stages.segment import write_delineation
 
     f = cloud.fields
     fields = {"semantic": f["semantic"], "instance": f["instance"], "tree": np.zeros(len(cloud), np.int32),
@@ -91,12 +91,12 @@ def bench_truth(data: Path, seed: int, sensor: str, tiles: int, work: Path, rows
 
     import pandas as pd
 
-    from orchard_yield.stages.count import CountOptions, run_count
+    from orchard_yield.geometry.spherefit import fit_sphere
     from orchard_yield.io.hops import read_tile
     from orchard_yield.labels import APPLE
-    from orchard_yield.geometry.spherefit import fit_sphere
+    from orchard_yield.stages.count import CountOptions, run_count
 
-    opts = CountOptions.checked()
+    opts = CountOptions.build()
     errs, old_errs, sized_d, old_d = [], [], [], []
     n_obs = n_sized = 0
     kg_pred = kg_true = 0.0
@@ -150,11 +150,11 @@ def bench_stages(data: Path, seed: int, sensor: str, tiles: int, work: Path, row
     import pandas as pd
     from scipy.spatial import cKDTree
 
-    from orchard_yield.stages.count import CountOptions, run_count
     from orchard_yield.io.hops import read_tile
+    from orchard_yield.stages.count import CountOptions, run_count
     from orchard_yield.stages.segment import run_segment
 
-    opts = CountOptions.checked()
+    opts = CountOptions.build()
     errs, sized_d = [], []
     n_obs = n_sized_obs = n_det = n_det_sized = n_false_sized = 0
     kg_pred = kg_true = kg_match_pred = kg_match_true = 0.0

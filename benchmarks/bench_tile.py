@@ -38,9 +38,9 @@ def main() -> None:
 
     import open3d as o3d
 
+    from orchard_yield.geometry.voxel import voxelize
     from orchard_yield.io import read_cloud, write_cloud
     from orchard_yield.stages.tile import TileOptions, run_tile
-    from orchard_yield.geometry.voxel import voxelize
 
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_tile_"))
@@ -53,7 +53,7 @@ def main() -> None:
             c = read_cloud(src)
             t_read = time.perf_counter() - t0
             t0 = time.perf_counter()
-            run_tile(src, tmp / f"ws{n}", TileOptions.checked(tile_size=args.tile_size, voxel_size=args.voxel))
+            run_tile(src, tmp / f"ws{n}", TileOptions.build(tile_size=args.tile_size, voxel_size=args.voxel))
             t_tile = time.perf_counter() - t0
             t0 = time.perf_counter()
             v = voxelize(c.xyz, args.voxel)

@@ -92,8 +92,8 @@ def oracle_count(cloud_path: Path, ws: Path) -> pd.DataFrame:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from test_count import write_segment
 
-    from orchard_yield.stages.count import run_count
     from orchard_yield.io import read_cloud
+    from orchard_yield.stages.count import run_count
 
     c = read_cloud(cloud_path)
     write_segment(ws, c.xyz, {k: c.fields[k].astype(np.int32) for k in ("semantic", "instance")}, offset=c.offset)

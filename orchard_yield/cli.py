@@ -28,6 +28,15 @@ Force = Annotated[bool, typer.Option("--force", help="Rerun even when the stage 
 DryRun = Annotated[bool, typer.Option("--dry-run", help="Print what would run and why; change nothing.")]
 
 
+def _h(model: str, name: str, text: str | None = None) -> str:
+    """Help text of an option with its default, both from orchard_yield.config (the one place of defaults)."""
+    from . import config
+
+    f = getattr(config, model).model_fields[name]
+    text = text or (f.description or name)
+    return f"{text[0].upper()}{text[1:]} [default: {f.default}]."
+
+
 def _fail(message: str, code: int) -> None:
     from rich.console import Console
 
@@ -37,7 +46,7 @@ def _fail(message: str, code: int) -> None:
 
 def run_cli(fn, *args, **kwargs):
     """Call a library function and turn our errors into one line and an exit code."""
-    from orchard_yield.errors import OrchardError
+    from .errors import OrchardError
 
     try:
         return fn(*args, **kwargs)
@@ -79,7 +88,7 @@ def _main(
 @app.command()
 def version() -> None:
     """Print the version."""
-    from orchard_yield import __version__
+    from . import __version__
 
     typer.echo(__version__)
 
@@ -89,21 +98,17 @@ def version() -> None:
 def tile(
     cloud: Annotated[Path, typer.Argument(help="Input cloud (.ply, .las, .laz).")],
     workspace: Workspace,
-    tile_size: Annotated[float | None, typer.Option(help="Tile core edge in metres (XY) [default: 16].")] = None,
-    overlap: Annotated[
-        float | None, typer.Option(help="Overlap between neighbouring tiles in metres, half on each side [default: 4].")
-    ] = None,
-    voxel_size: Annotated[float | None, typer.Option(help="Voxel edge in metres [default: 0.02].")] = None,
-    chunk_points: Annotated[int | None, typer.Option(help="Points read per chunk (bounds memory).")] = None,
+    tile_size: Annotated[float | None, typer.Option(help=_h("TileOptions", "tile_size"))] = None,
+    overlap: Annotated[float | None, typer.Option(help=_h("TileOptions", "overlap"))] = None,
+    chunk_points: Annotated[int | None, typer.Option(help=_h("TileOptions", "chunk_points"))] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
-    """Split a big cloud into overlapping tiles and voxelize each."""
-    from orchard_yield.stages.tile import TileOptions, run_tile
+    """Split a big cloud into overlapping tiles (the network voxelizes them at its model's voxel size)."""
+    from .config import TileOptions
+    from .stages.tile import run_tile
 
-    opts = run_cli(
-        TileOptions.checked, tile_size=tile_size, overlap=overlap, voxel_size=voxel_size, chunk_points=chunk_points
-    )
+    opts = run_cli(TileOptions.build, tile_size=tile_size, overlap=overlap, chunk_points=chunk_points)
     run_cli(run_tile, cloud, workspace, opts, force=force, dry_run=dry_run)
 
 
@@ -135,7 +140,7 @@ def synth(
     preview: Annotated[bool, typer.Option("--preview", help="Write a PNG top/side view per tile.")] = False,
 ) -> None:
     """Generate labeled synthetic orchards in the HOPS layout (plus *.trees.csv ground truth)."""
-    from orchard_yield.synth.generate import generate
+    from .synth.generate import generate
 
     if ranges is not None and not random:
         _fail("--ranges needs --random", 2)
@@ -167,7 +172,7 @@ def train(
     ] = None,
 ) -> None:
     """Train a HAPT3D model on a HOPS-layout data root."""
-    from orchard_yield.training.train import run_train
+    from .training.train import run_train
 
     if skip is not None and skip.upper() not in ("A", "B", "C", "D"):
         _fail(f"--skip must be A, B, C or D (got '{skip}')", 2)
@@ -197,7 +202,7 @@ def evaluate(
         "--work", help="Workspaces of --through-stages (default OUT/stages, else a temporary folder).")] = None,
 ) -> None:
     """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split; --through-stages: per tree and per fruit."""
-    from orchard_yield.training.evaluate import run_evaluate, run_evaluate_stages
+    from .training.evaluate import run_evaluate, run_evaluate_stages
 
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
@@ -235,7 +240,7 @@ def tune(
     ] = 0,
 ) -> None:
     """Calibrate a trained model on labelled tiles: class prior correction and offset scales (no retraining)."""
-    from orchard_yield.training.tune import SCALES, TAUS, tune_model
+    from .training.tune import SCALES, TAUS, tune_model
 
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
@@ -251,9 +256,9 @@ def segment(
         Path | None, typer.Argument(help="Cloud to tile first (.ply, .las, .laz); default: the workspace's tiles.")
     ] = None,
     model: Annotated[Path | None, typer.Option(help="Model file (.pt); default: the shipped model.")] = None,
-    workers: Annotated[int, typer.Option(help="Tiles segmented in parallel processes (same results).")] = 1,
-    threads: Annotated[int, typer.Option(help="Torch CPU threads per tile (results depend on it).")] = 1,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    workers: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "workers"))] = None,
+    threads: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "threads"))] = None,
+    device: Annotated[str | None, typer.Option(help=_h("SegmentOptions", "device"))] = None,
     tree_spacing: Annotated[
         float | None, typer.Option(help="Tree spacing along the rows (m); estimated when not given.")
     ] = None,
@@ -262,24 +267,19 @@ def segment(
         Path | None, typer.Option(help="Grower's tree map: CSV x,y[,tree_id] or GeoJSON points (cloud coordinates).")
     ] = None,
     tree_vote: Annotated[
-        bool, typer.Option("--tree-vote/--no-tree-vote", help="The network's tree clusters vote near tree borders.")
-    ] = True,
+        bool | None, typer.Option("--tree-vote/--no-tree-vote", help=_h("SegmentOptions", "tree_vote"))
+    ] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
     """Hierarchical panoptic segmentation of the workspace's tiles, stitched into one cloud; trees
     delineated along the orchard's rows (or fixed by --tree-map)."""
-    from pydantic import ValidationError
+    from .config import SegmentOptions
+    from .stages.segment import run_segment
 
-    from orchard_yield.stages.segment import SegmentOptions, run_segment
-
-    try:
-        opts = SegmentOptions(model=str(model) if model else None, workers=workers, threads=threads, device=device,
-                              tree_spacing=tree_spacing, row_spacing=row_spacing,
-                              tree_map=str(tree_map) if tree_map else None, tree_vote=tree_vote)  # fmt: skip
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        _fail(f"--{err['loc'][0]}: {err['msg']} (got {err.get('input')!r})", 2)
+    opts = run_cli(SegmentOptions.build, model=str(model) if model else None, workers=workers, threads=threads,
+                   device=device, tree_spacing=tree_spacing, row_spacing=row_spacing,
+                   tree_map=str(tree_map) if tree_map else None, tree_vote=tree_vote)  # fmt: skip
     run_cli(run_segment, workspace, opts, cloud=cloud, force=force, dry_run=dry_run)
 
 
@@ -287,29 +287,28 @@ def segment(
 @app.command()
 def count(
     workspace: Workspace,
-    per_tree: Annotated[bool, typer.Option("--per-tree/--no-per-tree", help="Write per_tree.parquet|csv.")] = True,
-    calibration: Annotated[
-        Path | None, typer.Option(help="Hand counts CSV (tree_id,hand_count or x,y,hand_count) to calibrate.")
+    per_tree: Annotated[
+        bool | None, typer.Option("--per-tree/--no-per-tree", help=_h("CountOptions", "per_tree"))
     ] = None,
-    density: Annotated[float, typer.Option(help="Fruit density in g/cm³ (mass = density × sphere volume).")] = 0.808,
-    min_diameter: Annotated[float, typer.Option(help="Smallest plausible fruit diameter (m).")] = 0.05,
-    max_diameter: Annotated[float, typer.Option(help="Largest plausible fruit diameter (m).")] = 0.10,
-    min_points: Annotated[int, typer.Option(help="Apple instances with fewer points are not counted.")] = 5,
-    min_fruit_points: Annotated[int, typer.Option(help="Fruits with fewer points are flagged low-point.")] = 30,
-    min_p_fruit: Annotated[float | None, typer.Option(
-        help="Apple instances the fruit verifier gives a lower p_fruit are not counted (0 counts all; "
-        "default 0.3).")] = None,
-    canopy_voxel: Annotated[float, typer.Option(help="Voxel edge for canopy volume (m).")] = 0.05,
-    border_margin: Annotated[float, typer.Option(help="Trunk closer to the scan border is flagged (m).")] = 0.75,
-    seed: Annotated[int, typer.Option(help="Random seed (sphere fits, bootstrap).")] = 0,
+    calibration: Annotated[Path | None, typer.Option(help=_h("CountOptions", "calibration"))] = None,
+    density: Annotated[float | None, typer.Option(help=_h("CountOptions", "density"))] = None,
+    min_diameter: Annotated[float | None, typer.Option(help=_h("CountOptions", "min_diameter"))] = None,
+    max_diameter: Annotated[float | None, typer.Option(help=_h("CountOptions", "max_diameter"))] = None,
+    min_points: Annotated[int | None, typer.Option(help=_h("CountOptions", "min_points"))] = None,
+    min_fruit_points: Annotated[int | None, typer.Option(help=_h("CountOptions", "min_fruit_points"))] = None,
+    min_p_fruit: Annotated[float | None, typer.Option(help=_h("CountOptions", "min_p_fruit"))] = None,
+    canopy_voxel: Annotated[float | None, typer.Option(help=_h("CountOptions", "canopy_voxel"))] = None,
+    border_margin: Annotated[float | None, typer.Option(help=_h("CountOptions", "border_margin"))] = None,
+    seed: Annotated[int | None, typer.Option(help=_h("CountOptions", "seed"))] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
     """Fruits per tree, sizes and estimated yield."""
-    from orchard_yield.stages.count import CountOptions, run_count
+    from .config import CountOptions
+    from .stages.count import run_count
 
     opts = run_cli(
-        CountOptions.checked, per_tree=per_tree, density=density,
+        CountOptions.build, per_tree=per_tree, density=density,
         min_diameter=min_diameter, max_diameter=max_diameter, min_points=min_points, min_fruit_points=min_fruit_points,
         min_p_fruit=min_p_fruit, canopy_voxel=canopy_voxel, border_margin=border_margin,
         seed=seed, calibration=str(calibration) if calibration else None,
@@ -322,14 +321,16 @@ def count(
 def report(
     workspaces: Annotated[list[Path] | None, typer.Argument(help="Workspaces with a finished count stage.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Output folder (default: WS/report for one WS).")] = None,
-    batch: Annotated[Path | None, typer.Option(help="Batch YAML listing blocks, rows and dates → workspaces.")] = None,
+    batch: Annotated[Path | None, typer.Option(
+        help="Batch file of units (block, date, workspace[, rows]), e.g. pipelines/batch_blocks.yaml.")] = None,
     title: Annotated[str | None, typer.Option(help="Report title.")] = None,
     force: Force = False,
 ) -> None:
     """Batch reports (Parquet dataset, CSV, HTML) for many blocks, rows and dates."""
-    from orchard_yield.stages.report import ReportOptions, run_report
+    from .config import ReportOptions
+    from .stages.report import run_report
 
-    opts = ReportOptions(title=title, force=force)
+    opts = run_cli(ReportOptions.build, title=title, force=force)
     run_cli(run_report, workspaces or None, out, opts, batch=batch)
 
 
@@ -352,14 +353,16 @@ def reconstruct(
     dense: Annotated[bool | None, typer.Option("--dense/--no-dense", help="Compute the dense cloud.")] = None,
     gps: Annotated[bool | None, typer.Option("--gps/--no-gps", help="Georeference with EXIF GPS (or IMAGES/gps.csv: name,lat,lon,alt).")] = None,
     crs: Annotated[str | None, typer.Option(help="enu (local, origin recorded) or utm.")] = None,
-    config: Annotated[Path | None, typer.Option(help="YAML with reconstruct options (default: the shipped one).")] = None,
+    config: Annotated[Path | None, typer.Option(
+        help="YAML with reconstruct options (a `reconstruct:` mapping; `orchard-yield defaults` lists them).")] = None,
     threads: Annotated[int | None, typer.Option(help="CPU threads (default: all cores).")] = None,
     fps: Annotated[float | None, typer.Option(help="A video: frames kept per second (the sharpest of each).")] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:
     """Images to a metric, coloured point cloud with pycolmap Structure-from-Motion."""
-    from orchard_yield.stages.reconstruct import ReconstructOptions, parse_camera_params, run_reconstruct
+    from .config import ReconstructOptions
+    from .stages.reconstruct import parse_camera_params, run_reconstruct
 
     params = run_cli(parse_camera_params, camera_params)
     opts = run_cli(ReconstructOptions.from_config, config, sensor=sensor, camera_params=params,
@@ -385,8 +388,9 @@ def run(
     dry_run: DryRun = False,
 ) -> None:
     """The whole flow: reconstruct (images) or a cloud, then tile, segment, count and report."""
-    from orchard_yield.pipeline import load_pipeline, run_batch, run_pipeline
-    from orchard_yield.runtime.progress import info
+    from .config import load_pipeline
+    from .pipeline import run_batch, run_pipeline
+    from .runtime.progress import info
 
     if batch is not None:
         if input is not None or workspace is not None:
@@ -403,6 +407,15 @@ def run(
         info(f"  {o.stage:<12} {o.action:<11} {o.reason}")
     if res.report:
         info(f"[bold green]report:[/] {res.report}")
+
+
+# ----------------------------------------------------------------------------- defaults
+@app.command()
+def defaults() -> None:
+    """Print every stage's options at their defaults, as a pipeline file (edit a copy, pass --pipeline)."""
+    from .config import defaults_yaml
+
+    typer.echo(defaults_yaml(), nl=False)
 
 
 def main() -> None:

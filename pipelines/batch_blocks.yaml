@@ -1,5 +1,7 @@
 # Many blocks and dates: each unit is one workspace run with the pipeline, then one report of all.
 # orchard-yield run --batch pipelines/batch_blocks.yaml [--dask local:2]
+# orchard-yield report --batch pipelines/batch_blocks.yaml   (only the report of finished units)
+# A unit may list `rows: [1, 2]`: the report then shows only those rows.
 # Paths are relative to this file. A failing unit fails alone; rerun to retry it (finished units are kept).
 name: season-2026
 pipeline: tls_scan.yaml

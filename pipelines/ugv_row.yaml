@@ -14,7 +14,6 @@ stages:
   tile:
     tile_size: 16.0         # metres, the core of a tile
     overlap: 4.0            # metres, half on each side: a whole crown around every core point
-    voxel_size: 0.02
   segment:
     workers: 2              # tiles in parallel processes (one core each)
   count:

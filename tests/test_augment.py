@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from orchard_yield.cloud import PointCloud
+from orchard_yield.labels import CANOPY, GROUND
 from orchard_yield.training.augment import (
     AugmentConfig,
     affine_matrix,
@@ -13,8 +15,6 @@ from orchard_yield.training.augment import (
     ground_center,
     jitter_colors,
 )
-from orchard_yield.cloud import PointCloud
-from orchard_yield.labels import CANOPY, GROUND
 
 
 def _cloud(n=3000, seed=0):

@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 from conftest import make_cloud, shared_path
 
-from orchard_yield.io import hops
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError
-from orchard_yield.io import iter_cloud, point_count, read_cloud, write_cloud
+from orchard_yield.io import hops, iter_cloud, point_count, read_cloud, write_cloud
 from orchard_yield.io.ply import write_ply
 
 

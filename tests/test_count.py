@@ -93,10 +93,10 @@ def write_segment(ws_root: Path, xyz_local: np.ndarray, fields: dict, offset=OFF
     """A finished `segment` stage in ``ws_root`` from labels: the segment stage's own delineation of
     the trees (its ``tree`` field replaces the labels'), labeled.ply, instances/trees/rows.parquet."""
     from orchard_yield.cloud import PointCloud
-    from orchard_yield.stages.count import write_table
     from orchard_yield.io.ply import write_ply
-    from orchard_yield.stages.segment import SegmentOptions, write_delineation
     from orchard_yield.runtime.workspace import Workspace, run_stage
+    from orchard_yield.stages.count import write_table
+    from orchard_yield.stages.segment import SegmentOptions, write_delineation
 
     ws = Workspace(ws_root)
     fields = dict(fields)
@@ -210,8 +210,8 @@ def test_rows_from_trunks_any_orientation():
 
 # ============================================================================ calibration
 def test_calibration_factor_interval_and_bad_csv(tmp_path):
-    from orchard_yield.orchard.calibration import fit_calibration, read_hand_counts
     from orchard_yield.errors import InputError
+    from orchard_yield.orchard.calibration import fit_calibration, read_hand_counts
 
     rng = np.random.default_rng(0)
     det = rng.integers(30, 90, 8).astype(float)
@@ -363,8 +363,8 @@ def test_counts_on_synth_ground_truth(tmp_path):
 
     Semantics and instances are the generator's own, so this measures the delineation and the count
     stage (assignment, minimum points, trunk bases), not the segmenter."""
-    from orchard_yield.stages.count import run_count
     from orchard_yield.io.hops import read_tile
+    from orchard_yield.stages.count import run_count
 
     (path,) = _synth_generate()(tmp_path / "synth", sensor="TLS", tiles=1, seed=0, split="test")
     cloud = read_tile(path)

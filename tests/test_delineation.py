@@ -8,8 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from orchard_yield.orchard.delineation import delineate, delineate_from_map, read_tree_map, spacing_from_gaps
 from orchard_yield.errors import InputError
+from orchard_yield.orchard.delineation import delineate, delineate_from_map, read_tree_map, spacing_from_gaps
 from orchard_yield.orchard.rows import find_rows
 
 

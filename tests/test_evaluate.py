@@ -10,9 +10,9 @@ import pytest
 
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError
-from orchard_yield.training.evaluate import evaluate_split, report_csv, results_table, write_report
 from orchard_yield.io.hops import write_tile
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE, TRUNK, VOID
+from orchard_yield.training.evaluate import evaluate_split, report_csv, results_table, write_report
 
 
 def _tile(seed: int) -> PointCloud:

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 from test_count import make_scene, write_segment
 
+from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE
 from orchard_yield.orchard.fruit_verify import (
     DEFAULT_MIN_P,
     FEATURES,
@@ -17,7 +18,6 @@ from orchard_yield.orchard.fruit_verify import (
     reliability,
     verifier_scores,
 )
-from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE
 
 
 def _scene(seed=0):
@@ -112,11 +112,11 @@ def test_count_outputs_p_fruit_and_expected_counts(tmp_path):
 
 
 def test_bad_min_p_fruit_and_verifier_file(tmp_path):
-    from orchard_yield.stages.count import CountOptions
     from orchard_yield.errors import InputError
+    from orchard_yield.stages.count import CountOptions
 
     with pytest.raises(InputError, match="min-p-fruit"):
-        CountOptions.checked(min_p_fruit=1.5)
+        CountOptions.build(min_p_fruit=1.5)
     (tmp_path / "v.json").write_text("{}")
     with pytest.raises(InputError, match="not a valid verifier"):
         Verifier.load(tmp_path / "v.json")

@@ -125,8 +125,8 @@ def _touching(rng, n_apples, n_points=150, noise=0.001, r=0.035):
 
 
 def test_touching_apples_are_separated_by_their_sphere_votes():
-    from orchard_yield.training.metrics import score_fruits
     from orchard_yield.nn.postprocess import hdbscan_labels, refine_fruit_instances
+    from orchard_yield.training.metrics import score_fruits
 
     rng = np.random.default_rng(3)
     for n in range(2, 7):
@@ -166,8 +166,8 @@ def test_real_fuji_apples_counted_as_separate_instances():
     step alone (no canopy, no network): 215 +- 5 % instances, most matching one apple at IoU > 0.5."""
     from conftest import shared_path
 
-    from orchard_yield.training.metrics import score_fruits
     from orchard_yield.nn.postprocess import refine_fruit_instances
+    from orchard_yield.training.metrics import score_fruits
 
     d = np.load(shared_path("data", "clouds", "fuji_sfm_apples_instances_vox1cm.npz"))
     xyz, truth = d["xyz"].astype(np.float64), d["apple_id"].astype(np.int64) + 1

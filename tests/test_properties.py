@@ -10,8 +10,8 @@ from hypothesis.extra import numpy as hnp
 
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError
-from orchard_yield.io import read_cloud, write_cloud
 from orchard_yield.geometry.voxel import voxelize
+from orchard_yield.io import read_cloud, write_cloud
 
 SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 

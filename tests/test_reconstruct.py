@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from reconstruct_scene import evaluate, render_views
 from typer.testing import CliRunner
 
 from orchard_yield.cli import app
-from orchard_yield.photogrammetry import ReconstructOptions, run_reconstruct
-from reconstruct_scene import evaluate, render_views
+from orchard_yield.stages.reconstruct import ReconstructOptions, run_reconstruct
 
 pycolmap = pytest.importorskip("pycolmap")
 

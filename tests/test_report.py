@@ -140,8 +140,8 @@ def test_report_entries_as_dicts(blocks, tmp_path):
 
 
 def test_report_single_workspace_is_a_stage(blocks):
-    from orchard_yield.stages.report import run_report
     from orchard_yield.runtime.workspace import Workspace
+    from orchard_yield.stages.report import run_report
 
     ws = blocks["b"]
     p = run_report(ws)

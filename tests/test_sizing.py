@@ -28,8 +28,8 @@ def _cap(rng, d, n, cap_deg, noise, centre=np.zeros(3), view=np.array([0.0, -1.0
     return centre + v * d / 2 + e
 
 
-OPTS = CountOptions.checked()  # noise along the line of sight (the default)
-OPTS_ISO = CountOptions.checked(noise_model="isotropic")
+OPTS = CountOptions.build()  # noise along the line of sight (the default)
+OPTS_ISO = CountOptions.build(noise_model="isotropic")
 
 
 def _size_many(noise_mm, cap_deg, n, reps=16, seed=0, los=False):
@@ -90,7 +90,7 @@ def test_line_of_sight_bias_on_a_small_cap_is_reduced_not_removed():
         d = rng.uniform(0.062, 0.085)
         p = _cap(rng, d, 150, 120, 0.005, los=True)
         for b in err:
-            f = _fit_part(p, Noise(0.005, 0.005, 0.0), CountOptions.checked(bootstrap=b), k)[0]
+            f = _fit_part(p, Noise(0.005, 0.005, 0.0), CountOptions.build(bootstrap=b), k)[0]
             err[b].append((2 * f.radius - d) * 1000)
     plain, boot = np.mean(err[0]), np.mean(err[8])
     assert plain < -7 and plain + 2 < boot < 0
@@ -123,7 +123,7 @@ def test_noise_estimated_from_the_apples():
     for noise in (0.002, 0.006):
         groups = [_cap(rng, rng.uniform(0.06, 0.08), 60, 160, noise) for _ in range(40)]
         assert estimate_noise(groups, OPTS).sigma == pytest.approx(noise, rel=0.2)
-    assert estimate_noise(groups, CountOptions.checked(noise=0.003)).sigma == 0.003
+    assert estimate_noise(groups, CountOptions.build(noise=0.003)).sigma == 0.003
 
 
 def test_five_point_fruit_is_counted_not_sized():
@@ -209,15 +209,15 @@ def test_size_classes_counts():
     from orchard_yield.errors import InputError
 
     with pytest.raises(InputError, match="increase"):
-        CountOptions.checked(size_classes=(70, 60))
+        CountOptions.build(size_classes=(70, 60))
 
 
 def test_count_stage_end_to_end_on_synth(tmp_path):
     """A small synthetic TLS tile through `count` on its true labels: sizes, kg, intervals, size classes."""
     from test_count import write_segment
 
-    from orchard_yield.stages.count import run_count
     from orchard_yield.io.hops import read_tile
+    from orchard_yield.stages.count import run_count
     from orchard_yield.synth.generate import generate, tile_scene
 
     (path,) = generate(tmp_path / "synth", sensor="TLS", tiles=1, seed=3, split="test", n_points=120_000)

@@ -9,8 +9,6 @@ import numpy as np
 import pytest
 
 from orchard_yield.cloud import PointCloud
-from orchard_yield.labels import APPLE, CANOPY, GROUND, TRUNK
-from orchard_yield.stages.segment import segment_tile
 from orchard_yield.geometry.stitch import (
     TilePos,
     UnionFind,
@@ -20,6 +18,8 @@ from orchard_yield.geometry.stitch import (
     neighbour_pairs,
     stitch_in_memory,
 )
+from orchard_yield.labels import APPLE, CANOPY, GROUND, TRUNK
+from orchard_yield.stages.segment import segment_tile
 
 
 # ----------------------------------------------------------------------------- scene and oracle

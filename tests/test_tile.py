@@ -17,8 +17,8 @@ from conftest import make_cloud, run_cli
 
 from orchard_yield.errors import InputError, WorkspaceLockedError
 from orchard_yield.io import write_cloud
-from orchard_yield.stages.tile import TileOptions, load_tile, run_tile
 from orchard_yield.runtime.workspace import Workspace
+from orchard_yield.stages.tile import TileOptions, load_tile, run_tile
 
 
 def _outputs(ws: Path) -> dict[str, bytes]:
@@ -38,7 +38,7 @@ def cloud_file(tmp_path_factory):
 
 def test_every_point_in_one_core_and_overlap_shared(tmp_path, cloud_file):
     ws = tmp_path / "ws"
-    run_tile(cloud_file, ws, TileOptions.checked(tile_size=5.0, overlap=1.0, voxel_size=0.05))
+    run_tile(cloud_file, ws, TileOptions.build(tile_size=5.0, overlap=1.0))
     idx = pd.read_parquet(ws / "tile" / "tiles.parquet")
     assert len(idx) == 4 * 3  # 20 × 12 m: as few 5 m tiles as cover it, the grid centred on the cloud
     core_hits = np.zeros(60_000, int)
@@ -140,7 +140,7 @@ def test_lock_blocks_a_second_run_and_stale_lock_is_taken_over(tmp_path, cloud_f
 )
 def test_absurd_options(opts, needle):
     with pytest.raises(InputError, match=needle):
-        TileOptions.checked(**opts)
+        TileOptions.build(**opts)
 
 
 def test_bad_clouds_exit_2_and_leave_workspace_intact(tmp_path, cloud_file):

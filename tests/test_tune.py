@@ -28,8 +28,8 @@ def trained(tmp_path_factory):
 
 
 def test_sweep_picks_the_best_and_the_file_reproduces_it(trained):
-    from orchard_yield.training.metrics import PanopticEvaluator
     from orchard_yield.nn.inference import load_model, predict_tile
+    from orchard_yield.training.metrics import PanopticEvaluator
     from orchard_yield.training.tune import tune_model
 
     d = trained

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from orchard_yield.runtime.files import atomic_path
 from orchard_yield.io.crs import horizontal, parquet_metadata
+from orchard_yield.runtime.files import atomic_path
 
 NO_CRS_NOTE = ("no coordinate reference system is known for the input cloud: coordinates are local "
                "metres, a GIS cannot place them on a map")  # fmt: skip

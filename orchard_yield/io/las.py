@@ -13,8 +13,8 @@ import numpy as np
 
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError
-from orchard_yield.runtime.files import atomic_path
 from orchard_yield.labels import LAS_CLASSIFICATION
+from orchard_yield.runtime.files import atomic_path
 
 _STANDARD = {
     "X", "Y", "Z", "x", "y", "z", "red", "green", "blue", "intensity", "return_number",

@@ -11,13 +11,13 @@ import numpy as np
 import torch
 
 from orchard_yield.errors import InputError
-from orchard_yield.runtime.files import atomic_path
 from orchard_yield.labels import APPLE, CLASS_NAMES, TRUNK
-from orchard_yield.nn.postprocess import cluster_instances, refine_fruit_instances
 from orchard_yield.nn.config import ModelConfig
 from orchard_yield.nn.model import HAPT3D
+from orchard_yield.nn.postprocess import cluster_instances, refine_fruit_instances
 from orchard_yield.nn.preprocess import prepare_tile
 from orchard_yield.nn.sparse import compute_dtype
+from orchard_yield.runtime.files import atomic_path
 
 _PROBE: dict[str, torch.dtype | None] = {}
 
@@ -61,9 +61,6 @@ FORMAT = "orchard-yield-hapt3d"
 FORMAT_VERSION = 1
 
 
-def default_model_path() -> Path:
-    """Where the packaged trained model lives: ``orchard_yield/models/default.pt``."""
-    return Path(__file__).resolve().parents[1] / "models" / "default.pt"
 
 
 def _plain(v: Any) -> Any:

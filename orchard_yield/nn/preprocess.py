@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from orchard_yield.errors import InputError
-from orchard_yield.labels import APPLE, GROUND, TRUNK
 from orchard_yield.geometry.voxel import voxelize
+from orchard_yield.labels import APPLE, GROUND, TRUNK
 from orchard_yield.nn.config import ModelConfig
 
 GROUND_BAND_M = 0.25  # points within this height above the robust ground z stand in for ground points

@@ -36,7 +36,7 @@ import numpy as np
 from orchard_yield.errors import InputError
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE
 
-VERIFIER_PATH = Path(__file__).parent / "models" / "fruit_verifier.json"
+VERIFIER_PATH = Path(__file__).resolve().parents[1] / "models" / "fruit_verifier.json"
 DEFAULT_MIN_P = 0.3  # F1-best of 0.2-0.5 on the synth val tiles (0.5: 0.554, 0.3: 0.567 mean over sensors)
 Z_CLIP = 4.0
 APPLE_DIAMETER_M = 0.07
@@ -332,8 +332,8 @@ def labelled_candidates(workspace: str | os.PathLike, truth) -> tuple[Candidates
     """Features of a workspace's apple instances and whether each is a real fruit (IoU > 0.5 with an
     observable true apple); ``truth`` an :class:`orchard_yield.training.evaluate.CloudTruth`."""
     from orchard_yield.io import read_cloud
-    from orchard_yield.training.metrics import matched_predictions
     from orchard_yield.runtime.workspace import Workspace
+    from orchard_yield.training.metrics import matched_predictions
 
     ws = Workspace(workspace, create=False)
     lab_path = ws.output("segment", "labeled_ply")
@@ -346,8 +346,8 @@ def labelled_candidates(workspace: str | os.PathLike, truth) -> tuple[Candidates
 
 
 def _collect(data_root, split: str, work: Path, min_points: int, model=None) -> tuple[np.ndarray, np.ndarray, list]:
-    from orchard_yield.training.evaluate import cloud_truth, run_stages_on
     from orchard_yield.io.hops import list_tiles
+    from orchard_yield.training.evaluate import cloud_truth, run_stages_on
 
     xs, ys, names = [], [], []
     for sensor, path in list_tiles(data_root, split):
@@ -391,8 +391,8 @@ def train(data_root: str | os.PathLike, work: str | os.PathLike, out: str | os.P
     ``calib_split``, write ``out`` and return its info (scores and reliability on the calibration split)."""
     from sklearn.linear_model import LogisticRegression
 
-    from orchard_yield.stages.count import CountOptions
     from orchard_yield.runtime.files import atomic_write_json
+    from orchard_yield.stages.count import CountOptions
 
     work = Path(work)
     mp = CountOptions().min_points

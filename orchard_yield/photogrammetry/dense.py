@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from orchard_yield.cloud import PointCloud
-from orchard_yield.runtime.files import load_npz, save_npz
 from orchard_yield.photogrammetry import sfm
+from orchard_yield.runtime.files import load_npz, save_npz
 
 
 def _pose(img) -> tuple[np.ndarray, np.ndarray]:

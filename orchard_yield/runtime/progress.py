@@ -20,8 +20,22 @@ from rich.progress import (
 console = Console(stderr=True, highlight=False)
 
 
+_QUIET = [0]  # depth of `silenced()` blocks in this process
+
+
 def quiet() -> bool:
-    return os.environ.get("ORCHARD_YIELD_QUIET", "") not in ("", "0")
+    """No info lines or bars: inside `silenced()`, or ORCHARD_YIELD_QUIET set by the caller's environment."""
+    return _QUIET[0] > 0 or os.environ.get("ORCHARD_YIELD_QUIET", "") not in ("", "0")
+
+
+@contextlib.contextmanager
+def silenced() -> Iterator[None]:
+    """Info lines and bars off for this block only (warnings still show); the environment is left alone."""
+    _QUIET[0] += 1
+    try:
+        yield
+    finally:
+        _QUIET[0] -= 1
 
 
 def info(message: str) -> None:

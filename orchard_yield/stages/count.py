@@ -19,103 +19,24 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from orchard_yield.config import DEFAULT_DENSITY, CountOptions
 from orchard_yield.errors import InputError
-from orchard_yield.orchard.fruit_verify import DEFAULT_MIN_P
 from orchard_yield.labels import APPLE, CANOPY, TRUNK
-from orchard_yield.runtime.workspace import StageRun, Workspace, run_stage
+from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "count"
 CODE_VERSION = "5"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
 # delineation, count intervals; 4: noise-aware sizing, merged fruit, shrinkage, kg intervals, size classes;
 # 5: fruit verifier (p_fruit, n_fruits_expected, min_p_fruit)
-DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh as measured for apples
-
-
-@dataclass(frozen=True)
-class CountOptions:
-    per_tree: bool = True
-    density: float = DEFAULT_DENSITY  # g/cm³
-    min_diameter: float = 0.05  # m, sphere-fit prior
-    max_diameter: float = 0.10  # m
-    fit_tolerance: float = 0.004  # m, RANSAC inlier distance (floor; the noise scale inflates it)
-    noise: float | None = None  # m, point noise scale; None = estimated from the apple points (sizing.py)
-    noise_model: str = "line_of_sight"  # noise along the sensor's rays (radial on a fruit's cap) or "isotropic"
-    max_diameter_sd: float = 0.006  # m, a fruit whose diameter is less certain than this is not sized
-    min_cap_deg: float = 60.0  # degrees, a fruit seen over a smaller cap is not sized
-    size_min_points: int = 8  # fewer points: not sized
-    merge_extent: float = 1.35  # × the diameter range's middle: a wider instance is tested for merged fruit
-    max_merged: int = 3  # most fruits one instance may hold (1 = never split)
-    bootstrap: int = 8  # parametric-bootstrap refits per fruit that correct a one-sided view's noise bias (0 = off)
-    size_classes: tuple[float, ...] = (60.0, 65.0, 70.0, 75.0, 80.0, 85.0, 90.0)  # mm, class edges
-    min_points: int = 5  # apple instances with fewer points are not counted (not verifiable as a fruit)
-    min_fruit_points: int = 30  # fewer points: a "low-point" fruit (size unreliable)
-    low_point_fraction: float = 0.3  # a tree with more low-point fruits than this is flagged
-    canopy_voxel: float = 0.05  # m
-    base_band: float = 0.05  # m
-    border_margin: float = 0.75  # m, trunk closer than this to the scan's XY border → flagged as cut
-    orphan_radius: float = 2.0  # m, orphans counted around each tree
-    orphan_fraction: float = 0.2  # more orphans nearby than this × n_fruits (and ≥ 3) → flagged
-    low_confidence: float = 0.5
-    uncertain_p: float = 0.8  # fruit whose tree assignment confidence is below this widen the count interval
-    min_p_fruit: float = DEFAULT_MIN_P  # apple instances the fruit verifier gives a lower p_fruit are not counted
-    calibration_radius: float = 1.0  # m, hand-count position → nearest trunk
-    seed: int = 0
-    calibration: str | None = None  # hand-count CSV (hashed as an input, not an option)
-    chunk_points: int = 2_000_000
-
-    @classmethod
-    def checked(cls, **kw: Any) -> CountOptions:
-        o = cls(**{k: v for k, v in kw.items() if v is not None})
-
-        def pos(name: str, hi: float, unit: str = "m") -> None:
-            v = getattr(o, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and 0 < v <= hi):
-                raise InputError(f"--{name.replace('_', '-')} must be a number in (0, {hi}] {unit} (got {v})")
-
-        pos("density", 2.0, "g/cm³")
-        for name, hi in (("canopy_voxel", 1), ("base_band", 2), ("border_margin", 20), ("orphan_radius", 20),
-                         ("fit_tolerance", 0.05), ("calibration_radius", 10)):  # fmt: skip
-            pos(name, hi)
-        if not (0.005 <= o.min_diameter < o.max_diameter <= 0.5):
-            raise InputError(
-                f"fruit diameter prior must satisfy 0.005 ≤ min < max ≤ 0.5 m "
-                f"(got --min-diameter {o.min_diameter}, --max-diameter {o.max_diameter})",
-                "apples are about 0.05–0.10 m",
-            )
-        for name in ("low_point_fraction", "orphan_fraction", "low_confidence", "uncertain_p", "min_p_fruit"):
-            v = getattr(o, name)
-            if not (math.isfinite(v) and 0 <= v <= 1):
-                raise InputError(f"--{name.replace('_', '-')} must be between 0 and 1 (got {v})")
-        if not 1 <= o.min_points <= 10_000:
-            raise InputError(f"--min-points must be between 1 and 10000 (got {o.min_points})")
-        if o.min_fruit_points < 0:
-            raise InputError(f"--min-fruit-points must be ≥ 0 (got {o.min_fruit_points})")
-        if o.noise is not None and not (isinstance(o.noise, int | float) and 0 < o.noise <= 0.1):
-            raise InputError(f"--noise must be a number in (0, 0.1] m or unset (got {o.noise})")
-        if o.noise_model not in ("line_of_sight", "isotropic"):
-            raise InputError(f"noise model must be line_of_sight or isotropic (got {o.noise_model!r})")
-        pos("max_diameter_sd", 0.1)
-        if not (math.isfinite(o.min_cap_deg) and 0 <= o.min_cap_deg <= 360):
-            raise InputError(f"--min-cap-deg must be between 0 and 360 (got {o.min_cap_deg})")
-        if not 0 <= o.bootstrap <= 200:
-            raise InputError(f"bootstrap refits must be between 0 and 200 (got {o.bootstrap})")
-        if not 6 <= o.size_min_points <= 10_000:
-            raise InputError(f"--size-min-points must be between 6 and 10000 (got {o.size_min_points})")
-        if not (math.isfinite(o.merge_extent) and 1 < o.merge_extent <= 10) or not 1 <= o.max_merged <= 10:
-            raise InputError(f"merged fruit: need 1 < merge_extent ≤ 10 and 1 ≤ max_merged ≤ 10 "
-                             f"(got {o.merge_extent}, {o.max_merged})")  # fmt: skip
-        from orchard_yield.orchard.sizing import validate_classes
-
-        o = replace(o, size_classes=validate_classes(o.size_classes))
-        if o.chunk_points < 1000:
-            raise InputError("chunk size must be at least 1000 points")
-        return o
+Options = CountOptions
+SOURCE = None  # what the stage takes from outside the workspace
+ONLY_WITH_SOURCE = False
 
 
 def fruit_mass_g(diameter_m: np.ndarray, density: float = DEFAULT_DENSITY) -> np.ndarray:
@@ -219,164 +140,181 @@ class SegmentTables:
         return from_tables(self.trees, self.rows, spacing, across)
 
 
-def count_trees(pts: _Points, opts: CountOptions, seg: SegmentTables, calibration_csv: Path | None = None):
-    """(per_tree DataFrame, fruits DataFrame, summary dict) from the labeled points and the delineation."""
-    import pandas as pd
+@dataclass
+class _Trees:
+    """The delineation's trees in local coordinates (segment/trees.parquet) and their trunk points."""
+
+    ids: list[int]  # sorted
+    base: dict[int, np.ndarray]
+    trunk_points: dict[int, int]
+    row: dict[int, int]
+    source: dict[int, str]
+    trunk_groups: dict[int, list[np.ndarray]]  # point rows of each tree's trunk points
+
+
+def _trees(pts: _Points, seg: SegmentTables) -> _Trees:
+    off = pts.offset
+    t = _Trees(sorted(int(i) for i in seg.trees["tree_id"]), {}, {}, {}, {}, {})
+    for r in seg.trees.itertuples(index=False):
+        t.base[int(r.tree_id)] = np.array([r.x - off[0], r.y - off[1], r.z - off[2]])
+        t.trunk_points[int(r.tree_id)] = int(r.trunk_points)
+        t.row[int(r.tree_id)] = int(r.row)
+        t.source[int(r.tree_id)] = str(r.source)
+    for tid, g in zip(*_groups(np.where(pts.semantic == TRUNK, pts.tree, 0))):
+        t.trunk_groups.setdefault(int(tid), []).append(g)
+    return t
+
+
+@dataclass
+class _Fruits:
+    """One row per counted apple instance (local coordinates); sizes from orchard_yield.orchard.sizing."""
+
+    ids: np.ndarray
+    center: np.ndarray  # (n, 3)
+    diameter: np.ndarray  # m
+    sized: np.ndarray  # bool
+    points: np.ndarray
+    confidence: np.ndarray
+    tree: np.ndarray  # 0: orphan
+    top: np.ndarray  # highest point's z
+    p: np.ndarray  # assignment confidence (NaN for orphans)
+    other: np.ndarray  # the tree across the nearest border
+    sizes: list  # sizing.FruitSize per fruit
+    noise: Any
+    n_tiny: int  # instances below min_points, not counted
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def _fruits(pts: _Points, opts: CountOptions, seg: SegmentTables) -> _Fruits:
+    from orchard_yield.orchard import sizing
+
+    a_idx = np.flatnonzero(pts.semantic == APPLE)
+    ids, groups = _groups(pts.instance[a_idx])
+    tiny = np.array([len(g) for g in groups], dtype=np.int64) < opts.min_points
+    ids, groups = ids[~tiny], [g for g, t in zip(groups, tiny) if not t]
+    nf = len(ids)
+    noise, sizes = sizing.size_fruits([pts.xyz[a_idx[g]] for g in groups], opts, ids)
+    f = _Fruits(ids, np.zeros((nf, 3)), np.zeros(nf), np.zeros(nf, bool), np.zeros(nf, np.int64),
+                np.zeros(nf, np.float64), np.zeros(nf, np.int64), np.zeros(nf), np.ones(nf), np.zeros(nf, np.int64),
+                sizes, noise, int(tiny.sum()))  # fmt: skip
+    for k, g in enumerate(groups):
+        gi = a_idx[g]
+        f.center[k], f.diameter[k], f.sized[k] = sizes[k].center, sizes[k].diameter, sizes[k].sized
+        f.points[k] = len(gi)
+        f.confidence[k] = float(pts.confidence[gi].mean())
+        f.tree[k] = _mode_nonzero(pts.tree[gi])
+        f.top[k] = float(pts.xyz[gi, 2].max())
+    inst = seg.instances.set_index("id") if len(seg.instances) else None
+    if inst is not None and "tree_p" in inst:
+        hit = np.isin(ids, inst.index.to_numpy())
+        f.p[hit] = inst.loc[ids[hit], "tree_p"].to_numpy(np.float64)
+        f.other[hit] = inst.loc[ids[hit], "tree_other"].to_numpy(np.int64)
+    f.p = np.where(f.tree > 0, np.nan_to_num(f.p, nan=1.0), np.nan)
+    return f
+
+
+def _canopy(pts: _Points, opts: CountOptions, seg: SegmentTables, all_trees: list[int]):
+    """(voxels, hull volume, top z) per tree: canopy voxels go to trees by the delineation."""
+    nt = len(all_trees)
+    cv = pts.canopy_vox
+    can_n, can_hull, can_top = np.zeros(nt, np.int64), np.zeros(nt), np.full(nt, -np.inf)
+    if not (len(cv) and nt):
+        return can_n, can_hull, can_top
+    dl = seg.delineation()
+    centres = (cv + 0.5) * opts.canopy_voxel
+    tid_c, _, _, _ = dl.assign(centres[:, :2] + pts.offset[:2] - dl.frame)
+    tpos_all = {t: i for i, t in enumerate(all_trees)}
+    m = tid_c > 0
+    centres = centres[m]
+    j = np.array([tpos_all[int(t)] for t in tid_c[m]], dtype=np.int64)
+    order = np.argsort(j, kind="stable")
+    u, start = np.unique(j[order], return_index=True)
+    for ti, grp in zip(u, np.split(order, start[1:])):
+        c = centres[grp]
+        can_n[ti] = len(c)
+        can_top[ti] = c[:, 2].max() + opts.canopy_voxel / 2
+        can_hull[ti] = _hull_volume(c, opts.canopy_voxel)
+    return can_n, can_hull, can_top
+
+
+def _confidence(pts: _Points, trees: _Trees, f: _Fruits) -> dict[int, float]:
+    """Mean segmentation confidence of each tree's trunk and fruit points."""
+    conf_sum = {t: 0.0 for t in trees.ids}
+    conf_cnt = {t: 0 for t in trees.ids}
+    for t in trees.base:
+        if t not in trees.trunk_groups:
+            continue
+        gi = np.concatenate(trees.trunk_groups[t])
+        conf_sum[t] += float(pts.confidence[gi].sum())
+        conf_cnt[t] += len(gi)
+    for k in range(len(f)):
+        if f.tree[k] > 0:
+            conf_sum[int(f.tree[k])] += f.confidence[k] * f.points[k]
+            conf_cnt[int(f.tree[k])] += int(f.points[k])
+    return {t: conf_sum[t] / conf_cnt[t] if conf_cnt[t] else float("nan") for t in trees.ids}
+
+
+def _tree_rows(pts: _Points, opts: CountOptions, trees: _Trees, f: _Fruits, bs, canopy) -> list[dict[str, Any]]:
+    """One per-tree row (docs/reports.md) per tree of the delineation."""
     from scipy.spatial import cKDTree
 
     from orchard_yield.orchard import sizing
+
     off = pts.offset
-    # ---------------------------------------------------------------- trees (segment's delineation)
-    trees_df = seg.trees
-    trunk_trees = [int(t) for t in trees_df["tree_id"]]
-    base: dict[int, np.ndarray] = {}
-    trunk_n: dict[int, int] = {}
-    row_of_tree: dict[int, int] = {}
-    for r in trees_df.itertuples(index=False):
-        base[int(r.tree_id)] = np.array([r.x - off[0], r.y - off[1], r.z - off[2]])
-        trunk_n[int(r.tree_id)] = int(r.trunk_points)
-        row_of_tree[int(r.tree_id)] = int(r.row)
-    source_of = dict(zip(trees_df["tree_id"].astype(int), trees_df["source"].astype(str)))
-    tmask = pts.semantic == TRUNK
-    tree_pts: dict[int, list[np.ndarray]] = {}
-    for t, g in zip(*_groups(np.where(tmask, pts.tree, 0))):
-        tree_pts.setdefault(int(t), []).append(g)
-
-    # ---------------------------------------------------------------- fruits
-    amask = pts.semantic == APPLE
-    a_idx = np.flatnonzero(amask)
-    f_ids, f_groups = _groups(pts.instance[a_idx])
-    sizes = np.array([len(g) for g in f_groups], dtype=np.int64)
-    tiny = sizes < opts.min_points
-    n_tiny = int(tiny.sum())
-    f_ids, f_groups = f_ids[~tiny], [g for g, t in zip(f_groups, tiny) if not t]
-    nf = len(f_ids)
-    f_center = np.zeros((nf, 3))
-    f_diam = np.zeros(nf)
-    f_ok = np.zeros(nf, bool)
-    f_points = np.zeros(nf, np.int64)
-    f_conf = np.zeros(nf, np.float64)
-    f_tree = np.zeros(nf, np.int64)
-    f_top = np.zeros(nf)
-    noise, f_size = sizing.size_fruits([pts.xyz[a_idx[g]] for g in f_groups], opts, f_ids)
-    for k, g in enumerate(f_groups):
-        gi = a_idx[g]
-        p = pts.xyz[gi]
-        fs = f_size[k]
-        f_center[k], f_diam[k], f_ok[k] = fs.center, fs.diameter, fs.sized
-        f_points[k] = len(gi)
-        f_conf[k] = float(pts.confidence[gi].mean())
-        f_tree[k] = _mode_nonzero(pts.tree[gi])
-        f_top[k] = float(p[:, 2].max())
-    f_assigned = np.where(f_tree > 0, "tree", "orphan").astype(object)
-    inst = seg.instances.set_index("id") if len(seg.instances) else None
-    f_p = np.ones(nf)
-    f_other = np.zeros(nf, np.int64)
-    if inst is not None and "tree_p" in inst:
-        hit = np.isin(f_ids, inst.index.to_numpy())
-        f_p[hit] = inst.loc[f_ids[hit], "tree_p"].to_numpy(np.float64)
-        f_other[hit] = inst.loc[f_ids[hit], "tree_other"].to_numpy(np.int64)
-    f_p = np.where(f_tree > 0, np.nan_to_num(f_p, nan=1.0), np.nan)
-
-    # ---------------------------------------------------------------- trees table skeleton
-    unknown = set(int(t) for t in f_tree if t > 0) - set(trunk_trees)
-    if unknown:  # the labeled cloud and trees.parquet are written together by segment
-        raise InputError(f"segment outputs disagree: tree ids {sorted(unknown)[:5]} are not in trees.parquet",
-                         "rerun `orchard-yield segment --force`")  # fmt: skip
-    all_trees = sorted(trunk_trees)
-    nt = len(all_trees)
-    row_of = np.array([row_of_tree[t] for t in all_trees], dtype=np.int32)
-    f_row = np.array([row_of_tree.get(int(t), 0) for t in f_tree], dtype=np.int32)
-
-    # sizes and mass: shrinkage block → tree → fruit; unsized fruit take their tree's distribution
-    bs = sizing.block_sizes(f_size, f_tree, all_trees, opts)
+    can_n, can_hull, can_top = canopy
     f_mass, f_k = bs.mass_g, bs.k
     kg_lo, kg_hi = sizing.interval(bs.tree_draws_kg)
-    f_low = f_points < opts.min_fruit_points
-
-    # ---------------------------------------------------------------- canopy per tree
-    cv = pts.canopy_vox
-    can_n = np.zeros(nt, np.int64)
-    can_hull = np.zeros(nt)
-    can_top = np.full(nt, -np.inf)
-    if len(cv) and nt:
-        dl = seg.delineation()
-        centres = (cv + 0.5) * opts.canopy_voxel
-        tid_c, _, _, _ = dl.assign(centres[:, :2] + off[:2] - dl.frame)
-        tpos_all = {t: i for i, t in enumerate(all_trees)}
-        m = tid_c > 0
-        centres = centres[m]
-        j = np.array([tpos_all[int(t)] for t in tid_c[m]], dtype=np.int64)
-        order = np.argsort(j, kind="stable")
-        js = j[order]
-        u, start = np.unique(js, return_index=True)
-        for ti, grp in zip(u, np.split(order, start[1:])):
-            c = centres[grp]
-            can_n[ti] = len(c)
-            can_top[ti] = c[:, 2].max() + opts.canopy_voxel / 2
-            can_hull[ti] = _hull_volume(c, opts.canopy_voxel)
-
-    # ---------------------------------------------------------------- per-tree rows
-    orphan_xy = f_center[f_tree == 0, :2]
+    f_low = f.points < opts.min_fruit_points
+    orphan_xy = f.center[f.tree == 0, :2]
     orphan_kd = cKDTree(orphan_xy) if len(orphan_xy) else None
+    confidence = _confidence(pts, trees, f)
     rows = []
-    conf_sum = {t: 0.0 for t in all_trees}
-    conf_cnt = {t: 0 for t in all_trees}
-    for t in trunk_trees:
-        if t not in tree_pts:
-            continue
-        gi = np.concatenate(tree_pts[t])
-        conf_sum[t] += float(pts.confidence[gi].sum())
-        conf_cnt[t] += len(gi)
-    for k in range(nf):
-        if f_tree[k] > 0:
-            conf_sum[int(f_tree[k])] += f_conf[k] * f_points[k]
-            conf_cnt[int(f_tree[k])] += int(f_points[k])
-    for i, t in enumerate(all_trees):
-        m = f_tree == t
-        okm = m & f_ok
-        dmm = f_diam[okm] * 1000.0
-        b = base[t]
+    for i, t in enumerate(trees.ids):
+        m = f.tree == t
+        okm = m & f.sized
+        dmm = f.diameter[okm] * 1000.0
+        b = trees.base[t]
         n_f = int(f_k[m].sum())
-        top = max(can_top[i], float(f_top[m].max()) if n_f else -np.inf)
-        height = float(top - b[2]) if np.isfinite(top) else float("nan")
+        top = max(can_top[i], float(f.top[m].max()) if n_f else -np.inf)
         dist_border = float(min(b[0] - pts.lo[0], pts.hi[0] - b[0], b[1] - pts.lo[1], pts.hi[1] - b[1]))
-        orphans_near = (
-            len(orphan_kd.query_ball_point(b[:2], opts.orphan_radius)) if orphan_kd is not None else 0
-        )
-        conf = conf_sum[t] / conf_cnt[t] if conf_cnt[t] else float("nan")
+        orphans_near = len(orphan_kd.query_ball_point(b[:2], opts.orphan_radius)) if orphan_kd is not None else 0
+        conf = confidence[t]
         low_frac = float(f_low[m].mean()) if n_f else 0.0
-        unsure = m & (f_p < opts.uncertain_p)
-        gain = (f_tree != t) & (f_tree > 0) & (f_other == t) & (f_p < opts.uncertain_p)
+        unsure = m & (f.p < opts.uncertain_p)
+        gain = (f.tree != t) & (f.tree > 0) & (f.other == t) & (f.p < opts.uncertain_p)
         flags = {
             "flag_border": dist_border < opts.border_margin,
             "flag_low_points": n_f > 0 and low_frac > opts.low_point_fraction,
             "flag_orphans_nearby": orphans_near >= max(3, opts.orphan_fraction * n_f),
             "flag_low_confidence": bool(np.isfinite(conf) and conf < opts.low_confidence),
-            "flag_no_trunk": trunk_n[t] == 0,
+            "flag_no_trunk": trees.trunk_points[t] == 0,
             "flag_uncertain_boundary": n_f > 0 and (int(unsure.sum()) + int(gain.sum())) > 0.2 * n_f,
         }
+
+        def pct(q: float, d=dmm) -> float:
+            return float(np.percentile(d, q)) if len(d) else float("nan")
+
         rows.append({
-            "tree_id": int(t), "row": int(row_of[i]),
+            "tree_id": int(t), "row": int(trees.row[t]),
             "x": float(b[0] + off[0]), "y": float(b[1] + off[1]), "z": float(b[2] + off[2]),
-            "tree_source": source_of[t],
+            "tree_source": trees.source[t],
             "n_fruits": n_f, "n_fruits_low": n_f - int(f_k[unsure].sum()), "n_fruits_high": n_f + int(f_k[gain].sum()),
-            "assignment_confidence": float(np.mean(f_p[m])) if n_f else float("nan"),
+            "assignment_confidence": float(np.mean(f.p[m])) if n_f else float("nan"),
             "n_fruits_sized": int(okm.sum()), "n_merged": int((m & (f_k > 1)).sum()),
             "diameter_mean_mm": float(dmm.mean()) if len(dmm) else float("nan"),
-            "diameter_p10_mm": float(np.percentile(dmm, 10)) if len(dmm) else float("nan"),
-            "diameter_p50_mm": float(np.percentile(dmm, 50)) if len(dmm) else float("nan"),
-            "diameter_p90_mm": float(np.percentile(dmm, 90)) if len(dmm) else float("nan"),
+            "diameter_p10_mm": pct(10), "diameter_p50_mm": pct(50), "diameter_p90_mm": pct(90),
             "diameter_tree_mm": float(bs.tree_mean_mm[i]), "diameter_tree_low_mm": float(bs.tree_low_mm[i]),
             "diameter_tree_high_mm": float(bs.tree_high_mm[i]),
             "fruit_mass_mean_g": float(f_mass[m].sum() / n_f) if n_f else float("nan"),
             "yield_kg": float(f_mass[m].sum() / 1000.0),
             "yield_kg_low": float(kg_lo[i]), "yield_kg_high": float(kg_hi[i]),
-            "canopy_height_m": height,
+            "canopy_height_m": float(top - b[2]) if np.isfinite(top) else float("nan"),
             "canopy_volume_m3": float(can_hull[i]),
             "canopy_voxel_volume_m3": float(can_n[i] * opts.canopy_voxel**3),
-            "trunk_points": int(trunk_n[t]),
-            "fruit_points": int(f_points[m].sum()),
+            "trunk_points": int(trees.trunk_points[t]),
+            "fruit_points": int(f.points[m].sum()),
             "low_point_fruits": int((m & f_low).sum()),
             "orphans_nearby": int(orphans_near),
             "border_distance_m": dist_border,
@@ -384,22 +322,21 @@ def count_trees(pts: _Points, opts: CountOptions, seg: SegmentTables, calibratio
             **flags,
             "flags": ";".join(k[5:] for k, v in flags.items() if v),
         })  # fmt: skip
-    per_tree = pd.DataFrame(rows, columns=PER_TREE_COLUMNS[: len(PER_TREE_COLUMNS) - len(CALIBRATED_COLUMNS)])
-    if per_tree.empty:
-        per_tree = per_tree.astype({"tree_id": "int64", "row": "int64", "n_fruits": "int64"})
+    return rows
 
-    # ---------------------------------------------------------------- calibration
+
+def _calibrate(per_tree, hand, source: str | None, opts: CountOptions, bs):
+    """Hand counts (a table already read) → the calibration and its columns on ``per_tree``; None without."""
+    from orchard_yield.orchard import sizing
+
     cal = None
-    if calibration_csv is not None:
-        from orchard_yield.orchard.calibration import fit_calibration, match_hand_counts, read_hand_counts
+    if hand is not None:
+        from orchard_yield.orchard.calibration import fit_calibration, match_hand_counts
 
-        hand = read_hand_counts(calibration_csv)
-        xy_abs = per_tree[["x", "y"]].to_numpy(dtype=np.float64) if nt else np.zeros((0, 2))
-        idx, hc, unmatched = match_hand_counts(
-            hand, per_tree["tree_id"].to_numpy(), xy_abs, opts.calibration_radius
-        )
-        cal = fit_calibration(per_tree["n_fruits"].to_numpy()[idx], hc, seed=opts.seed,
-                              source=str(calibration_csv), unmatched=unmatched)  # fmt: skip
+        xy_abs = per_tree[["x", "y"]].to_numpy(dtype=np.float64) if len(per_tree) else np.zeros((0, 2))
+        idx, hc, unmatched = match_hand_counts(hand, per_tree["tree_id"].to_numpy(), xy_abs, opts.calibration_radius)
+        cal = fit_calibration(per_tree["n_fruits"].to_numpy()[idx], hc, seed=opts.seed, source=source,
+                              unmatched=unmatched)  # fmt: skip
         per_tree["hand_count"] = np.nan
         per_tree.loc[idx, "hand_count"] = hc
     for col in CALIBRATED_COLUMNS:
@@ -414,25 +351,50 @@ def count_trees(pts: _Points, opts: CountOptions, seg: SegmentTables, calibratio
         per_tree["yield_kg_calibrated"] = y * cal.factor
         cal_draws = bs.tree_draws_kg * sizing.calibration_draws(cal.low, cal.factor, cal.high, opts.seed)[:, None]
         per_tree["yield_kg_calibrated_low"], per_tree["yield_kg_calibrated_high"] = sizing.interval(cal_draws)
-    per_tree = per_tree[PER_TREE_COLUMNS]
+    return per_tree[PER_TREE_COLUMNS], cal
 
+
+def count_trees(pts: _Points, opts: CountOptions, seg: SegmentTables, hand=None, hand_source: str | None = None):
+    """(per_tree, fruits, summary, size_classes) from the labeled points and the delineation; ``hand`` are
+    hand counts (orchard_yield.orchard.calibration.read_hand_counts) to calibrate with. Pure: no file I/O."""
+    import pandas as pd
+
+    from orchard_yield.orchard import sizing
+
+    off = pts.offset
+    trees = _trees(pts, seg)
+    f = _fruits(pts, opts, seg)
+    unknown = set(int(t) for t in f.tree if t > 0) - set(trees.ids)
+    if unknown:  # the labeled cloud and trees.parquet are written together by segment
+        raise InputError(f"segment outputs disagree: tree ids {sorted(unknown)[:5]} are not in trees.parquet",
+                         "rerun `orchard-yield segment --force`")  # fmt: skip
+    nf = len(f)
+    row_of = [trees.row[t] for t in trees.ids]
+    f_row = np.array([trees.row.get(int(t), 0) for t in f.tree], dtype=np.int32)
+    # sizes and mass: shrinkage block → tree → fruit; unsized fruit take their tree's distribution
+    bs = sizing.block_sizes(f.sizes, f.tree, trees.ids, opts)
+    rows = _tree_rows(pts, opts, trees, f, bs, _canopy(pts, opts, seg, trees.ids))
+    per_tree = pd.DataFrame(rows, columns=PER_TREE_COLUMNS[: len(PER_TREE_COLUMNS) - len(CALIBRATED_COLUMNS)])
+    if per_tree.empty:
+        per_tree = per_tree.astype({"tree_id": "int64", "row": "int64", "n_fruits": "int64"})
+    per_tree, cal = _calibrate(per_tree, hand, hand_source, opts, bs)
     fruits = pd.DataFrame({
-        "fruit_id": f_ids.astype(np.int64), "tree_id": f_tree.astype(np.int64), "row": f_row,
-        "assigned": pd.Series(f_assigned, dtype=object).astype(str), "tree_p": f_p, "tree_other": f_other,
-        "x": f_center[:, 0] + off[0], "y": f_center[:, 1] + off[1], "z": f_center[:, 2] + off[2],
-        "diameter_mm": f_diam * 1000.0, "diameter_fit_ok": f_ok, "mass_g": f_mass,
-        "points": f_points, "low_points": f_low, "confidence": f_conf,
-        "fruit_count_k": f_k, "diameter_sd_mm": np.array([f.diameter_sd for f in f_size]) * 1000.0,
-        "cap_deg": np.array([f.cap_deg for f in f_size]), "size_reason": [f.reason for f in f_size],
+        "fruit_id": f.ids.astype(np.int64), "tree_id": f.tree.astype(np.int64), "row": f_row,
+        "assigned": pd.Series(np.where(f.tree > 0, "tree", "orphan").astype(object), dtype=object).astype(str),
+        "tree_p": f.p, "tree_other": f.other,
+        "x": f.center[:, 0] + off[0], "y": f.center[:, 1] + off[1], "z": f.center[:, 2] + off[2],
+        "diameter_mm": f.diameter * 1000.0, "diameter_fit_ok": f.sized, "mass_g": bs.mass_g,
+        "points": f.points, "low_points": f.points < opts.min_fruit_points, "confidence": f.confidence,
+        "fruit_count_k": bs.k, "diameter_sd_mm": np.array([s.diameter_sd for s in f.sizes]) * 1000.0,
+        "cap_deg": np.array([s.cap_deg for s in f.sizes]), "size_reason": [s.reason for s in f.sizes],
         "diameter_post_mm": bs.post_mm, "diameter_post_sd_mm": bs.post_sd_mm,
     }, columns=FRUIT_COLUMNS)  # fmt: skip
-    size_classes = sizing.size_class_table(bs.part_tree, f_row[np.repeat(np.arange(nf), f_k)] if nf else f_row,
+    size_classes = sizing.size_class_table(bs.part_tree, f_row[np.repeat(np.arange(nf), bs.k)] if nf else f_row,
                                            bs.part_post_mm, bs.part_post_sd_mm, bs.part_measured_mm,
-                                           opts.size_classes, all_trees, [int(r) for r in row_of])  # fmt: skip
-
+                                           opts.size_classes, trees.ids, [int(r) for r in row_of])  # fmt: skip
     summary = _summary(per_tree, fruits, pts, opts, cal, seg.rows)
-    summary["instances_below_min_points"] = n_tiny
-    sizing.add_summary(summary, bs, noise, fruits, per_tree, cal, opts)
+    summary["instances_below_min_points"] = f.n_tiny
+    sizing.add_summary(summary, bs, f.noise, fruits, per_tree, cal, opts)
     return per_tree, fruits, summary, size_classes
 
 
@@ -525,29 +487,24 @@ def _summary(per_tree, fruits, pts: _Points, opts: CountOptions, cal, rows_df) -
 
 
 # ============================================================================ stage
-SEGMENT_FILES = ("labeled.ply", "instances.parquet", "trees.parquet", "rows.parquet")
+# input name (in count's manifest) → the segment output it is (docs/workspace.md)
+SEGMENT_OUTPUTS = {"labeled": "labeled_ply", "instances": "instances", "trees": "trees", "rows": "rows"}
 
 
 def _segment_outputs(ws: Workspace) -> dict[str, Path]:
-    """The finished segment stage's files that count reads (by file name): SEGMENT_FILES."""
-    m = ws.require("segment", " (count needs its labeled cloud)")
-    found: dict[str, Path] = {}
-    for rec in m["outputs"].values():
-        p = ws.root / rec["path"]
-        if p.name in SEGMENT_FILES:
-            found[p.name] = p
-    for name in SEGMENT_FILES:
-        if name not in found or not found[name].is_file():
-            raise InputError(
-                f"workspace {ws.root}: segment output {name} is missing", "rerun `orchard-yield segment`"
-            )
+    """The finished segment stage's outputs that count reads: SEGMENT_OUTPUTS."""
+    ws.require("segment", " (count needs its labeled cloud)")
+    found = {name: ws.output("segment", key) for name, key in SEGMENT_OUTPUTS.items()}
+    for p in found.values():
+        if not p.is_file():
+            raise InputError(f"workspace {ws.root}: segment output {p.name} is missing", "rerun `orchard-yield segment`")
     return found
 
 
 def read_segment_tables(found: dict[str, Path]) -> SegmentTables:
     import pandas as pd
 
-    return SegmentTables(*(pd.read_parquet(found[f]) for f in ("trees.parquet", "rows.parquet", "instances.parquet")))
+    return SegmentTables(*(pd.read_parquet(found[f]) for f in ("trees", "rows", "instances")))
 
 
 def write_table(df, path: Path) -> None:
@@ -575,13 +532,14 @@ def run_count(
     opts = options or CountOptions()
     ws = Workspace(workspace, create=False)
     seg_files = _segment_outputs(ws)
-    labeled = seg_files["labeled.ply"]
+    labeled = seg_files["labeled"]
     calibration = calibration or opts.calibration
     cal_path = Path(calibration).absolute() if calibration else None
+    hand = None
     if cal_path is not None:
         from orchard_yield.orchard.calibration import read_hand_counts
 
-        read_hand_counts(cal_path)  # validate before any work
+        hand = read_hand_counts(cal_path)  # read (and checked) before any work
 
     def body(run: StageRun) -> dict[str, Path]:
         with run.timed("read"):
@@ -592,7 +550,7 @@ def run_count(
 
             verified = verify_labeled(labeled, pts, opts.min_p_fruit, opts.chunk_points)
         with run.timed("count"):
-            per_tree, fruits, summary, size_classes = count_trees(pts, opts, seg, cal_path)
+            per_tree, fruits, summary, size_classes = count_trees(pts, opts, seg, hand, str(cal_path) if cal_path else None)
             verified.annotate(per_tree, fruits, summary)
         d = run.dir
         outs: dict[str, Path] = {}
@@ -635,10 +593,10 @@ def run_count(
             info(summary["calibration_statement"])
         return outs
 
-    inputs: dict[str, Any] = {k.split(".")[0]: v for k, v in seg_files.items()}
+    inputs: dict[str, Any] = dict(seg_files)
     if cal_path is not None:
         inputs["calibration"] = cal_path
-    o = asdict(opts)
+    o = opts.model_dump()
     o.pop("chunk_points")
     o.pop("calibration")
     return run_stage(ws, STAGE, inputs, o, body, CODE_VERSION, force=force, dry_run=dry_run)
@@ -660,3 +618,9 @@ def load_count(workspace: str | Path) -> dict[str, Any]:
         "summary": json.loads(ws.output("count", "summary").read_text()),
         "manifest": m,
     }
+
+
+def run(ws: Workspace, options: CountOptions, *, source: Path | None = None, force: bool = False,
+        dry_run: bool = False, executor: Any = None) -> Plan:  # fmt: skip
+    """The stage contract (orchard_yield.stages): reads the segment stage's outputs."""
+    return run_count(ws.root, options, force=force, dry_run=dry_run)

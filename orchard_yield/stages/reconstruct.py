@@ -3,125 +3,28 @@
 from __future__ import annotations
 
 import json
-import math
 import shutil
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from orchard_yield.config import ReconstructOptions
 from orchard_yield.errors import InputError, ProcessingError
-from orchard_yield.runtime.files import atomic_write_json, hash_json
-from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 from orchard_yield.photogrammetry import sfm
 from orchard_yield.photogrammetry.images import GPS_SIDECAR, PhotoSet, scan_photos
+from orchard_yield.runtime.files import atomic_write_json, hash_json
+from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "reconstruct"
 CODE_VERSION = "2"  # 2: CRS in report.json, cloud.ply and cloud.laz; GPS trust; video input
-CONFIG = Path(__file__).resolve().parents[1] / "configs" / "reconstruct.yaml"  # packaged: a wheel has the same defaults
+Options = ReconstructOptions
+SOURCE = "images"  # what the stage takes from outside the workspace
+ONLY_WITH_SOURCE = True
 
-# parameters per COLMAP camera model (the ones worth offering)
-CAMERA_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8,
-                 "OPENCV_FISHEYE": 8, "FULL_OPENCV": 12, "SIMPLE_RADIAL_FISHEYE": 4, "RADIAL_FISHEYE": 5}  # fmt: skip
-_BY_COUNT = {3: "SIMPLE_PINHOLE", 4: "PINHOLE", 5: "RADIAL", 8: "OPENCV", 12: "FULL_OPENCV"}
 # options that do not change the result, so they stay out of the stage key
 _RUNTIME = {"threads", "step_timeout_s"}
-
-
-class ReconstructOptions(BaseModel):
-    """Resolved options of the reconstruct stage (defaults: orchard_yield/configs/reconstruct.yaml)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    sensor: Literal["uav", "ugv"] = "uav"
-    camera_model: str | None = None  # None: SIMPLE_RADIAL, or inferred from the number of camera_params
-    camera_params: list[float] | None = None  # calibrated intrinsics in original-image pixels (kept fixed)
-    refine_intrinsics: bool | None = None  # None: refine unless camera_params are given
-    matcher: Literal["auto", "exhaustive", "sequential", "spatial"] = "auto"
-    exhaustive_max_images: int = Field(80, ge=2)
-    sequential_overlap: int = Field(10, ge=1)
-    max_ratio: float = Field(0.8, gt=0, le=1)
-    mapper: Literal["incremental", "global"] = "incremental"
-    max_image_size: int = Field(1600, ge=64)  # SIFT works on images downscaled to this longest side
-    max_num_features: int = Field(8192, ge=100)
-    use_gps: bool = True
-    crs: Literal["enu", "utm"] = "enu"
-    gps_max_error: float = Field(5.0, gt=0)
-    gps_max_scale_error: float = Field(0.05, gt=0)  # GPS fixes the scale only when it is this sure of it
-    scale_from: str | None = None  # height:H or distance:A.jpg,B.jpg,D (no GPS)
-    video_fps: float = Field(2.0, gt=0)  # a video: frames per second kept (the sharpest of each slot)
-    video_min_sharpness: float = Field(0.5, ge=0)  # a video: drop frames below this × the median sharpness
-    dense: bool = True
-    dense_max_image_size: int = Field(640, ge=64)
-    dense_neighbours: int = Field(2, ge=1, le=6)
-    dense_voxel: float | None = None  # metres (None: about 1.5 dense pixels on the ground)
-    min_images: int = Field(3, ge=2)
-    min_registered_fraction: float = Field(0.5, ge=0, le=1)
-    seed: int = 0
-    threads: int | None = None  # None: all cores
-    step_timeout_s: float | None = None
-
-    @field_validator("camera_model")
-    @classmethod
-    def _model(cls, v: str | None) -> str | None:
-        if v is None:
-            return v
-        v = v.upper()
-        if v not in CAMERA_MODELS:
-            raise ValueError(f"unknown camera model {v}; use one of {', '.join(CAMERA_MODELS)}")
-        return v
-
-    @model_validator(mode="after")
-    def _params(self) -> ReconstructOptions:
-        if self.camera_params is not None:
-            n = len(self.camera_params)
-            if not all(math.isfinite(x) for x in self.camera_params) or self.camera_params[0] <= 0:
-                raise ValueError("camera params must be finite numbers with a positive focal length")
-            if self.camera_model is None:
-                if n not in _BY_COUNT:
-                    raise ValueError(f"{n} camera params match no camera model; give --camera-model too")
-                self.camera_model = _BY_COUNT[n]
-            elif CAMERA_MODELS[self.camera_model] != n:
-                raise ValueError(f"camera model {self.camera_model} takes {CAMERA_MODELS[self.camera_model]} "
-                                 f"params, got {n}")  # fmt: skip
-        if self.camera_model is None:
-            self.camera_model = "SIMPLE_RADIAL"
-        from orchard_yield.photogrammetry.georef import parse_scale_from
-
-        try:
-            parse_scale_from(self.scale_from)
-        except InputError as exc:
-            raise ValueError(exc.message) from None
-        return self
-
-    @classmethod
-    def from_config(cls, path: str | Path | None = None, **overrides: Any) -> ReconstructOptions:
-        """Defaults from the YAML config (when present), then ``overrides`` (None values ignored)."""
-        import yaml
-        from pydantic import ValidationError
-
-        data: dict[str, Any] = {}
-        p = Path(path) if path else CONFIG
-        if p.exists():
-            try:
-                data = yaml.safe_load(p.read_text()) or {}
-            except yaml.YAMLError as exc:
-                raise InputError(f"config {p} is not valid YAML: {str(exc).splitlines()[0]}") from None
-            data = data.get("reconstruct", data)
-        elif path:
-            raise InputError(f"config {p} does not exist")
-        data.update({k: v for k, v in overrides.items() if v is not None})
-        try:
-            return cls(**data)
-        except ValidationError as exc:
-            e = exc.errors()[0]
-            where = ".".join(str(x) for x in e.get("loc", ())) or "options"
-            raise InputError(f"reconstruct option {where}: {e['msg'].removeprefix('Value error, ')}") from None
-
-    def key_options(self) -> dict[str, Any]:
-        return self.model_dump(exclude=_RUNTIME)
 
 
 def parse_camera_params(text: str | None) -> list[float] | None:
@@ -261,7 +164,7 @@ def run_reconstruct(
 
         vhash, frames_root = ws.file_hash(video), ws.root / STAGE / "frames"
         if dry_run and not frames_done(frames_root, vhash, opts.video_fps, opts.video_min_sharpness):
-            return run_stage(ws, STAGE, {"video": video}, opts.key_options(), lambda run: {}, CODE_VERSION,
+            return run_stage(ws, STAGE, {"video": video}, opts.model_dump(exclude=_RUNTIME), lambda run: {}, CODE_VERSION,
                              force=force, dry_run=True)  # fmt: skip
         info(f"reconstruct: frames of {video.name} at {opts.video_fps:g} fps")
         images_dir, video_info = extract_frames(video, frames_root, opts.video_fps, opts.video_min_sharpness, vhash)
@@ -435,5 +338,13 @@ def run_reconstruct(
     inputs: dict[str, Any] = {"images": [p.path for p in photos.photos]} if video is None else {"video": video}
     if video is None and (photos.folder / GPS_SIDECAR).is_file():  # GPS (and its stated error) from the sidecar: a changed one reruns
         inputs["gps"] = photos.folder / GPS_SIDECAR
-    return run_stage(ws, STAGE, inputs, opts.key_options(), body,
+    return run_stage(ws, STAGE, inputs, opts.model_dump(exclude=_RUNTIME), body,
                      CODE_VERSION, force=force, dry_run=dry_run)  # fmt: skip
+
+
+def run(ws: Workspace, options: ReconstructOptions, *, source: Path | None = None, force: bool = False,
+        dry_run: bool = False, executor: Any = None) -> Plan:  # fmt: skip
+    """The stage contract (orchard_yield.stages): ``source`` is the folder of photos or the video."""
+    if source is None:
+        raise InputError("reconstruct needs a folder of photos or a video", "pass IMAGES")
+    return run_reconstruct(source, ws.root, options, force=force, dry_run=dry_run)

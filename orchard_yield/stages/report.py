@@ -2,7 +2,8 @@
 
 Inputs are workspaces with a finished `count` stage, given directly (block and date taken from
 the folder name, e.g. ``blockA_2026-08-20``, else the folder name and the count's date) or by a
-batch YAML (``pipelines/batch_example.yaml``) naming blocks, rows and dates. Outputs in ``OUT/``:
+batch file (``pipelines/batch_blocks.yaml``, the format of ``run --batch`` too) naming blocks, rows
+and dates. Outputs in ``OUT/``:
 
     dataset/trees/block=<b>/date=<d>/part-0.parquet    per-tree rows (hive-partitioned)
     dataset/fruits/block=<b>/date=<d>/part-0.parquet   per-fruit rows
@@ -30,18 +31,16 @@ from typing import Any
 
 import numpy as np
 
+from orchard_yield.config import ReportOptions
 from orchard_yield.errors import InputError
+from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "report"
 CODE_VERSION = "1"
-_SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9 ._+-]{0,63}$")
+Options = ReportOptions
+SOURCE = None  # what the stage takes from outside the workspace
+ONLY_WITH_SOURCE = False
 _DATE_IN_NAME = re.compile(r"(\d{4}-\d{2}-\d{2})")
-
-
-@dataclass(frozen=True)
-class ReportOptions:
-    title: str | None = None
-    force: bool = False  # per-workspace report: rerun even when up to date
 
 
 @dataclass
@@ -56,89 +55,34 @@ class Entry:
 
 
 # ============================================================================ inputs
-def _check_block(block: Any, where: str) -> str:
-    b = str(block).strip()
-    if not _SAFE.match(b):
-        raise InputError(
-            f"{where}: block name {block!r} is not usable in file names",
-            "use letters, digits, space, . _ + - (up to 64 characters)",
-        )
-    return b
+def _unit(d: dict[str, Any], where: str):
+    """Block, date and rows checked by the batch file's model (orchard_yield.config.BatchUnit)."""
+    from pydantic import ValidationError
 
+    from orchard_yield.config import BatchUnit, describe_error
 
-def _check_date(d: Any, where: str) -> str:
-    if isinstance(d, _dt.datetime):
-        return d.date().isoformat()
-    if isinstance(d, _dt.date):
-        return d.isoformat()
     try:
-        return _dt.date.fromisoformat(str(d).strip()).isoformat()
-    except ValueError:
-        raise InputError(f"{where}: date {d!r} is not a date", "write dates as YYYY-MM-DD") from None
-
-
-def _check_rows(rows: Any, where: str) -> list[int] | None:
-    if rows is None:
-        return None
-    if isinstance(rows, int) and not isinstance(rows, bool):
-        rows = [rows]
-    if not isinstance(rows, list) or not rows or not all(isinstance(r, int) and r >= 1 for r in rows):
-        raise InputError(f"{where}: rows must be a list of row numbers ≥ 1 (got {rows!r})")
-    return sorted(set(rows))
+        return BatchUnit.model_validate(d)
+    except ValidationError as exc:
+        key, what = describe_error(exc, prefix="")
+        raise InputError(f"{where}: {key}: {what}") from None
 
 
 def load_batch(path: str | Path) -> tuple[list[Entry], dict[str, Any]]:
-    """Entries and settings (title, out) of a batch YAML; paths are relative to the YAML's folder."""
-    import yaml
+    """Entries and settings (title, out) of a batch file (the one format of `run --batch` and
+    `report --batch`, orchard_yield.config.BatchSpec); paths are relative to the file's folder."""
+    from orchard_yield.config import load_batch as load_spec
 
-    class _Loader(yaml.SafeLoader):
-        """SafeLoader that leaves dates as text, so a bad date is reported as one (not a crash)."""
-
-    _Loader.yaml_implicit_resolvers = {
-        k: [r for r in v if r[0] != "tag:yaml.org,2002:timestamp"]
-        for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()
-    }
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"batch file {path} does not exist", "pass a YAML like pipelines/batch_example.yaml")
-    try:
-        doc = yaml.load(path.read_text(encoding="utf-8"), Loader=_Loader)  # noqa: S506 (a SafeLoader)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark is not None else ""
-        raise InputError(f"batch file {path}{where} is not valid YAML") from None
-    except UnicodeDecodeError:
-        raise InputError(f"batch file {path} is not UTF-8 text") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("blocks"), list) or not doc["blocks"]:
-        raise InputError(
-            f"batch file {path} needs a non-empty 'blocks:' list", "see pipelines/batch_example.yaml"
-        )
+    spec = load_spec(path)
     base = path.parent
-    entries: list[Entry] = []
-    for bi, b in enumerate(doc["blocks"]):
-        where = f"{path} blocks[{bi}]"
-        if (
-            not isinstance(b, dict)
-            or "block" not in b
-            or not isinstance(b.get("dates"), list)
-            or not b["dates"]
-        ):
-            raise InputError(f"{where} needs 'block:' and a non-empty 'dates:' list")
-        block = _check_block(b["block"], where)
-        rows = _check_rows(b.get("rows"), where)
-        for di, d in enumerate(b["dates"]):
-            w = f"{where}.dates[{di}]"
-            if not isinstance(d, dict) or "date" not in d or "workspace" not in d:
-                raise InputError(f"{w} needs 'date:' and 'workspace:'")
-            ws = Path(str(d["workspace"])).expanduser()
-            ws = ws if ws.is_absolute() else (base / ws)
-            r = _check_rows(d["rows"], w) if "rows" in d else rows
-            entries.append(Entry(block, _check_date(d["date"], w), ws.absolute(), r))
-    settings = {"title": doc.get("title")}
-    if doc.get("out"):
-        o = Path(str(doc["out"])).expanduser()
-        settings["out"] = o if o.is_absolute() else base / o
-    return entries, settings
+
+    def resolve(p: str) -> Path:
+        q = Path(p).expanduser()
+        return (q if q.is_absolute() else base / q).absolute()
+
+    entries = [Entry(u.block, u.date, resolve(u.workspace), u.rows) for u in spec.units]
+    return entries, {"title": spec.title, "out": resolve(spec.out)}
 
 
 def entry_for_workspace(ws: str | Path) -> Entry:
@@ -159,7 +103,7 @@ def entry_for_workspace(ws: str | Path) -> Entry:
     if date is None:
         date = str(data["manifest"].get("finished", "1970-01-01"))[:10]
     block = re.sub(r"[^A-Za-z0-9 ._+-]", "_", name)[:64] or "block"
-    return Entry(_check_block(block, str(ws)), date, ws, None, data)
+    return Entry(_unit({"block": block, "date": date, "workspace": str(ws)}, str(ws)).block, date, ws, None, data)
 
 
 # ============================================================================ tables
@@ -190,8 +134,8 @@ def _fruit_sizes(fr) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _size_classes(e: Entry) -> tuple[list[str], np.ndarray]:
     """(class labels, expected fruits on trees per class) of an entry, from each fruit's posterior size."""
-    from orchard_yield.stages.count import CountOptions
     from orchard_yield.orchard.sizing import class_labels, class_probabilities
+    from orchard_yield.stages.count import CountOptions
 
     edges = (e.data["summary"].get("sizing") or {}).get("size_classes_mm") or CountOptions().size_classes
     fr = e.data["fruit_rows"]
@@ -578,8 +522,8 @@ def render_html(entries: list[Entry], title: str) -> str:
 def _write_report(entries: list[Entry], out: Path, title: str) -> dict[str, Path]:
     import pandas as pd
 
-    from orchard_yield.stages.count import write_table
     from orchard_yield.runtime.files import atomic_write_json, atomic_write_text
+    from orchard_yield.stages.count import write_table
 
     out.mkdir(parents=True, exist_ok=True)
     seen: set[tuple[str, str]] = set()
@@ -667,7 +611,8 @@ def run_report(
         title = opts.title or (f"Orchard yield report — block {entries[0].block}" if len(entries) == 1
                                else "Orchard yield report")  # fmt: skip
     if out is None and len(entries) == 1:
-        return _run_as_stage(entries[0], title, opts)
+        _run_as_stage(entries[0], title, opts.force)
+        return report_path(Workspace(entries[0].workspace, create=False))
     if out is None:
         raise InputError("several workspaces need --out DIR for the combined report")
     out = Path(out).expanduser().absolute()
@@ -682,34 +627,39 @@ def run_report(
 def _as_entry(w: str | Path | Entry | dict[str, Any]) -> Entry:
     """A workspace path (block/date from its name), an Entry, or {block, date, workspace[, rows]}."""
     if isinstance(w, Entry):
-        return Entry(_check_block(w.block, str(w.workspace)), _check_date(w.date, str(w.workspace)),
-                     Path(w.workspace).expanduser().absolute(), _check_rows(w.rows, str(w.workspace)))  # fmt: skip
+        u = _unit({"block": w.block, "date": w.date, "workspace": str(w.workspace), "rows": w.rows}, str(w.workspace))
+        return Entry(u.block, u.date, Path(w.workspace).expanduser().absolute(), u.rows)
     if isinstance(w, dict):
         if "workspace" not in w:
             raise InputError(f"report entry {w!r} has no 'workspace'")
         e = entry_for_workspace(w["workspace"])
-        where = str(w["workspace"])
-        return Entry(_check_block(w.get("block", e.block), where), _check_date(w.get("date", e.date), where),
-                     e.workspace, _check_rows(w.get("rows"), where), e.data)  # fmt: skip
+        u = _unit({"block": w.get("block", e.block), "date": w.get("date", e.date), "workspace": str(e.workspace),
+                   "rows": w.get("rows")}, str(w["workspace"]))  # fmt: skip
+        return Entry(u.block, u.date, e.workspace, u.rows, e.data)
     return entry_for_workspace(w)
 
 
-def _run_as_stage(e: Entry, title: str, opts: ReportOptions) -> Path:
-    from orchard_yield.runtime.workspace import StageRun, Workspace, run_stage
-
+def _run_as_stage(e: Entry, title: str, force: bool = False, dry_run: bool = False):
+    """The workspace's own report as a stage: skipped while its count's outputs and the title are unchanged."""
     ws = Workspace(e.workspace, create=False)
-    m = ws.require("count")
-    inputs = {
-        name: ws.root / rec["path"]
-        for name, rec in m["outputs"].items()
-        if name in ("per_tree", "fruits", "summary")
-    }
+    ws.require("count", " (the report needs per-tree counts)")
+    inputs = {name: ws.output("count", name) for name in ("per_tree", "fruits", "summary")}
 
     def body(run: StageRun) -> dict[str, Path]:
         outs = _write_report([e], run.dir, title)
         run.counts.update(trees=e.data["totals"]["trees"], fruits=e.data["totals"]["fruits"])
         return outs
 
-    run_stage(ws, STAGE, inputs, {"title": title, "block": e.block, "date": e.date}, body, CODE_VERSION,
-              force=opts.force)  # fmt: skip
+    return run_stage(ws, STAGE, inputs, {"title": title, "block": e.block, "date": e.date}, body, CODE_VERSION,
+                     force=force, dry_run=dry_run)  # fmt: skip
+
+def run(ws: Workspace, options: ReportOptions, *, source: Path | None = None, force: bool = False,
+        dry_run: bool = False, executor: Any = None) -> Plan:
+    """The stage contract (orchard_yield.stages): the workspace's own report, from its count."""
+    e = entry_for_workspace(ws.root)
+    title = options.title or f"Orchard yield report — block {e.block}"
+    return _run_as_stage(e, title, force or options.force, dry_run)
+
+
+def report_path(ws: Workspace) -> Path:
     return ws.stage_dir(STAGE) / "report.html"

@@ -23,15 +23,16 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
+from orchard_yield.config import SegmentOptions, TileOptions
 from orchard_yield.errors import InputError
-from orchard_yield.runtime.files import atomic_path, atomic_write_json, load_npz, save_npz
-from orchard_yield.labels import APPLE, CLASS_COLORS, LAS_CLASSIFICATION, TRUNK
 from orchard_yield.geometry.stitch import TilePos, compact_labels, stitch
+from orchard_yield.labels import APPLE, CLASS_COLORS, LAS_CLASSIFICATION, TRUNK
+from orchard_yield.nn import resolve
+from orchard_yield.runtime.files import atomic_path, atomic_write_json, load_npz, save_npz
 from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 if TYPE_CHECKING:
@@ -40,36 +41,11 @@ if TYPE_CHECKING:
 STAGE = "segment"
 CODE_VERSION = "4"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
 # 4: fruit instances from sphere votes (postprocess.refine_fruit_instances)
+Options = SegmentOptions
+SOURCE = None  # what the stage takes from outside the workspace
+ONLY_WITH_SOURCE = False
 UNIT_FIELDS = ("point_index", "border_distance", "semantic", "confidence", "instance", "tree")
 PHASES = ("load", "voxelize", "network", "clustering", "stitching", "write")
-
-
-class SegmentOptions(BaseModel):
-    """Options of the segment stage (``workers`` and ``chunk_points`` do not change the results)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    model: str | None = Field(None, description="model file (.pt); default: the shipped model")
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    workers: int = Field(1, ge=1, le=256, description="tiles segmented in parallel processes")
-    threads: int = Field(1, ge=1, le=256, description="torch CPU threads per tile (part of the result key)")
-    min_overlap: float = Field(
-        0.5, gt=0, le=1, description="overlap coefficient that merges two tiles' instances"
-    )
-    min_shared_points: int = Field(3, ge=1, description="shared points needed to merge two tiles' instances")
-    preview_points: int = Field(2_000_000, ge=1000, description="at most this many points per preview cloud")
-    tree_spacing: float | None = Field(None, gt=0.2, le=20, description="in-row tree spacing (m); estimated when None")
-    row_spacing: float | None = Field(None, gt=0.5, le=50, description="distance between rows (m); estimated when None")
-    tree_map: str | None = Field(None, description="grower's tree map (CSV x,y[,tree_id] or GeoJSON), hashed as an input")
-    tree_vote: bool = Field(True, description="the network's tree clusters vote for fruit near a tree border")
-    chunk_points: int = Field(2_000_000, ge=1000, description="rows per chunk when writing outputs")
-
-    def key_options(self, device: str) -> dict[str, Any]:
-        """The options that decide the output bytes (the model file is an input, hashed)."""
-        return {"device": device, "threads": self.threads, "min_overlap": self.min_overlap,
-                "min_shared_points": self.min_shared_points, "preview_points": self.preview_points,
-                "tree_spacing": self.tree_spacing, "row_spacing": self.row_spacing,
-                "tree_vote": self.tree_vote}  # fmt: skip
 
 
 # ============================================================================ predictors
@@ -82,20 +58,6 @@ class Predictor(Protocol):
 
 
 _MODEL_CACHE: dict[tuple[str, str], tuple[Any, Any, Any]] = {}
-
-
-def resolve_device(device: str) -> str:
-    if device == "cpu":
-        return device
-    import torch
-
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if not torch.cuda.is_available():
-        raise InputError(
-            "--device cuda was asked for but this machine has no usable CUDA GPU", "use --device cpu"
-        )
-    return device
 
 
 class NetworkPredictor:
@@ -127,15 +89,6 @@ class NetworkPredictor:
         timings: dict[str, Any] = {}
         out = predict_tile(model, cfg, xyz_local, rgb, self.device, ground_z=ground_z, timings=timings)
         return {**out, "timings": timings}
-
-
-def default_model() -> Path:
-    """The shipped model (``orchard_yield/models/default.pt``)."""
-    try:
-        from orchard_yield.nn.inference import default_model_path
-    except ImportError:  # the network package is optional until it lands
-        return Path(__file__).parent / "models" / "default.pt"
-    return Path(default_model_path())
 
 
 # ============================================================================ one tile
@@ -393,13 +346,8 @@ def run_segment(
         _tiles_of(Workspace(workspace, create=False))  # no tiles: say so before looking at the model
     model_path: Path | None = None
     if predictor is None:  # check the model before any work: a bad file is one line, exit 2
-        model_path = Path(opts.model) if opts.model else default_model()
-        if not model_path.exists():
-            raise InputError(f"model file {model_path} does not exist",
-                             "pass --model PATH or train one with `orchard-yield train`")  # fmt: skip
-        if model_path.is_dir():
-            raise InputError(f"model {model_path} is a folder; expected a .pt file")
-        device = resolve_device(opts.device)
+        model_path = resolve.model_path(opts.model)
+        device = resolve.device(opts.device)
         predictor = NetworkPredictor(model_path, device)
         if not dry_run:
             predictor.load()  # a foreign, truncated or wrong-class model raises InputError here
@@ -701,3 +649,9 @@ def _write_outputs(d: Path, n: int, out: dict[str, np.ndarray], xyz_mm: np.ndarr
 
     write_parquet(df, paths["instances"], crs)
     return {**paths, "_table": df}
+
+
+def run(ws: Workspace, options: SegmentOptions, *, source: Path | None = None, force: bool = False,
+        dry_run: bool = False, executor: Any = None) -> Plan:  # fmt: skip
+    """The stage contract (orchard_yield.stages): reads the tile stage's outputs."""
+    return run_segment(ws.root, options, force=force, dry_run=dry_run, executor=executor)

@@ -1,4 +1,5 @@
-"""The `tile` stage: a big cloud → overlapping XY tiles, each voxelized, with an index.
+"""The `tile` stage: a big cloud → overlapping XY tiles with an index (the network voxelizes each tile
+at its model's voxel size; the tile stage keeps every point).
 
 Streaming: the input is read in chunks twice (bounds, then partition into per-tile spill files),
 so memory stays bounded by one chunk plus one tile (a 50 M-point LAZ tiles on 24 GiB). Each
@@ -7,50 +8,27 @@ tile is one resumable unit."""
 from __future__ import annotations
 
 import json
-import math
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from orchard_yield.cloud import PointCloud
+from orchard_yield.config import TileOptions
 from orchard_yield.errors import InputError
 from orchard_yield.runtime.files import atomic_write_json, load_npz, save_npz
-from orchard_yield.geometry.voxel import voxel_coords, voxelize_coords
-from orchard_yield.runtime.workspace import StageRun, Workspace, run_stage
+from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "tile"
-CODE_VERSION = "3"  # 2: cloud.json records the input CRS and scale; 3: centred grid, one tile when the cloud fits, 2 m buffers
+CODE_VERSION = "4"  # 2: cloud.json records the input CRS and scale; 3: centred grid, one tile when the cloud fits,
+# 2 m buffers; 4: no voxels (the network voxelizes at its own voxel size), no `voxels` index column
+Options = TileOptions
+SOURCE = "cloud"  # what the stage takes from outside the workspace
+ONLY_WITH_SOURCE = False
 INDEX_COLUMNS = ("tile_id", "i", "j", "xmin", "ymin", "xmax", "ymax", "zmin", "zmax", "points", "core_points",
-                 "voxels", "file")  # fmt: skip
-
-
-@dataclass(frozen=True)
-class TileOptions:
-    tile_size: float = 16.0  # m, core of a tile
-    # m in all, half on each side: 2 m of buffer holds a whole crown around every core point, so
-    # objects cut by a core border are seen whole by the tiles on both sides (docs/workspace.md)
-    overlap: float = 4.0
-    voxel_size: float = 0.02
-    chunk_points: int = 2_000_000
-
-    @classmethod
-    def checked(cls, **kw) -> TileOptions:
-        o = cls(**{k: v for k, v in kw.items() if v is not None})  # None: the default here
-        for name in ("tile_size", "voxel_size"):
-            v = getattr(o, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise InputError(f"--{name.replace('_', '-')} must be a positive number of metres (got {v})")
-        if not (math.isfinite(o.overlap) and 0 <= o.overlap < 2 * o.tile_size):  # a buffer reaches one tile at most
-            raise InputError(
-                f"--overlap must be ≥ 0 and smaller than twice --tile-size (got overlap {o.overlap}, tile {o.tile_size})"
-            )
-        if o.voxel_size >= o.tile_size / 4:
-            raise InputError(f"--voxel-size {o.voxel_size} m is too large for {o.tile_size} m tiles")
-        if o.chunk_points < 1000:
-            raise InputError("chunk size must be at least 1000 points")
-        return o
+                 "file")  # fmt: skip
 
 
 @dataclass
@@ -223,7 +201,7 @@ def _partition(run: StageRun, path: Path, grid: TileGrid, scan: dict, opts: Tile
     return dict(sorted(counts.items()))
 
 
-def _build_tile(run: StageRun, tid: str, grid: TileGrid, scan: dict, opts: TileOptions, vox_origin: np.ndarray):
+def _build_tile(run: StageRun, tid: str, grid: TileGrid, scan: dict):
     fields = [("~" + k if k in scan["float_fields"] else k) for k in scan["fields"]]
     dt = _spill_dtype(fields, scan["has_rgb"])
     rec = np.fromfile(run.work / "spill" / f"{tid}.bin", dtype=dt)
@@ -233,17 +211,12 @@ def _build_tile(run: StageRun, tid: str, grid: TileGrid, scan: dict, opts: TileO
     lo, hi = grid.core_bounds(i, j)
     xy = a[:, :2]
     border = np.minimum(np.minimum(xy[:, 0] - lo[0], hi[0] - xy[:, 0]), np.minimum(xy[:, 1] - lo[1], hi[1] - xy[:, 1]))
-    ijk = voxel_coords(a, opts.voxel_size, vox_origin)
-    vox = voxelize_coords(ijk)
     offset = np.floor(np.concatenate([lo, [np.floor(a[:, 2].min())]]))
     arrays = {
         "point_index": rec["index"],
         "xyz": a - offset,
         "offset": offset,
         "border_distance": border.astype(np.float32),
-        "voxel_coords": vox.coords,
-        "voxel_inverse": vox.inverse,
-        "voxel_counts": vox.counts,
         "core_min": lo,
         "core_max": hi,
     }
@@ -257,7 +230,7 @@ def _build_tile(run: StageRun, tid: str, grid: TileGrid, scan: dict, opts: TileO
         "tile_id": tid, "i": i, "j": j,
         "xmin": float(lo[0]), "ymin": float(lo[1]), "xmax": float(hi[0]), "ymax": float(hi[1]),
         "zmin": float(a[:, 2].min()), "zmax": float(a[:, 2].max()),
-        "points": int(len(rec)), "core_points": int((border >= 0).sum()), "voxels": int(len(vox)),
+        "points": int(len(rec)), "core_points": int((border >= 0).sum()),
     }  # fmt: skip
 
 
@@ -290,20 +263,19 @@ def run_tile(
         lo, hi = np.array(scan["min"]), np.array(scan["max"])
         grid = plan_grid(lo, hi, opts)
         origin, nx, ny = grid.origin, grid.nx, grid.ny
-        vox_origin = np.floor(lo / opts.voxel_size) * opts.voxel_size
         with run.timed("partition"):
             counts = _partition(run, cloud, grid, scan, opts)
         rows = []
         tiles_dir = run.dir / "tiles"
         tiles_dir.mkdir(exist_ok=True)
-        with run.timed("voxelize"), bar("tile: voxelize", len(counts)) as b:
+        with run.timed("write"), bar("tile: write", len(counts)) as b:
             for tid in counts:
                 unit = run.unit_path(tid)
                 row_file = run.unit_path(tid, ".json")
                 if unit.exists() and row_file.exists():
                     rows.append(json.loads(row_file.read_text()))
                 else:
-                    row = _build_tile(run, tid, grid, scan, opts, vox_origin)
+                    row = _build_tile(run, tid, grid, scan)
                     atomic_write_json(row_file, row)
                     rows.append(row)
                     run.log("unit", unit=tid, points=row["points"])
@@ -328,20 +300,17 @@ def run_tile(
             df.to_parquet(tmp, index=False)
         cloud_info = {"source": str(cloud.absolute()), "points": scan["points"], "non_finite": scan["non_finite"],
                       "min": scan["min"], "max": scan["max"], "fields": scan["fields"], "has_rgb": scan["has_rgb"],
-                      "voxel_origin": vox_origin.tolist(), "grid_origin": origin.tolist(), "nx": nx, "ny": ny,
-                      **asdict(opts), "crs": read_crs(cloud), "scale": read_scale(cloud)}  # fmt: skip
+                      "grid_origin": origin.tolist(), "nx": nx, "ny": ny,
+                      **opts.model_dump(), "crs": read_crs(cloud), "scale": read_scale(cloud)}  # fmt: skip
         atomic_write_json(run.dir / "cloud.json", cloud_info)
-        run.counts.update(points=scan["points"], dropped_non_finite=scan["non_finite"], tiles=len(rows),
-                          voxels=int(df["voxels"].sum()) if len(df) else 0)  # fmt: skip
-        n = scan["points"]
-        info(f"tile: {len(rows)} tiles, {n:,} points, {run.counts['voxels']:,} voxels")
+        run.counts.update(points=scan["points"], dropped_non_finite=scan["non_finite"], tiles=len(rows))
+        info(f"tile: {len(rows)} tiles, {scan['points']:,} points")
         outs = {"index": index, "cloud": run.dir / "cloud.json"}
         for r in rows:
             outs[f"tile:{r['tile_id']}"] = tiles_dir / f"{r['tile_id']}.npz"
         return outs
 
-    options = asdict(opts)
-    options.pop("chunk_points")
+    options = opts.model_dump(exclude={"chunk_points"})
     return run_stage(ws, STAGE, {"cloud": cloud}, options, body, CODE_VERSION, force=force, dry_run=dry_run)
 
 
@@ -354,3 +323,13 @@ def tile_cloud(arrays: dict[str, np.ndarray]) -> PointCloud:
     """The tile's points as a PointCloud (local coordinates against the tile's offset)."""
     fields = {k[6:]: v for k, v in arrays.items() if k.startswith("field_")}
     return PointCloud(arrays["xyz"], arrays["offset"], arrays.get("rgb"), fields)
+
+
+def run(ws: Workspace, options: TileOptions, *, source: Path | None = None, force: bool = False,
+        dry_run: bool = False, executor: Any = None) -> Plan:  # fmt: skip
+    """The stage contract (orchard_yield.stages): ``source`` is the cloud; without one, reconstruct's cloud."""
+    if source is None:
+        if dry_run and ws.manifest("reconstruct") is None:
+            return Plan(STAGE, True, "after reconstruct", "")
+        source = ws.output("reconstruct", "cloud_ply")
+    return run_tile(source, ws.root, options, force=force, dry_run=dry_run)

@@ -13,9 +13,9 @@ import pandas as pd
 
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError
-from orchard_yield.runtime.files import atomic_write_text
 from orchard_yield.io.hops import SPLITS, write_tile
 from orchard_yield.labels import APPLE
+from orchard_yield.runtime.files import atomic_write_text
 from orchard_yield.synth.scene import Scene, build_scene
 from orchard_yield.synth.sensors import SENSOR_NAMES, simulate
 

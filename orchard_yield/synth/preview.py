@@ -7,8 +7,8 @@ import os
 import numpy as np
 
 from orchard_yield.cloud import PointCloud
-from orchard_yield.runtime.files import atomic_path
 from orchard_yield.labels import CLASS_COLORS, CLASS_NAMES
+from orchard_yield.runtime.files import atomic_path
 
 
 def write_preview(path: str | os.PathLike, cloud: PointCloud, title: str = "", max_points: int = 150_000) -> None:

@@ -25,9 +25,9 @@ import numpy as np
 
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError, ProcessingError
-from orchard_yield.runtime.files import atomic_write_json, atomic_write_text
 from orchard_yield.io.hops import SENSORS, list_tiles, read_tile
 from orchard_yield.labels import CLASS_NAMES
+from orchard_yield.runtime.files import atomic_write_json, atomic_write_text
 from orchard_yield.training.metrics import EVAL_CLASSES, PanopticEvaluator, SplitMetrics, sensor_average
 
 # A predictor maps an unlabelled tile to per-point (semantic 0..5, instance id, tree id).
@@ -82,17 +82,11 @@ def _as_prediction(out, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def model_predictor(model_path: str | os.PathLike | None = None, device: str = "auto") -> tuple[Predictor, str]:
     """A predictor from saved weights (default: the model shipped with the package) and its name."""
-    if model_path is not None and not Path(model_path).is_file():
-        raise InputError(f"model file {model_path} does not exist", "pass --model PATH to a trained .pt file")
-    import torch
+    from orchard_yield.nn import resolve
+    from orchard_yield.nn.inference import load_model, predict_tile
 
-    from orchard_yield.nn.inference import default_model_path, load_model, predict_tile
-
-    path = Path(model_path) if model_path is not None else Path(default_model_path())
-    if not path.is_file():
-        raise InputError(f"the shipped model {path} is missing", "pass --model PATH to a trained .pt file")
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    path = resolve.model_path(model_path)
+    device = resolve.device(device)
     model, cfg, _ = load_model(path, device=device)
 
     def predict(cloud: PointCloud):
@@ -303,8 +297,8 @@ def cloud_truth(path: str | os.PathLike) -> CloudTruth:
     when present, else derived from the labels (trunk base = mean of a trunk's lowest 5 cm)."""
     import pandas as pd
 
-    from orchard_yield.labels import APPLE, TRUNK
     from orchard_yield.geometry.spherefit import fit_sphere
+    from orchard_yield.labels import APPLE, TRUNK
 
     path = Path(path)
     gt = read_tile(path)
@@ -354,8 +348,8 @@ def score_workspace(truth: CloudTruth, workspace: str | os.PathLike) -> dict[str
 
     from orchard_yield.io import read_cloud
     from orchard_yield.labels import APPLE
-    from orchard_yield.training.metrics import score_fruits, score_trees
     from orchard_yield.runtime.workspace import Workspace
+    from orchard_yield.training.metrics import score_fruits, score_trees
 
     ws = Workspace(workspace, create=False)
     lab = read_cloud(ws.output("segment", "labeled_ply"))
@@ -434,13 +428,15 @@ def evaluate_through_stages(
     predictor=None,
 ) -> StagedReport:
     """Run every cloud of a split through the stages into ``work_dir/<SENSOR>/<name>/`` and score it."""
-    from orchard_yield.training.metrics import FruitCounts, TreeCounts
+    from orchard_yield.nn.resolve import default_model_path
     from orchard_yield.runtime.progress import bar
-    from orchard_yield.stages.segment import default_model
+    from orchard_yield.training.metrics import FruitCounts, TreeCounts
 
     tiles = _first_per_sensor(list_tiles(data_root, split, sensors), max_tiles)
-    if model_path is not None and not Path(model_path).is_file():
-        raise InputError(f"model file {model_path} does not exist", "pass --model PATH to a trained .pt file")
+    if model_path is not None:
+        from orchard_yield.nn.resolve import model_path as checked_model
+
+        checked_model(model_path)
     work = Path(work_dir)
     if work.exists() and not work.is_dir():
         raise InputError(f"--work {work} is a file, not a folder")
@@ -471,7 +467,7 @@ def evaluate_through_stages(
         tt.add(a[0])
         ff.add(a[1])
         pp.merge(a[2])
-    name = str(model_path) if model_path else (getattr(predictor, "key", None) or str(default_model()))
+    name = str(model_path) if model_path else (getattr(predictor, "key", None) or str(default_model_path()))
     from orchard_yield.stages.tile import TileOptions
 
     return StagedReport(split=split, model=name, per_sensor=per_sensor,

@@ -24,13 +24,13 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from orchard_yield.training.augment import AugmentConfig, augment_tile
 from orchard_yield.cloud import PointCloud
 from orchard_yield.errors import InputError, ProcessingError
-from orchard_yield.runtime.files import atomic_path, atomic_write_text
 from orchard_yield.labels import NUM_CLASSES
-from orchard_yield.training.metrics import SplitMetrics
 from orchard_yield.nn.config import ModelConfig
+from orchard_yield.runtime.files import atomic_path, atomic_write_text
+from orchard_yield.training.augment import AugmentConfig, augment_tile
+from orchard_yield.training.metrics import SplitMetrics
 
 CHECKPOINT_VERSION = 1
 
@@ -171,8 +171,8 @@ def find_data(root: str | os.PathLike, cfg: TrainConfig) -> TrainData:
 
 def load_tile(path: Path, max_points: int | None, seed: int) -> PointCloud:
     """A training tile, subsampled (seeded by the file name) when it has more than ``max_points``."""
-    from orchard_yield.runtime.files import hash_bytes
     from orchard_yield.io.hops import read_tile
+    from orchard_yield.runtime.files import hash_bytes
 
     c = read_tile(path)
     if len(c) == 0:
@@ -253,11 +253,9 @@ class TrainResult:
 def _device(cfg: TrainConfig):
     import torch
 
-    if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
-        if not torch.cuda.is_available():
-            raise InputError("device: cuda was asked for but torch sees no CUDA device")
-        return torch.device("cuda")
-    return torch.device("cpu")
+    from orchard_yield.nn.resolve import device
+
+    return torch.device(device(cfg.device))
 
 
 def _seed_all(seed: int, deterministic: bool, device) -> None:
@@ -282,9 +280,10 @@ def _resumable(cfg: dict) -> dict:
 
 def init_from(model, cfg: TrainConfig) -> None:
     """Load the weights of ``cfg.init`` (a model file) into ``model``; the architectures must match."""
-    from orchard_yield.nn.inference import default_model_path, load_model
+    from orchard_yield.nn.inference import load_model
+    from orchard_yield.nn.resolve import model_path
 
-    path = default_model_path() if cfg.init == "default" else Path(cfg.init)
+    path = model_path(None if cfg.init == "default" else cfg.init)
     src, src_cfg, _ = load_model(path)
     keys = ("width", "skip_scheme", "stem_kernel", "init_dim", "planes", "in_channels", "num_classes")
     diff = [k for k in keys if getattr(src_cfg, k) != getattr(cfg.model, k)]
@@ -360,8 +359,8 @@ def recalibrate_batchnorm(model, model_cfg: ModelConfig, paths: list[Path], devi
 def validate(model, model_cfg: ModelConfig, val: list[tuple[str, Path]], device) -> SplitMetrics:
     """Validation metrics (counts pooled over all validation tiles) of the model in eval mode."""
     from orchard_yield.io.hops import read_tile
-    from orchard_yield.training.metrics import PanopticEvaluator
     from orchard_yield.nn.inference import predict_tile
+    from orchard_yield.training.metrics import PanopticEvaluator
 
     ev = PanopticEvaluator()
     for _, path in val:

@@ -85,8 +85,8 @@ def _prepare(model, cfg, tiles, device) -> list[_Tile]:
 
 def _inference_metrics(model, cfg, tiles: list, device: str) -> dict:
     from orchard_yield.io.hops import read_tile
-    from orchard_yield.training.metrics import PanopticEvaluator
     from orchard_yield.nn.inference import predict_tile
+    from orchard_yield.training.metrics import PanopticEvaluator
 
     ev = PanopticEvaluator()
     for _, p in tiles:  # (sensor, path)
@@ -154,10 +154,12 @@ def tune_model(
     """Choose tau, the instance and the tree offset scale on ``split`` and write the tuned model to
     ``out_path`` (the weights are unchanged; the sweep is recorded in the file's ``extra``)."""
     from orchard_yield.io.hops import list_tiles
-    from orchard_yield.nn.inference import default_model_path, load_model, save_model
+    from orchard_yield.nn import resolve
+    from orchard_yield.nn.inference import load_model, save_model
     from orchard_yield.runtime.progress import bar, info
 
-    src = Path(model_path) if model_path is not None else default_model_path()
+    src = resolve.model_path(model_path)
+    device = resolve.device(device)
     out = Path(out_path)
     if out.resolve() == src.resolve():
         raise InputError(f"--out {out} is the input model", "write the tuned model to a new file")
