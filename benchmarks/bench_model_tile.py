@@ -27,7 +27,8 @@ def main() -> None:
 
     import torch
 
-    from orchard_yield.nn.inference import default_model_path, load_model, predict_tile
+    from orchard_yield.nn.inference import load_model, predict_tile
+    from orchard_yield.nn.resolve import default_model_path
     from orchard_yield.synth import generate_tile
     from orchard_yield.training.metrics import PanopticEvaluator
 

@@ -250,7 +250,7 @@ def main() -> None:
     model_path = args.model
     tmp_model = None
     if any(p == "network" for _, p in runs) and model_path is None:
-        from orchard_yield.nn.inference import default_model_path
+        from orchard_yield.nn.resolve import default_model_path
 
         model_path = default_model_path()
         if not model_path.exists():

@@ -68,7 +68,7 @@ def _truth_workspace(ws: Path, cloud) -> Path:
                          **dict(zip(("tree_p", "tree_border_m", "tree_other"),
                                     ct.instance_tree.get(int(i), (0, np.nan, np.nan, 0))[1:]))})  # fmt: skip
         write_table(pd.DataFrame(recs), run.dir / "instances.parquet")
-        return {"labeled": run.dir / "labeled.ply", "instances": run.dir / "instances.parquet",
+        return {"labeled_ply": run.dir / "labeled.ply", "instances": run.dir / "instances.parquet",
                 "trees": run.dir / "trees.parquet", "rows": run.dir / "rows.parquet"}  # fmt: skip
 
     run_stage(Workspace(ws), "segment", {}, {"source": "ground truth"}, body, quiet=True)

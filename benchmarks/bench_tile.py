@@ -53,7 +53,7 @@ def main() -> None:
             c = read_cloud(src)
             t_read = time.perf_counter() - t0
             t0 = time.perf_counter()
-            run_tile(src, tmp / f"ws{n}", TileOptions.build(tile_size=args.tile_size, voxel_size=args.voxel))
+            run_tile(src, tmp / f"ws{n}", TileOptions.build(tile_size=args.tile_size))
             t_tile = time.perf_counter() - t0
             t0 = time.perf_counter()
             v = voxelize(c.xyz, args.voxel)

@@ -33,6 +33,7 @@ def describe_error(exc: ValidationError, prefix: str = "--") -> tuple[str, str]:
     e = exc.errors()[0]
     key = ".".join(str(k) for k in e.get("loc", ()))
     what = "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")
+    what = what[:1].lower() + what[1:]
     if e["type"] != "extra_forbidden" and "input" in e and not isinstance(e["input"], dict):
         what = f"{what} (got {e['input']!r})"
     return (f"{prefix}{key.replace('_', '-')}" if prefix == "--" else key), what
@@ -425,9 +426,15 @@ def _read_yaml(path: Path, what: str) -> tuple[dict[str, Any], Any]:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise InputError(f"{what} {path} is not UTF-8 text") from None
+    class _Loader(yaml.SafeLoader):
+        """SafeLoader that leaves dates as text: a bad date is then reported as one, not a crash."""
+
+    _Loader.yaml_implicit_resolvers = {
+        k: [r for r in v if r[0] != "tag:yaml.org,2002:timestamp"] for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()
+    }
     try:
         node = yaml.compose(text)
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_Loader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark else ""

@@ -26,15 +26,10 @@ def _texture(p: np.ndarray, seed: int) -> np.ndarray:
 
 
 def _look_at(centre: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """World-to-camera rotation (COLMAP: x right, y down, z forward)."""
-    z = target - centre
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    if np.linalg.norm(x) < 1e-6:
-        x = np.cross(z, [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return np.stack([x, y, z])
+    """World-to-camera rotation (COLMAP: x right, y down, z forward): synth's camera helper."""
+    from orchard_yield.synth.images import look_at
+
+    return look_at(centre, target, "", up).R
 
 
 def _scene(rng: np.random.Generator):

@@ -130,7 +130,7 @@ def write_segment(ws_root: Path, xyz_local: np.ndarray, fields: dict, offset=OFF
                                     ct.instance_tree.get(int(i), (0, np.nan, np.nan, 0))[1:]))})  # fmt: skip
         pq = run.dir / "instances.parquet"
         write_table(pd.DataFrame(recs), pq)
-        return {"labeled": ply, "instances": pq, "trees": run.dir / "trees.parquet", "rows": run.dir / "rows.parquet"}
+        return {"labeled_ply": ply, "instances": pq, "trees": run.dir / "trees.parquet", "rows": run.dir / "rows.parquet"}
 
     run_stage(ws, "segment", {}, {"source": "ground truth"}, body, quiet=True)
     return ws_root

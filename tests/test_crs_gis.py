@@ -43,8 +43,8 @@ def counted(tmp_path_factory):
         path = d / ("scan.laz" if name != "not_metric" else "cloud.ply")
         write_cloud(path, PointCloud(scene.xyz + UTM, np.zeros(3), scene.rgb), crs=crs, scale=scale)
         ws = d / "ws"
-        run_segment(ws, SegmentOptions(), cloud=path, tile_options=TileOptions(tile_size=2.0, overlap=0.5,
-                    voxel_size=0.02), predictor=OraclePredictor())  # fmt: skip
+        run_segment(ws, SegmentOptions(), cloud=path, tile_options=TileOptions(tile_size=2.0, overlap=0.5),
+                    predictor=OraclePredictor())  # fmt: skip
         run_count(ws)
         out[name] = ws
     return out

@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from orchard_yield.labels import NUM_CLASSES, VOID
-from orchard_yield.nn.inference import default_model_path, load_model, predict_tile
+from orchard_yield.nn.inference import load_model, predict_tile
 from orchard_yield.nn.model import count_parameters
+from orchard_yield.nn.resolve import default_model_path
 
 # The documented configuration (docs/model-card.md, configs/train/default_cpu.yaml).
 DOCUMENTED = {"width": 0.25, "skip_scheme": "D", "stem_kernel": 3, "voxel_size": 0.02, "var_tree": 0.02,

@@ -9,9 +9,10 @@ import torch
 from orchard_yield.errors import InputError
 from orchard_yield.labels import APPLE, CANOPY, GROUND, TRUNK
 from orchard_yield.nn.config import ModelConfig, load_model_config
-from orchard_yield.nn.inference import default_model_path, load_model, predict_tile, save_model
+from orchard_yield.nn.inference import load_model, predict_tile, save_model
 from orchard_yield.nn.model import HAPT3D, count_parameters
 from orchard_yield.nn.preprocess import majority_vote, prepare_tile
+from orchard_yield.nn.resolve import default_model_path
 
 TINY = dict(width=0.125, stem_kernel=3, voxel_size=0.05)
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]

@@ -28,7 +28,7 @@ def setup(tmp_path_factory):
         cloud, _ = generate_tile(seed=11 + k, sensor="TLS", n_points=25_000)
         write_cloud(d / f"block{k}.ply", cloud)
     (d / "p.yaml").write_text(
-        "name: test\nstages:\n  tile: {tile_size: 4.0, overlap: 1.0, voxel_size: 0.04}\n"
+        "name: test\nstages:\n  tile: {tile_size: 4.0, overlap: 1.0}\n"
         f"  segment: {{model: {d / 'tiny.pt'}}}\n  count: {{density: 0.808}}\n"
     )
     return d
@@ -100,7 +100,8 @@ def test_end_with_and_option_change_dry_run(setup, tmp_path):
         ("name: x\nstages:\n  tile:\n    tile_size: 8\n    voxel: 3\n", "line 5: 'stages.tile.voxel': unknown key"),
         ("name: x\nstagez:\n  tile: {}\n", "line 2: 'stagez': unknown key"),
         ("name: x\nstages:\n  segment:\n    workers: many\n", "line 4: 'stages.segment.workers'"),
-        ("name: x\nstages:\n  tile: {voxel_size: -1}\n", "--voxel-size must be a positive"),
+        ("name: x\nstages:\n  tile: {tile_size: -1}\n", "--tile-size must be a positive"),
+        ("name: x\nstages:\n  tile: {voxel_size: 0.02}\n", "'stages.tile.voxel_size': unknown key"),
         ("name: [unclosed\n", "not valid YAML"),
     ],
 )

@@ -99,16 +99,12 @@ def test_report_batch_yaml_rows_and_dates(blocks, tmp_path):
     y.write_text(f"""
 title: "Test farm 2026"
 out: rep_batch
-blocks:
-  - block: North
-    rows: [2]
-    dates:
-      - {{date: 2026-07-15, workspace: {blocks["a1"].name}}}
-      - {{date: 2026-08-20, workspace: {blocks["a2"].name}}}
+units:
+  - {{block: North, rows: [2], date: 2026-07-15, workspace: {blocks["a1"].name}}}
+  - {{block: North, rows: [2], date: 2026-08-20, workspace: {blocks["a2"].name}}}
   - block: South
-    dates:
-      - date: 2026-08-21
-        workspace: {blocks["b"]}
+    date: 2026-08-21
+    workspace: {blocks["b"]}
 """)
     r = run_cli("report", "--batch", y)
     assert r.returncode == 0, r.stderr
@@ -165,19 +161,18 @@ def test_report_bad_input_one_line(blocks, tmp_path):
         (["report", blocks["a1"], blocks["b"]], "--out"),
     ]
     bad = tmp_path / "bad.yaml"
-    for text, msg in [("blocks: [a, b\n", "not valid YAML"), ("title: x\n", "'blocks:'"),
-                      ("blocks:\n  - block: A\n    dates:\n      - {date: 2026-13-45, workspace: x}\n", "not a date"),
-                      ("blocks:\n  - block: 'A/B'\n    dates: [{date: 2026-01-01, workspace: x}]\n", "block name"),
-                      ("blocks:\n  - block: A\n    rows: [0]\n    dates: [{date: 2026-01-01, workspace: x}]\n", "rows")]:  # fmt: skip
+    for text, msg in [("units: [a, b\n", "not valid YAML"), ("title: x\n", "'units': field required"),
+                      ("units:\n  - {block: A, date: 2026-13-45, workspace: x}\n", "line 2: 'units.0.date': date"),
+                      ("units:\n  - {block: 'A/B', date: 2026-01-01, workspace: x}\n", "block name"),
+                      ("units:\n  - {block: A, rows: [0], date: 2026-01-01, workspace: x}\n", "rows must be")]:  # fmt: skip
         p = tmp_path / f"b{len(cases)}.yaml"
         p.write_text(text)
         cases.append((["report", "--batch", p, "--out", tmp_path / "o"], msg))
     dup = tmp_path / "dup.yaml"
-    dup.write_text(f"blocks:\n  - block: A\n    dates:\n      - {{date: 2026-01-01, workspace: {blocks['a1']}}}\n"
-                   f"      - {{date: 2026-01-01, workspace: {blocks['b']}}}\n")  # fmt: skip
+    dup.write_text(f"units:\n  - {{block: A, date: 2026-01-01, workspace: {blocks['a1']}}}\n"
+                   f"  - {{block: A, date: 2026-01-01, workspace: {blocks['b']}}}\n")  # fmt: skip
     cases.append((["report", "--batch", dup, "--out", tmp_path / "o"], "listed twice"))
-    bad.write_text("blocks:\n  - block: A\n    rows: [7]\n    dates:\n"
-                   f"      - {{date: 2026-01-01, workspace: {blocks['a1']}}}\n")  # fmt: skip
+    bad.write_text(f"units:\n  - {{block: A, rows: [7], date: 2026-01-01, workspace: {blocks['a1']}}}\n")
     cases.append((["report", "--batch", bad, "--out", tmp_path / "o"], "no row(s) [7]"))
     for args, msg in cases:
         r = run_cli(*args)

@@ -25,7 +25,7 @@ from orchard_yield.stages.tile import TileOptions
 
 HAS_NN = importlib.util.find_spec("orchard_yield.nn.inference") is not None
 OUTPUTS = ("labeled.ply", "labeled.laz", "instances.parquet", "preview_semantic.ply", "preview_instances.ply")
-TILES = TileOptions(tile_size=2.0, overlap=0.5, voxel_size=0.02)
+TILES = TileOptions(tile_size=2.0, overlap=0.5)
 
 
 def scene_file(tmp: Path) -> tuple[Path, PointCloud]:

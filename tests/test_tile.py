@@ -48,13 +48,9 @@ def test_every_point_in_one_core_and_overlap_shared(tmp_path, cloud_file):
         pi = t["point_index"]
         core_hits[pi[t["border_distance"] >= 0]] += 1
         all_hits[pi] += 1
-        assert t["xyz"].dtype == np.float64 and t["voxel_inverse"].shape == pi.shape
-        # every point maps to a voxel that contains it
-        vs = 0.05
-        origin = np.array(json.loads((ws / "tile" / "cloud.json").read_text())["voxel_origin"])
-        ijk = np.floor((t["xyz"] + t["offset"] - origin) / vs).astype(np.int64)
-        assert np.array_equal(ijk, t["voxel_coords"][t["voxel_inverse"]])
-        assert t["voxel_counts"].sum() == len(pi)
+        assert t["xyz"].dtype == np.float64 and t["border_distance"].shape == pi.shape
+        # the tile keeps every point (the network voxelizes at its model's voxel size): no voxel arrays
+        assert not any(k.startswith("voxel") for k in t)
         assert "field_semantic" in t and "field_instance" in t
     assert np.all(core_hits == 1)
     assert all_hits.max() <= 4 and (all_hits > 1).mean() > 0.1
@@ -92,7 +88,7 @@ def test_rerun_is_skipped_and_option_change_reruns(tmp_path, cloud_file):
 
 def test_sigkill_then_rerun_gives_identical_bytes(tmp_path, cloud_file):
     ref = tmp_path / "ref"
-    args = ["--tile-size", "4", "--voxel-size", "0.03", "--chunk-points", "5000"]
+    args = ["--tile-size", "4", "--chunk-points", "5000"]
     assert run_cli("tile", cloud_file, "-w", ref, *args).returncode == 0
     expected = _outputs(ref)
     rng = np.random.default_rng(7)
@@ -132,8 +128,10 @@ def test_lock_blocks_a_second_run_and_stale_lock_is_taken_over(tmp_path, cloud_f
 @pytest.mark.parametrize(
     "opts, needle",
     [
-        ({"voxel_size": 0.0}, "--voxel-size must be a positive"),
-        ({"voxel_size": -1.0}, "--voxel-size must be a positive"),
+        ({"tile_size": 0.0}, "--tile-size must be a positive"),
+        ({"tile_size": -1.0}, "--tile-size must be a positive"),
+        ({"voxel_size": 0.02}, "--voxel-size: unknown key"),
+        ({"tile_size": "wide"}, "--tile-size: input should be a valid number"),
         ({"overlap": 40.0}, "--overlap must be"),
         ({"tile_size": float("nan")}, "--tile-size must be a positive"),
     ],
@@ -163,8 +161,8 @@ def test_bad_clouds_exit_2_and_leave_workspace_intact(tmp_path, cloud_file):
         assert needle in r.stderr and "Traceback" not in r.stderr, (name, r.stderr)
         assert len(r.stderr.strip().splitlines()) <= 3
     assert _outputs(ws) == before
-    r = run_cli("tile", cloud_file, "-w", ws, "--voxel-size", "0")
-    assert r.returncode == 2 and "--voxel-size" in r.stderr
+    r = run_cli("tile", cloud_file, "-w", ws, "--tile-size", "0")
+    assert r.returncode == 2 and "--tile-size" in r.stderr
 
 
 def test_some_nan_points_are_dropped_and_counted(tmp_path):

@@ -55,6 +55,8 @@ def look_at(center: np.ndarray, target: np.ndarray, name: str, up: tuple = (0.0,
     f = np.asarray(target, float) - center
     f /= np.linalg.norm(f)
     r = np.cross(f, up)
+    if np.linalg.norm(r) < 1e-6:  # looking along `up`: any right vector will do
+        r = np.cross(f, [0.0, 1.0, 0.0])
     r /= np.linalg.norm(r)
     d = np.cross(f, r)
     return View(name, np.stack([r, d, f]), np.asarray(center, float))

@@ -472,7 +472,7 @@ def evaluate_through_stages(
 
     return StagedReport(split=split, model=name, per_sensor=per_sensor,
                         overall=_summarise(tt, ff, pp, len(tiles)), clouds=clouds,
-                        options={"tile": vars(TileOptions()).copy(), "observable_min_points": _observable_min()},
+                        options={"tile": TileOptions().model_dump(), "observable_min_points": _observable_min()},
                         seconds=round(time.perf_counter() - t0, 2))  # fmt: skip
 
 
