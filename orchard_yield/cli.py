@@ -30,7 +30,7 @@ DryRun = Annotated[bool, typer.Option("--dry-run", help="Print what would run an
 
 def _h(model: str, name: str, text: str | None = None) -> str:
     """Help text of an option with its default, both from orchard_yield.config (the one place of defaults)."""
-    from . import config
+    from orchard_yield import config
 
     f = getattr(config, model).model_fields[name]
     text = text or (f.description or name)
@@ -46,7 +46,7 @@ def _fail(message: str, code: int) -> None:
 
 def run_cli(fn, *args, **kwargs):
     """Call a library function and turn our errors into one line and an exit code."""
-    from .errors import OrchardError
+    from orchard_yield.errors import OrchardError
 
     try:
         return fn(*args, **kwargs)
@@ -88,7 +88,7 @@ def _main(
 @app.command()
 def version() -> None:
     """Print the version."""
-    from . import __version__
+    from orchard_yield import __version__
 
     typer.echo(__version__)
 
@@ -105,8 +105,8 @@ def tile(
     dry_run: DryRun = False,
 ) -> None:
     """Split a big cloud into overlapping tiles (the network voxelizes them at its model's voxel size)."""
-    from .config import TileOptions
-    from .stages.tile import run_tile
+    from orchard_yield.config import TileOptions
+    from orchard_yield.stages.tile import run_tile
 
     opts = run_cli(TileOptions.build, tile_size=tile_size, overlap=overlap, chunk_points=chunk_points)
     run_cli(run_tile, cloud, workspace, opts, force=force, dry_run=dry_run)
@@ -140,7 +140,7 @@ def synth(
     preview: Annotated[bool, typer.Option("--preview", help="Write a PNG top/side view per tile.")] = False,
 ) -> None:
     """Generate labeled synthetic orchards in the HOPS layout (plus *.trees.csv ground truth)."""
-    from .synth.generate import generate
+    from orchard_yield.synth.generate import generate
 
     if ranges is not None and not random:
         _fail("--ranges needs --random", 2)
@@ -172,7 +172,7 @@ def train(
     ] = None,
 ) -> None:
     """Train a HAPT3D model on a HOPS-layout data root."""
-    from .training.train import run_train
+    from orchard_yield.training.train import run_train
 
     if skip is not None and skip.upper() not in ("A", "B", "C", "D"):
         _fail(f"--skip must be A, B, C or D (got '{skip}')", 2)
@@ -202,7 +202,7 @@ def evaluate(
         "--work", help="Workspaces of --through-stages (default OUT/stages, else a temporary folder).")] = None,
 ) -> None:
     """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split; --through-stages: per tree and per fruit."""
-    from .training.evaluate import run_evaluate, run_evaluate_stages
+    from orchard_yield.training.evaluate import run_evaluate, run_evaluate_stages
 
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
@@ -240,7 +240,7 @@ def tune(
     ] = 0,
 ) -> None:
     """Calibrate a trained model on labelled tiles: class prior correction and offset scales (no retraining)."""
-    from .training.tune import SCALES, TAUS, tune_model
+    from orchard_yield.training.tune import SCALES, TAUS, tune_model
 
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
@@ -274,8 +274,8 @@ def segment(
 ) -> None:
     """Hierarchical panoptic segmentation of the workspace's tiles, stitched into one cloud; trees
     delineated along the orchard's rows (or fixed by --tree-map)."""
-    from .config import SegmentOptions
-    from .stages.segment import run_segment
+    from orchard_yield.config import SegmentOptions
+    from orchard_yield.stages.segment import run_segment
 
     opts = run_cli(SegmentOptions.build, model=str(model) if model else None, workers=workers, threads=threads,
                    device=device, tree_spacing=tree_spacing, row_spacing=row_spacing,
@@ -304,8 +304,8 @@ def count(
     dry_run: DryRun = False,
 ) -> None:
     """Fruits per tree, sizes and estimated yield."""
-    from .config import CountOptions
-    from .stages.count import run_count
+    from orchard_yield.config import CountOptions
+    from orchard_yield.stages.count import run_count
 
     opts = run_cli(
         CountOptions.build, per_tree=per_tree, density=density,
@@ -327,8 +327,8 @@ def report(
     force: Force = False,
 ) -> None:
     """Batch reports (Parquet dataset, CSV, HTML) for many blocks, rows and dates."""
-    from .config import ReportOptions
-    from .stages.report import run_report
+    from orchard_yield.config import ReportOptions
+    from orchard_yield.stages.report import run_report
 
     opts = run_cli(ReportOptions.build, title=title, force=force)
     run_cli(run_report, workspaces or None, out, opts, batch=batch)
@@ -361,8 +361,8 @@ def reconstruct(
     dry_run: DryRun = False,
 ) -> None:
     """Images to a metric, coloured point cloud with pycolmap Structure-from-Motion."""
-    from .config import ReconstructOptions
-    from .stages.reconstruct import parse_camera_params, run_reconstruct
+    from orchard_yield.config import ReconstructOptions
+    from orchard_yield.stages.reconstruct import parse_camera_params, run_reconstruct
 
     params = run_cli(parse_camera_params, camera_params)
     opts = run_cli(ReconstructOptions.from_config, config, sensor=sensor, camera_params=params,
@@ -388,9 +388,9 @@ def run(
     dry_run: DryRun = False,
 ) -> None:
     """The whole flow: reconstruct (images) or a cloud, then tile, segment, count and report."""
-    from .config import load_pipeline
-    from .pipeline import run_batch, run_pipeline
-    from .runtime.progress import info
+    from orchard_yield.config import load_pipeline
+    from orchard_yield.pipeline import run_batch, run_pipeline
+    from orchard_yield.runtime.progress import info
 
     if batch is not None:
         if input is not None or workspace is not None:
@@ -413,7 +413,7 @@ def run(
 @app.command()
 def defaults() -> None:
     """Print every stage's options at their defaults, as a pipeline file (edit a copy, pass --pipeline)."""
-    from .config import defaults_yaml
+    from orchard_yield.config import defaults_yaml
 
     typer.echo(defaults_yaml(), nl=False)
 

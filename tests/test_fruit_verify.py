@@ -9,15 +9,10 @@ import pandas as pd
 import pytest
 from test_count import make_scene, write_segment
 
+from orchard_yield.config import DEFAULT_MIN_P
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE
-from orchard_yield.orchard.fruit_verify import (
-    DEFAULT_MIN_P,
-    FEATURES,
-    Verifier,
-    candidates_from_arrays,
-    reliability,
-    verifier_scores,
-)
+from orchard_yield.orchard.fruit_verify import FEATURES, Verifier, candidates_from_arrays
+from orchard_yield.training.fruit_verifier import reliability, verifier_scores
 
 
 def _scene(seed=0):
