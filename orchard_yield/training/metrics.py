@@ -468,6 +468,48 @@ def score_fruits(
     n = len(tf)
     if ts.shape != (n,) or pf.shape != (n,) or (pred_semantic is not None and np.shape(pred_semantic) != (n,)):
         raise InputError("fruit label arrays differ in length")
+    o = _fruit_overlaps(tf, pf, min_points)
+    out = FruitCounts(n_pred=int(o.npred - o.p_ignored.sum()), n_true=int(o.observable.sum()),
+                      tp_iou=int(o.t_hit.sum()), ignored_pred=int(o.p_ignored.sum()))  # fmt: skip
+    _false_causes(o, ts, out)
+    _missed_causes(o, pred_semantic, candidate_fruit, few_points, out)
+    if true_centres is not None and pred_centres is not None:
+        tc = np.asarray(true_centres, dtype=np.float64).reshape(-1, 3)
+        pcen = np.asarray(pred_centres, dtype=np.float64).reshape(-1, 3)
+        if len(tc) != o.nt or len(pcen) != o.npred:
+            raise InputError(f"centre arrays have {len(tc)} / {len(pcen)} rows for {o.nt} true / {o.npred} "
+                             "predicted fruits")  # fmt: skip
+        rad = np.asarray(true_radii, dtype=np.float64).reshape(-1)
+        keep_p = np.flatnonzero(~o.p_ignored)
+        obs = np.flatnonzero(o.observable)
+        i, _ = match_by_distance(pcen[keep_p], tc[obs], rad[obs])
+        out.tp_centre = len(i)
+    return out
+
+
+@dataclass
+class _Overlaps:
+    """True × predicted fruit overlaps of one cloud (dense indices; ``g``/``p``/``inter`` per touching pair)."""
+
+    t_inv: np.ndarray
+    p_inv: np.ndarray
+    nt: int
+    npred: int
+    t_area: np.ndarray
+    p_area: np.ndarray
+    g: np.ndarray
+    p: np.ndarray
+    inter: np.ndarray
+    observable: np.ndarray
+    t_hit: np.ndarray
+    p_hit: np.ndarray
+    p_ignored: np.ndarray
+    cover: np.ndarray  # pair covers >= OVERLAP_SHARE of its true fruit
+    n_true_covered: np.ndarray  # true fruits each prediction covers
+    n_pred_covering: np.ndarray  # predictions covering each true fruit
+
+
+def _fruit_overlaps(tf: np.ndarray, pf: np.ndarray, min_points: int) -> _Overlaps:
     t_ids, t_inv = _dense(tf)
     p_ids, p_inv = _dense(pf)
     nt, npred = len(t_ids), len(p_ids)
@@ -488,75 +530,68 @@ def score_fruits(
         else:
             p_ignored[b] = True
     cover = inter >= OVERLAP_SHARE * t_area[g]
-    n_true_covered = np.bincount(p[cover], minlength=npred)  # true fruits each prediction covers
-    n_pred_covering = np.bincount(g[cover], minlength=nt)  # predictions covering each true fruit
-    out = FruitCounts(n_pred=int(npred - p_ignored.sum()), n_true=int(observable.sum()), tp_iou=int(t_hit.sum()),
-                      ignored_pred=int(p_ignored.sum()))  # fmt: skip
+    return _Overlaps(t_inv, p_inv, nt, npred, t_area, p_area, g, p, inter, observable, t_hit, p_hit, p_ignored,
+                     cover, np.bincount(p[cover], minlength=npred), np.bincount(g[cover], minlength=nt))  # fmt: skip
 
-    # majority true class of each prediction
-    p_cls = np.zeros(npred, np.int64)
-    if npred:
-        sel = p_inv >= 0
-        cm = np.bincount(p_inv[sel] * NUM_CLASSES + np.clip(ts[sel], 0, NUM_CLASSES - 1),
-                         minlength=npred * NUM_CLASSES).reshape(npred, NUM_CLASSES)  # fmt: skip
+
+def _false_causes(o: _Overlaps, ts: np.ndarray, out: FruitCounts) -> None:
+    """Why each unmatched prediction is false: merged, split, the true class it mostly covers, or partial."""
+    p_cls = np.zeros(o.npred, np.int64)
+    if o.npred:
+        sel = o.p_inv >= 0
+        cm = np.bincount(o.p_inv[sel] * NUM_CLASSES + np.clip(ts[sel], 0, NUM_CLASSES - 1),
+                         minlength=o.npred * NUM_CLASSES).reshape(o.npred, NUM_CLASSES)  # fmt: skip
         p_cls = cm.argmax(axis=1)
-        p_apple_frac = cm[:, APPLE_CLASS] / np.maximum(p_area, 1)
-    main_true = np.full(npred, -1, np.int64)  # the true fruit sharing most points with each prediction
-    best = np.zeros(npred, np.int64)
-    for a, b, c in zip(g, p, inter):
+        p_apple_frac = cm[:, APPLE_CLASS] / np.maximum(o.p_area, 1)
+    main_true = np.full(o.npred, -1, np.int64)  # the true fruit sharing most points with each prediction
+    best = np.zeros(o.npred, np.int64)
+    for a, b, c in zip(o.g, o.p, o.inter):
         if c > best[b]:
             best[b], main_true[b] = c, a
-    for b in np.flatnonzero(~p_hit & ~p_ignored):
-        if n_true_covered[b] >= 2:
+    for b in np.flatnonzero(~o.p_hit & ~o.p_ignored):
+        if o.n_true_covered[b] >= 2:
             cause = "merged"
         elif p_apple_frac[b] <= 0.5:
             cause = CLASS_NAMES[int(p_cls[b])] if int(p_cls[b]) != APPLE_CLASS else "partial"
-        elif main_true[b] >= 0 and n_pred_covering[main_true[b]] >= 2:
+        elif main_true[b] >= 0 and o.n_pred_covering[main_true[b]] >= 2:
             cause = "split"
         else:
             cause = "partial"
         out.false_by_cause[cause] = out.false_by_cause.get(cause, 0) + 1
-    merged_true = np.zeros(nt, bool)
-    for a, b in zip(g[cover], p[cover]):
-        if n_true_covered[b] >= 2 and not p_hit[b]:
+
+
+def _missed_causes(o: _Overlaps, pred_semantic, candidate_fruit, few_points: int, out: FruitCounts) -> None:
+    """Why each unmatched observable true fruit was missed (see score_fruits)."""
+    merged_true = np.zeros(o.nt, bool)
+    for a, b in zip(o.g[o.cover], o.p[o.cover]):
+        if o.n_true_covered[b] >= 2 and not o.p_hit[b]:
             merged_true[a] = True
     ps = None if pred_semantic is None else np.asarray(pred_semantic, dtype=np.int64)
-    covered_any = np.bincount(g, weights=inter, minlength=nt)
-    cand_cover = np.zeros(nt)
+    covered_any = np.bincount(o.g, weights=o.inter, minlength=o.nt)
+    cand_cover = np.zeros(o.nt)
     if candidate_fruit is not None:  # points of each true fruit in a not-counted candidate instance
         cf = np.asarray(candidate_fruit, dtype=np.int64)
-        nc = (t_inv >= 0) & (cf > 0) & (p_inv < 0)
+        nc = (o.t_inv >= 0) & (cf > 0) & (o.p_inv < 0)
         if nc.any():
-            ti, ci = t_inv[nc], cf[nc]
+            ti, ci = o.t_inv[nc], cf[nc]
             key_c, cnt_c = np.unique(ti * (int(ci.max()) + 1) + ci, return_counts=True)
             np.maximum.at(cand_cover, key_c // (int(ci.max()) + 1), cnt_c)
-    for a in np.flatnonzero(observable & ~t_hit):
+    for a in np.flatnonzero(o.observable & ~o.t_hit):
+        share = OVERLAP_SHARE * o.t_area[a]
         if merged_true[a]:
             cause = "merged"
-        elif n_pred_covering[a] >= 2:
+        elif o.n_pred_covering[a] >= 2:
             cause = "split"
-        elif ps is not None and np.mean(ps[t_inv == a] == APPLE_CLASS) < 0.5:
+        elif ps is not None and np.mean(ps[o.t_inv == a] == APPLE_CLASS) < 0.5:
             cause = "not_apple"
-        elif covered_any[a] < OVERLAP_SHARE * t_area[a] and cand_cover[a] >= OVERLAP_SHARE * t_area[a]:
+        elif covered_any[a] < share and cand_cover[a] >= share:
             cause = "not_counted"
-        elif covered_any[a] < OVERLAP_SHARE * t_area[a]:
+        elif covered_any[a] < share:
             cause = "no_instance"
         else:
             cause = "partial"
         out.missed_by_cause[cause] = out.missed_by_cause.get(cause, 0) + 1
-        out.missed_few_points += int(t_area[a] < few_points)
-
-    if true_centres is not None and pred_centres is not None:
-        tc = np.asarray(true_centres, dtype=np.float64).reshape(-1, 3)
-        pcen = np.asarray(pred_centres, dtype=np.float64).reshape(-1, 3)
-        if len(tc) != nt or len(pcen) != npred:
-            raise InputError(f"centre arrays have {len(tc)} / {len(pcen)} rows for {nt} true / {npred} predicted fruits")
-        rad = np.asarray(true_radii, dtype=np.float64).reshape(-1)
-        keep_p = np.flatnonzero(~p_ignored)
-        obs = np.flatnonzero(observable)
-        i, _ = match_by_distance(pcen[keep_p], tc[obs], rad[obs])
-        out.tp_centre = len(i)
-    return out
+        out.missed_few_points += int(o.t_area[a] < few_points)
 
 
 def matched_predictions(true_fruit: np.ndarray, pred_fruit: np.ndarray, min_points: int = 5) -> dict[int, bool]:
