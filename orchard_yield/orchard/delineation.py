@@ -662,16 +662,8 @@ def _instance_groups(inst: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     return u, np.split(order, start[1:])
 
 
-def delineate_cloud(
-    semantic, instance, xyz, n: int, chunk: int = 2_000_000, tree_spacing: float | None = None,
-    row_spacing: float | None = None, tree_map: tuple[np.ndarray, np.ndarray] | None = None,
-    learnt_tree=None, vote_below: float = 0.8,
-) -> CloudTrees:  # fmt: skip
-    """Delineate the trees of a stitched labeled cloud (per-point arrays or memmaps of ``n``).
-
-    ``tree_map`` is (absolute XY, IDs) from :func:`read_tree_map`. ``learnt_tree`` (per point, the
-    network's stitched tree clusters) votes for fruit near a cell border (:func:`vote`). Reads the
-    arrays in chunks: memory is the fruit and trunk points plus one canopy voxel per 10 cm."""
+def _tree_matter(semantic, instance, xyz, n: int, chunk: int):
+    """(frame, rows of fruit and trunk instance points, canopy voxel tops per chunk), read in chunks."""
     from orchard_yield.labels import APPLE, CANOPY, TRUNK
 
     sel_idx, vox = [], []
@@ -689,7 +681,40 @@ def delineate_cloud(
         if cm.any():
             vox.append(_voxel_top(np.floor((x[cm, :2] - frame) / VEG_VOXEL).astype(np.int64), x[cm, 2]))
     frame = np.zeros(2) if frame is None else frame
-    idx = np.concatenate(sel_idx) if sel_idx else np.zeros(0, np.int64)
+    return frame, (np.concatenate(sel_idx) if sel_idx else np.zeros(0, np.int64)), vox
+
+
+def _vegetation(vox: list, apple_xy: np.ndarray):
+    """(xy, weight, top) of the tree matter: canopy voxels and every fruit (a canopy voxel's worth each)."""
+    if vox:
+        ij = np.concatenate([v[0] for v in vox])
+        u, inv = np.unique(ij, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        veg_w = np.bincount(inv, weights=np.concatenate([v[1] for v in vox]), minlength=len(u))
+        veg_top = np.full(len(u), -np.inf)
+        np.maximum.at(veg_top, inv, np.concatenate([v[2] for v in vox]))
+        veg_xy = (u + 0.5) * VEG_VOXEL
+    else:
+        veg_xy, veg_w, veg_top = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+    veg_xy = np.r_[veg_xy, apple_xy]
+    veg_w = np.r_[veg_w, np.full(len(apple_xy), float(np.median(veg_w)) if len(veg_w) else 1.0)]
+    veg_top = np.r_[veg_top, np.full(len(apple_xy), -np.inf)]
+    return veg_xy, veg_w, veg_top
+
+
+def delineate_cloud(
+    semantic, instance, xyz, n: int, chunk: int = 2_000_000, tree_spacing: float | None = None,
+    row_spacing: float | None = None, tree_map: tuple[np.ndarray, np.ndarray] | None = None,
+    learnt_tree=None, vote_below: float = 0.8,
+) -> CloudTrees:  # fmt: skip
+    """Delineate the trees of a stitched labeled cloud (per-point arrays or memmaps of ``n``).
+
+    ``tree_map`` is (absolute XY, IDs) from :func:`read_tree_map`. ``learnt_tree`` (per point, the
+    network's stitched tree clusters) votes for fruit near a cell border (:func:`vote`). Reads the
+    arrays in chunks: memory is the fruit and trunk points plus one canopy voxel per 10 cm."""
+    from orchard_yield.labels import APPLE, TRUNK
+
+    frame, idx, vox = _tree_matter(semantic, instance, xyz, n, chunk)
     p_xyz = np.asarray(xyz[idx]) if len(idx) else np.zeros((0, 3))
     p_sem = np.asarray(semantic[idx]) if len(idx) else np.zeros(0, np.int32)
     p_inst = np.asarray(instance[idx]).astype(np.int64) if len(idx) else np.zeros(0, np.int64)
@@ -714,20 +739,7 @@ def delineate_cloud(
                 apple_learnt.append(int(np.bincount(lt).argmax()) if len(lt) else 0)
     trunk_xy = np.array(trunk_xy).reshape(-1, 2)
     apple_xy = np.array(apple_xy).reshape(-1, 2)
-    if vox:
-        ij = np.concatenate([v[0] for v in vox])
-        u, inv = np.unique(ij, axis=0, return_inverse=True)
-        inv = inv.reshape(-1)
-        veg_w = np.bincount(inv, weights=np.concatenate([v[1] for v in vox]), minlength=len(u))
-        veg_top = np.full(len(u), -np.inf)
-        np.maximum.at(veg_top, inv, np.concatenate([v[2] for v in vox]))
-        veg_xy = (u + 0.5) * VEG_VOXEL
-    else:
-        veg_xy, veg_w, veg_top = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
-    # fruit is tree matter too (a canopy voxel's worth each)
-    veg_xy = np.r_[veg_xy, apple_xy]
-    veg_w = np.r_[veg_w, np.full(len(apple_xy), float(np.median(veg_w)) if len(veg_w) else 1.0)]
-    veg_top = np.r_[veg_top, np.full(len(apple_xy), -np.inf)]
+    veg_xy, veg_w, veg_top = _vegetation(vox, apple_xy)
     if tree_map is not None:
         d = delineate_from_map(tree_map[0] - frame, tree_map[1], veg_xy, row_spacing)
     else:

@@ -47,6 +47,8 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, d: Drawer, tree: Tree, for
           inst_next: int, apples_out: list, spacing: float, g: dict, n_apples: int, trunk_d: float, gnarl: float,
           leaf_density: float, cluster_p: float, side: float) -> int:
     """One tree of ``form``; returns the next free instance id."""
+    # One recipe read top to bottom: every step draws from the same seeded rng stream in this order, so
+    # splitting it would only hand the stream around, and any reordering changes every synthetic tile.
     base, h = tree.base, tree.height
     r0 = trunk_d / 2
     k = 12
@@ -203,6 +205,8 @@ def _hail_net(mb: _MeshBuilder, rng: np.random.Generator, g: dict, x0, x1, ymax,
 def build_random_scene(ss: np.random.SeedSequence, ranges: dict, context_rows: int = 0,
                        ground_margin: float = 1.0) -> Scene:
     """A row segment with every parameter drawn from ``ranges`` (a ``load_ranges`` dict)."""
+    # One recipe read top to bottom: every step draws from the same seeded rng stream in this order, so
+    # splitting it would only hand the stream around, and any reordering changes every synthetic tile.
     s_main, s_ctx, s_tex = ss.spawn(3)
     rng = np.random.default_rng(s_main)
     tex_seed = int(np.random.default_rng(s_tex).integers(0, 2**31 - 1))

@@ -236,6 +236,8 @@ def _cultivar(rng: np.random.Generator) -> dict:
 def _tree(mb: _MeshBuilder, rng: np.random.Generator, tree: Tree, cult: dict, inst_next: int, apples_out: list,
           spacing: float, g: dict) -> int:
     """Trunk+leader, laterals, leaf clusters and apples of one tree; returns the next free instance id."""
+    # One recipe read top to bottom: every step draws from the same seeded rng stream in this order, so
+    # splitting it would only hand the stream around, and any reordering changes every synthetic tile.
     base = tree.base
     h = tree.height
     r0 = rng.uniform(0.02, 0.05)  # 4-10 cm base diameter
@@ -411,6 +413,8 @@ def build_scene(seed: int | np.random.SeedSequence, n_trees: int | None = None, 
     ``tree_spacing`` (m) replaces the drawn in-row spacing (0.7–1.2 m); ``context_rows`` adds that many neighbouring rows on each side (for rendered images; the
     tile's labels and trees stay those of the central row); ``ground_margin`` extends the ground
     beyond the tile (m)."""
+    # One recipe read top to bottom: every step draws from the same seeded rng stream in this order, so
+    # splitting it would only hand the stream around, and any reordering changes every synthetic tile.
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     s_main, s_ctx, s_tex = ss.spawn(3)
     rng = np.random.default_rng(s_main)
