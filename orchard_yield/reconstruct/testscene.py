@@ -37,10 +37,11 @@ def _look_at(centre: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.n
     return np.stack([x, y, z])
 
 
-def _scene(rng: np.random.Generator):
+def _scene(rng: np.random.Generator, length: float = 16.0):
+    """The scene; ``length`` > 16 m lengthens the ground and the row of posts along x (a long UGV drive)."""
     import open3d as o3d
 
-    meshes = [o3d.geometry.TriangleMesh.create_box(16, 16, 0.1).translate((-8, -8, -0.1))]
+    meshes = [o3d.geometry.TriangleMesh.create_box(length, 16, 0.1).translate((-length / 2, -8, -0.1))]
     apples = []
     for _ in range(10):
         s = rng.uniform(0.4, 1.2, 3)
@@ -51,16 +52,30 @@ def _scene(rng: np.random.Generator):
         r = rng.uniform(0.15, 0.3)
         meshes.append(o3d.geometry.TriangleMesh.create_sphere(r, 12).translate(c))
         apples.append([*c, r])
-    for x in np.arange(-5.0, 5.5, 1.25):  # a "tree row" of posts along x (what a UGV drives past)
+    half = max(5.0, length / 2 - 3.0)
+    for x in np.arange(-half, half + 0.5, 1.25):  # a "tree row" of posts along x (what a UGV drives past)
         meshes.append(o3d.geometry.TriangleMesh.create_box(0.45, 0.45, 1.8).translate((x, -0.2, 0)))
+    if length > 16:  # more boxes and apples along the longer row, drawn apart (the 16 m scene stays as it was)
+        r2 = np.random.default_rng(int(rng.integers(2**31)))
+        for _ in range(int(length)):
+            x = r2.uniform(-half, half)
+            s = r2.uniform(0.3, 0.9, 3)
+            meshes.append(o3d.geometry.TriangleMesh.create_box(*s).translate((x, r2.uniform(0.5, 3.0), 0)))
+            c = np.array([r2.uniform(-half, half), r2.uniform(-0.6, 0.4), r2.uniform(0.3, 1.6)])
+            r = r2.uniform(0.15, 0.3)
+            meshes.append(o3d.geometry.TriangleMesh.create_sphere(r, 12).translate(c))
+            apples.append([*c, r])
     rc = o3d.t.geometry.RaycastingScene(nthreads=1)
     for m in meshes:
         rc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
     return rc, np.array(apples)
 
 
-def cameras(sensor: str, n: int, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(R world→camera, centre) per view."""
+def cameras(
+    sensor: str, n: int, rng: np.random.Generator, spacing: float = 0.6, gap: tuple[int, float] | None = None
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(R world→camera, centre) per view; a UGV view every ``spacing`` m along the row, and with ``gap``
+    = (k, g) ``g`` m more between views k and k + 1 (the robot sped up: little overlap there)."""
     out = []
     if sensor == "uav":
         cols = int(np.ceil(np.sqrt(n * 4 / 3)))
@@ -74,21 +89,33 @@ def cameras(sensor: str, n: int, rng: np.random.Generator) -> list[tuple[np.ndar
             out.append((_look_at(c, target, up=(0, 1, 0)), c))
     else:
         for k in range(n):
-            x = -0.3 * n + 0.6 * k  # a frame every 0.6 m
+            x = spacing * (k - n / 2)  # a frame every `spacing` m
+            if gap is not None:
+                x += gap[1] * (0.5 if k > gap[0] else -0.5)
             c = np.array([x, -4.0, 1.1]) + rng.normal(0, 0.03, 3)
             out.append((_look_at(c, np.array([x + 0.3, 0.0, 0.5])), c))
     return out
 
 
+def scene_length(sensor: str, n: int, spacing: float = 0.6, gap: tuple[int, float] | None = None) -> float:
+    """16 m, or for a UGV drive longer than the 16 m scene allows, the drive plus 4 m at each end."""
+    drive = spacing * n + (gap[1] if gap else 0.0)
+    return 16.0 if sensor != "ugv" or drive + 6 <= 16 else round(drive + 8.0, 3)
+
+
 def render_views(
-    out: str | Path, sensor: str = "uav", n: int = 12, width: int = 480, height: int = 360, seed: int = 0
+    out: str | Path, sensor: str = "uav", n: int = 12, width: int = 480, height: int = 360, seed: int = 0,
+    spacing: float = 0.6, gap: tuple[int, float] | None = None,
 ) -> dict:
-    """Render ``n`` JPEG views into ``out/images/<sensor>/`` and the truth into ``out/truth/<sensor>/``."""
+    """Render ``n`` JPEG views into ``out/images/<sensor>/`` and the truth into ``out/truth/<sensor>/``
+    (a UGV view every ``spacing`` m, ``gap`` as in :func:`cameras`; the row is lengthened when the drive
+    would leave it)."""
     import cv2
     import open3d as o3d
 
     rng = np.random.default_rng(seed)
-    rc, apples = _scene(rng)
+    length = scene_length(sensor, n, spacing, gap)
+    rc, apples = _scene(rng, length)
     out = Path(out)
     img_dir = out / "images" / sensor
     truth = out / "truth" / sensor
@@ -102,7 +129,7 @@ def render_views(
     lines, centres = [], {}
     light = np.array([0.3, -0.4, 0.85])
     light /= np.linalg.norm(light)
-    for k, (R, c) in enumerate(cameras(sensor, n, rng)):
+    for k, (R, c) in enumerate(cameras(sensor, n, rng, spacing, gap)):
         d = dirs_cam @ R  # camera → world: R.T @ d
         rays = np.concatenate([np.broadcast_to(c, d.shape), d], axis=1).astype(np.float32)
         hit = rc.cast_rays(o3d.core.Tensor(rays))
@@ -124,7 +151,8 @@ def render_views(
     (truth / "cameras.txt").write_text(f"1 PINHOLE {width} {height} {f} {f} {cx} {cy}\n")
     (truth / "images.txt").write_text("".join(lines))
     (truth / "points3D.txt").write_text("")
-    info = {"centres": centres, "apples": apples.tolist(), "camera": [f, f, cx, cy], "extent": 16.0}
+    info = {"centres": centres, "apples": apples.tolist(), "camera": [f, f, cx, cy], "extent": length,
+            "length": length}
     (truth / "centres.json").write_text(json.dumps(info, indent=1))
     return info
 
@@ -174,7 +202,7 @@ def evaluate(stage_dir: str | Path, truth_dir: str | Path, seed: int = 0, tol: f
         rep = json.loads((Path(stage_dir) / "report.json").read_text())
         xyz = read_cloud(cloud_path).absolute - np.asarray(rep.get("offset", [0, 0, 0]))
         p = s * xyz @ R.T + t
-        rc, apples = _scene(np.random.default_rng(seed))
+        rc, apples = _scene(np.random.default_rng(seed), truth.get("length", 16.0))
         d = rc.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
         covered = 0
         for cx, cy, cz, r in apples:
