@@ -10,6 +10,7 @@ reconstruct:
   sequential_overlap: 10      # neighbours matched in a sequence (plus quadratic steps)
   max_ratio: 0.8              # SIFT ratio test
   mapper: incremental         # incremental | global (see benchmarks/bench_reconstruct.py)
+  join_models: true           # incremental: frames left out of the largest model (a gap in a drive) are registered into it with relaxed thresholds
   max_image_size: 1600        # SIFT longest side in pixels
   max_num_features: 8192
   use_gps: true               # EXIF GPS → similarity alignment to local metric coordinates

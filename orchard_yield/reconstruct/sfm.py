@@ -154,6 +154,23 @@ def db_stats(db_path: Path) -> dict[str, int]:
         con.close()
 
 
+def links(db_path: Path, names: list[str], to: set[str]) -> dict[str, tuple[str | None, int]]:
+    """name → (the image of ``to`` it shares most verified inlier matches with, their number)."""
+    con = sqlite3.connect(db_path)
+    try:
+        ids = {int(i): n for i, n in con.execute("SELECT image_id, name FROM images")}
+        rows = con.execute("SELECT pair_id, rows FROM two_view_geometries WHERE rows > 0").fetchall()
+    finally:
+        con.close()
+    best: dict[str, tuple[str | None, int]] = {n: (None, 0) for n in names}
+    for pid, n in rows:
+        a, b = ids.get(int(pid) // MAX_IMAGE_ID), ids.get(int(pid) % MAX_IMAGE_ID)
+        for x, y in ((a, b), (b, a)):
+            if x in best and y in to and n > best[x][1]:
+                best[x] = (y, int(n))
+    return best
+
+
 # ============================================================================ steps (run in the child)
 def _threads(n: int | None) -> int:
     return int(n) if n and n > 0 else (os.cpu_count() or 1)
@@ -233,9 +250,12 @@ def step_match(database: str, method: str, overlap: int, threads: int | None, ma
 
 def step_map(
     database: str, image_dir: str, output: str, mapper: str, names: list[str], fix_intrinsics: bool,
-    threads: int | None, seed: int,
+    threads: int | None, seed: int, join: bool = True,
 ) -> dict[str, Any]:  # fmt: skip
-    """Incremental or global mapping + bundle adjustment of ``names``; models into ``output/<i>/``."""
+    """Incremental or global mapping + bundle adjustment of ``names``; models into ``output/<i>/``.
+
+    With ``join`` (incremental only), frames left out of the largest model are registered into it
+    afterwards with relaxed thresholds (:func:`_join`)."""
     import pycolmap
 
     pycolmap.set_random_seed(seed)
@@ -272,6 +292,9 @@ def step_map(
             o.mapper.abs_pose_refine_focal_length = False
             o.mapper.abs_pose_refine_extra_params = False
         recs = pycolmap.incremental_mapping(database, image_dir, str(out), o)
+    joined = None
+    if mapper != "global" and join and recs:
+        recs, joined = _join(database, image_dir, out, o, recs, len(names))
     models = []
     for idx, rec in sorted(recs.items()):
         d = out / f"model{idx}"
@@ -280,7 +303,61 @@ def step_map(
         models.append({"path": str(d), "registered": rec.num_reg_images(), "points": rec.num_points3D(),
                        "names": sorted(rec.images[i].name for i in rec.reg_image_ids())})  # fmt: skip
     models.sort(key=lambda m: (-m["registered"], -m["points"]))
-    return {"models": models}
+    return {"models": models, "joined": joined}
+
+
+# relaxed absolute-pose thresholds, tried in turn, for registering the frames left out into the main model
+# (COLMAP's defaults: 30 inliers, ratio 0.25, 3 trials): a frame just after a gap sees few of its points
+JOIN_TRIALS = ({"abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.1, "max_reg_trials": 10},
+               {"abs_pose_min_num_inliers": 8, "abs_pose_min_inlier_ratio": 0.05, "max_reg_trials": 10})  # fmt: skip
+
+
+def _join(database: str, image_dir: str, out: Path, o, recs: dict, n_images: int) -> tuple[dict, dict | None]:
+    """Continue the incremental mapper from the largest model with relaxed registration thresholds.
+
+    COLMAP starts a second model when the frames after a gap (the robot sped up, a blurred stretch)
+    cannot be registered with its default thresholds; pycolmap 4.2 has no model merger in Python, so
+    instead the largest model is given back to the mapper (``input_path``) and the frames left out are
+    registered into it, each new frame then bringing its neighbours' points. Models whose frames are all
+    in the joined model are dropped; the others are returned as before."""
+    import pycolmap
+
+    best_idx = max(recs, key=lambda i: (recs[i].num_reg_images(), recs[i].num_points3D()))
+    best = recs[best_idx]
+    first = {best.images[i].name for i in best.reg_image_ids()}
+    if len(first) >= n_images:
+        return recs, None
+    info: dict[str, Any] = {"before": len(first), "after": len(first), "added": [], "trials": []}
+    o.multiple_models = False
+    cur = best
+    for trial in JOIN_TRIALS:
+        seed_dir, join_dir = out / "join_input", out / "join"
+        for d in (seed_dir, join_dir):
+            shutil.rmtree(d, ignore_errors=True)
+            d.mkdir()
+        cur.write(str(seed_dir))
+        for k, v in trial.items():
+            setattr(o.mapper, k, v)
+        res = pycolmap.incremental_mapping(database, image_dir, str(join_dir), o, input_path=str(seed_dir))
+        shutil.rmtree(seed_dir, ignore_errors=True)
+        shutil.rmtree(join_dir, ignore_errors=True)
+        new = max(res.values(), key=lambda r: r.num_reg_images()) if res else None
+        got = new.num_reg_images() if new is not None else 0
+        info["trials"].append({**trial, "registered": max(got, cur.num_reg_images())})
+        if new is not None and got > cur.num_reg_images():
+            cur = new
+        if cur.num_reg_images() >= n_images:
+            break
+    if cur is best:
+        return recs, info
+    names = {cur.images[i].name for i in cur.reg_image_ids()}
+    info.update(after=len(names), added=sorted(names - first))
+    out_recs = {0: cur}
+    for i, r in recs.items():
+        rest = {r.images[j].name for j in r.reg_image_ids()} - names
+        if i != best_idx and len(rest) >= 2:
+            out_recs[len(out_recs)] = r
+    return out_recs, info
 
 
 def step_undistort(model: str, image_dir: str, output: str, max_image_size: int) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from . import sfm
 from .images import GPS_SIDECAR, PhotoSet, scan_photos
 
 STAGE = "reconstruct"
-CODE_VERSION = "2"  # 2: CRS in report.json, cloud.ply and cloud.laz; GPS trust; video input
+CODE_VERSION = "3"  # 2: CRS in report.json, cloud.ply and cloud.laz; GPS trust; video input. 3: models joined
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "reconstruct.yaml"  # packaged: a wheel has the same defaults
 
 # parameters per COLMAP camera model (the ones worth offering)
@@ -44,6 +44,7 @@ class ReconstructOptions(BaseModel):
     sequential_overlap: int = Field(10, ge=1)
     max_ratio: float = Field(0.8, gt=0, le=1)
     mapper: Literal["incremental", "global"] = "incremental"
+    join_models: bool = True  # incremental: register frames left out of the largest model into it (relaxed)
     max_image_size: int = Field(1600, ge=64)  # SIFT works on images downscaled to this longest side
     max_num_features: int = Field(8192, ge=100)
     use_gps: bool = True
@@ -191,16 +192,20 @@ def _extract(run: StageRun, photos: PhotoSet, opts: ReconstructOptions, db: Path
     return {"extracted": extracted, "reused": len(sync["keep"]), "re_extracted": sync["dropped"]}
 
 
-def _left_out_unregistered(photos: PhotoSet, registered: set[str], models: list[dict]) -> list[dict[str, str]]:
-    other = {n: i for i, m in enumerate(models[1:], 1) for n in m["names"]}
+def _left_out_unregistered(photos: PhotoSet, registered: set[str], models: list[dict],
+                           db: Path | None = None) -> list[dict[str, str]]:  # fmt: skip
+    other = {n: i for i, m in enumerate(models[1:], 1) for n in m["names"] if n not in registered}
+    unreg = [n for n in photos.names if n not in registered]
+    link = sfm.links(db, unreg, registered) if db is not None and unreg else {}
     out = []
-    for n in photos.names:
-        if n in registered:
-            continue
+    for n in unreg:
+        partner, k = link.get(n, (None, 0))
+        why = (f"its best link to the main model is {k} verified matches with {partner}" if partner
+               else "no verified matches with any registered image")  # fmt: skip
         if n in other:
-            out.append({"name": n, "reason": f"registered only in a separate model #{other[n]} (no link to the main one)"})
+            out.append({"name": n, "reason": f"registered only in a separate model #{other[n]}; {why}"})
         else:
-            out.append({"name": n, "reason": "not registered (too few matches to the others)"})
+            out.append({"name": n, "reason": f"not registered: {why}"})
     return out
 
 
@@ -314,7 +319,8 @@ def run_reconstruct(
             # kept beside the database (not in .work) so that changing only dense/georef options reuses it
             map_key = hash_json({"images": {p.name: p.hash for p in photos.photos}, "mapper": opts.mapper,
                                  "fix": fix, "seed": opts.seed, "matcher": method, "ratio": opts.max_ratio,
-                                 "overlap": opts.sequential_overlap})[:12]  # fmt: skip
+                                 "overlap": opts.sequential_overlap,
+                                 "join": list(sfm.JOIN_TRIALS) if opts.join_models else False})[:12]  # fmt: skip
             mdir = db_dir / "models" / map_key
             done = mdir / "mapped.json"
             if done.exists() and all(Path(m["path"]).exists() for m in json.loads(done.read_text())["models"]):
@@ -325,7 +331,8 @@ def run_reconstruct(
                 info(f"reconstruct: {opts.mapper} mapping of {len(photos.photos)} images")
                 res = sfm.run_step("map", log, opts.step_timeout_s, database=str(db), image_dir=str(photos.folder),
                                    output=str(mdir / "out"), mapper=opts.mapper, names=photos.names,
-                                   fix_intrinsics=fix, threads=opts.threads, seed=opts.seed)  # fmt: skip
+                                   fix_intrinsics=fix, threads=opts.threads, seed=opts.seed,
+                                   join=opts.join_models)  # fmt: skip
                 atomic_write_json(done, res)
                 for old in (db_dir / "models").iterdir():  # keep the latest few mappings only
                     if old != mdir and old.stat().st_mtime < mdir.stat().st_mtime - 3600:
@@ -336,7 +343,7 @@ def run_reconstruct(
                                   f"({after['verified_pairs']} verified pairs)", "the photos must overlap more")  # fmt: skip
         rec = pycolmap.Reconstruction(models[0]["path"])
         registered = {rec.images[i].name for i in rec.reg_image_ids()}
-        unreg = _left_out_unregistered(photos, registered, models)
+        unreg = _left_out_unregistered(photos, registered, models, db)
         frac = len(registered) / len(photos.photos)
         if frac < opts.min_registered_fraction or len(registered) < 3:
             names = ", ".join(r["name"] for r in unreg[:8])
@@ -347,6 +354,13 @@ def run_reconstruct(
             warn(f"left out {r['name']}: {r['reason']}")
         report["left_out"] += unreg
         report["other_models"] = [{"registered": m["registered"], "names": m["names"]} for m in models[1:]]
+        if res.get("joined"):
+            j = res["joined"]
+            report["joined"] = j
+            if j["added"]:
+                info(f"reconstruct: {len(j['added'])} frame(s) left out of the largest model ({j['before']} images) "
+                     f"registered into it with relaxed thresholds: {', '.join(j['added'][:6])}"
+                     f"{' …' if len(j['added']) > 6 else ''}")  # fmt: skip
         with run.timed("georef"):
             from . import georef
 
