@@ -2,6 +2,7 @@
 the wrapper's overhead against calling pycolmap directly, and the CPU densifier against the sparse cloud.
 
     .venv/bin/python benchmarks/bench_reconstruct.py --sizes 20 40 --width 400 --threads 2
+    .venv/bin/python benchmarks/bench_reconstruct.py --sizes 0 --ugv-drive 40 --gap 30 1.2   # one model (#17)
 
 Views come from orchard_yield.reconstruct.testscene (ray-cast textured scene, exact cameras), so
 accuracy is the camera-centre error after a similarity fit, relative to the 16 m scene extent."""
@@ -142,6 +143,39 @@ def orchard(root: Path, kind: str, n: int, width: int, trees: int, threads: int,
     return res
 
 
+def ugv_drive(root: Path, n: int, width: int, gap: tuple[int, float] | None, threads: int, max_features: int,
+              spacing: float = 0.6) -> list[dict]:
+    """A UGV drive (testscene, no GPS) with and without joining the models, calibrated and not."""
+    from orchard_yield.reconstruct import ReconstructOptions, run_reconstruct
+    from orchard_yield.reconstruct.testscene import evaluate, render_views
+
+    base = root / f"ugv{n}"
+    shutil.rmtree(base, ignore_errors=True)
+    truth = render_views(base, "ugv", n, width, width * 3 // 4, seed=0, spacing=spacing, gap=gap)
+    c = np.array(list(truth["centres"].values()))
+    drive = float(np.linalg.norm(c.max(axis=0) - c.min(axis=0)))
+    f, _, cx, cy = truth["camera"]
+    rows = []
+    for calib in (True, False):
+        for join in (False, True):
+            ws = base / f"ws_{int(calib)}{int(join)}"
+            opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, dense=False,
+                                                  max_image_size=width, sensor="ugv", join_models=join,
+                                                  min_registered_fraction=0.1,
+                                                  camera_params=[f, f, cx, cy] if calib else None)  # fmt: skip
+            t = time.perf_counter()
+            run_reconstruct(base / "images" / "ugv", ws, opts)
+            total = time.perf_counter() - t
+            rep = json.loads((ws / "reconstruct" / "report.json").read_text())
+            ev = evaluate(ws / "reconstruct", base / "truth" / "ugv")
+            rows.append({"calibrated": calib, "join": join, "registered": rep["sparse"]["registered_images"],
+                         "other": [m["registered"] for m in rep["other_models"]], "total_s": total,
+                         "map_s": rep["timings_s"]["map"], "drive_m": drive,
+                         "err_rel_drive": ev["centre_error_max_rel"] * truth["extent"] / drive,
+                         "reproj_px": rep["sparse"]["mean_reprojection_error_px"]})  # fmt: skip
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 40])
@@ -155,6 +189,10 @@ def main() -> None:
     ap.add_argument("--trees", type=int, default=4)
     ap.add_argument("--orchard-kinds", nargs="+", default=["uav", "ugv"])
     ap.add_argument("--orchard-width", type=int, default=480)
+    ap.add_argument("--ugv-drive", type=int, default=0, help="also an N-frame UGV drive (testscene, no GPS)")
+    ap.add_argument("--gap", type=float, nargs=2, default=None, metavar=("K", "M"),
+                    help="with --ugv-drive: M m more between frames K and K+1")
+    ap.add_argument("--spacing", type=float, default=0.6, help="with --ugv-drive: metres between frames")
     a = ap.parse_args()
 
     import os
@@ -163,6 +201,20 @@ def main() -> None:
     from orchard_yield.reconstruct.testscene import evaluate, render_views
 
     root = a.out or Path(tempfile.mkdtemp(prefix="bench_rc_"))
+    if a.ugv_drive:
+        gap = (int(a.gap[0]), a.gap[1]) if a.gap else None
+        rows = ugv_drive(root, a.ugv_drive, a.width, gap, a.threads, a.max_features, a.spacing)
+        print(f"\nUGV drive: {a.ugv_drive} frames {a.spacing} m apart, gap {gap}, {a.width} px, {a.threads} threads, "
+              f"no GPS (machine shared: times inflated)\n")  # fmt: skip
+        print("| intrinsics | join models | registered (main) | other models | centre err max (% of drive) | "
+              "reproj px | map s | total s |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {'calibrated' if r['calibrated'] else 'estimated'} | {'yes' if r['join'] else 'no'} | "
+                  f"{r['registered']}/{a.ugv_drive} | {r['other'] or '–'} | {100 * r['err_rel_drive']:.2f} "
+                  f"(drive {r['drive_m']:.1f} m) | {r['reproj_px']:.2f} | {r['map_s']:.1f} | {r['total_s']:.1f} |")  # fmt: skip
+        if not a.sizes or a.sizes == [0]:
+            return
     if a.orchard:
         print("| orchard | images | registered | georef | camera err max m | dense s | total s | "
               "sparse pts / median err m / apples | dense pts / median err m / apples |")

@@ -18,7 +18,8 @@ FAST = {"threads": 1, "max_num_features": 2000, "max_image_size": 320, "dense": 
 
 def test_drive_with_a_gap_is_one_model(tmp_path):
     """40 frames 0.6 m apart with 1.8 m between frames 30 and 31: COLMAP alone keeps 31 and puts the last 9
-    into a second model (the issue's 31/40); joined, all 40 are in one model within 1 % of the drive."""
+    into a second model (the issue's 31/40); merged by a similarity from the matches between the two
+    models and bundle-adjusted, all 40 are in one model within 1 % of the drive."""
     truth = render_views(tmp_path, "ugv", 40, W, H, seed=0, gap=(30, 1.2))
     f, _, cx, cy = truth["camera"]
     images = tmp_path / "images" / "ugv"
@@ -33,7 +34,7 @@ def test_drive_with_a_gap_is_one_model(tmp_path):
     run_reconstruct(images, tmp_path / "ws", opts)
     rep = json.loads((tmp_path / "ws" / "reconstruct" / "report.json").read_text())
     assert rep["sparse"]["registered_images"] >= 38 and not rep["other_models"]
-    assert rep["joined"]["before"] < 38 and "ugv_035.jpg" in rep["joined"]["added"]
+    assert rep["joined"]["before"] < 38 and "ugv_035.jpg" in rep["joined"]["merged"][0]["added"]
     ev = evaluate(tmp_path / "ws" / "reconstruct", tmp_path / "truth" / "ugv")
     drive = 0.6 * 39 + 1.2
     assert ev["registered_fraction"] >= 0.95

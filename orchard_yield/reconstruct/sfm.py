@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..errors import ProcessingError
 
 MAX_IMAGE_ID = 2147483647  # COLMAP pair_id = id1 * MAX_IMAGE_ID + id2
@@ -306,57 +308,144 @@ def step_map(
     return {"models": models, "joined": joined}
 
 
-# relaxed absolute-pose thresholds, tried in turn, for registering the frames left out into the main model
-# (COLMAP's defaults: 30 inliers, ratio 0.25, 3 trials): a frame just after a gap sees few of its points
-JOIN_TRIALS = ({"abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.1, "max_reg_trials": 10},
-               {"abs_pose_min_num_inliers": 8, "abs_pose_min_inlier_ratio": 0.05, "max_reg_trials": 10})  # fmt: skip
+# relaxed absolute-pose thresholds for the frames still left out after merging (COLMAP's defaults: 30
+# inliers, ratio 0.25, 3 trials): a frame just after a gap sees few of the main model's points. Lower
+# (8 inliers) registered frames with wrong poses in the benchmark, so it stops here.
+JOIN_RELAXED = {"abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.1, "max_reg_trials": 10}
+MERGE_MIN_INLIERS = 6  # 3D-3D correspondences agreeing on the similarity between two models
+
+
+def _names(rec) -> set[str]:
+    return {rec.images[i].name for i in rec.reg_image_ids()}
+
+
+def _model_step(rec) -> float:
+    """Median distance between neighbouring camera centres (the scale of a model's own units)."""
+    from scipy.spatial import cKDTree
+
+    c = np.array([rec.images[i].projection_center() for i in rec.reg_image_ids()])
+    return float(np.median(cKDTree(c).query(c, 2)[0][:, 1])) if len(c) > 1 else 1.0
+
+
+def merge_models(database: str, a, b) -> dict[str, Any] | None:
+    """Bring model ``b`` into ``a`` (in place) by a similarity from 3D-3D correspondences, or None.
+
+    pycolmap 4.2 exposes no model merger and the two models share no image (else COLMAP would have
+    connected them), so the correspondences come from the verified matches between an image of ``a``
+    and one of ``b`` whose keypoints are triangulated in both; LO-RANSAC (pycolmap.estimate_sim3d_robust)
+    fits the similarity. ``b``'s images are added with their transformed poses and its points with
+    their tracks; the caller re-triangulates and bundle-adjusts the whole."""
+    import pycolmap
+
+    src, dst = [], []
+    db = pycolmap.Database.open(database)
+    try:
+        for ib in b.reg_image_ids():
+            pb = b.images[ib].points2D
+            for ia in a.reg_image_ids():
+                if ia == ib or not db.exists_two_view_geometry(ia, ib):
+                    continue
+                m = np.asarray(db.read_two_view_geometry(ia, ib).inlier_matches).reshape(-1, 2)
+                pa = a.images[ia].points2D
+                for i, j in m:
+                    if pa[i].has_point3D() and pb[j].has_point3D():
+                        dst.append(a.points3D[pa[i].point3D_id].xyz)
+                        src.append(b.points3D[pb[j].point3D_id].xyz)
+    finally:
+        db.close()
+    if len(src) < MERGE_MIN_INLIERS:
+        return None
+    ro = pycolmap.RANSACOptions()
+    ro.max_error = 0.2 * _model_step(a)  # a fifth of a camera step, in a's units
+    est = pycolmap.estimate_sim3d_robust(np.array(src), np.array(dst), ro)
+    if not est or est["num_inliers"] < max(MERGE_MIN_INLIERS, 0.5 * len(src)):
+        return None
+    b.transform(est["tgt_from_src"])
+    added = []
+    for ib in b.reg_image_ids():
+        if a.exists_image(ib) and a.images[ib].has_pose:
+            continue
+        im = b.images[ib]
+        kp = np.array([p.xy for p in im.points2D], float).reshape(-1, 2)
+        a.add_image_with_trivial_frame(pycolmap.Image(name=im.name, keypoints=kp, camera_id=im.camera_id,
+                                                      image_id=ib), im.cam_from_world())  # fmt: skip
+        added.append(im.name)
+    for p in b.points3D.values():
+        tr = pycolmap.Track()
+        for el in p.track.elements:
+            if a.exists_image(el.image_id) and not a.images[el.image_id].points2D[el.point2D_idx].has_point3D():
+                tr.add_element(el.image_id, el.point2D_idx)
+        if tr.length() >= 2:
+            a.add_point3D(p.xyz, tr, p.color)
+    return {"correspondences": len(src), "inliers": int(est["num_inliers"]), "added": sorted(added)}
+
+
+def _continue(database: str, image_dir: str, out: Path, o, rec):
+    """Re-run the incremental mapper from ``rec`` (re-triangulation, global BA, leftover frames)."""
+    import pycolmap
+
+    seed_dir, join_dir = out / "join_input", out / "join"
+    for d in (seed_dir, join_dir):
+        shutil.rmtree(d, ignore_errors=True)
+        d.mkdir()
+    rec.write(str(seed_dir))
+    res = pycolmap.incremental_mapping(database, image_dir, str(join_dir), o, input_path=str(seed_dir))
+    shutil.rmtree(seed_dir, ignore_errors=True)
+    shutil.rmtree(join_dir, ignore_errors=True)
+    return max(res.values(), key=lambda r: r.num_reg_images()) if res else None
 
 
 def _join(database: str, image_dir: str, out: Path, o, recs: dict, n_images: int) -> tuple[dict, dict | None]:
-    """Continue the incremental mapper from the largest model with relaxed registration thresholds.
-
-    COLMAP starts a second model when the frames after a gap (the robot sped up, a blurred stretch)
-    cannot be registered with its default thresholds; pycolmap 4.2 has no model merger in Python, so
-    instead the largest model is given back to the mapper (``input_path``) and the frames left out are
-    registered into it, each new frame then bringing its neighbours' points. Models whose frames are all
-    in the joined model are dropped; the others are returned as before."""
+    """One model from the largest: the other models merged into it (:func:`merge_models`), then the
+    incremental mapper continued from it (``input_path``) to register the frames still left out, first
+    with COLMAP's thresholds, then with :data:`JOIN_RELAXED`. Models whose frames are all in the joined
+    model are dropped; the others are returned as before."""
     import pycolmap
 
-    best_idx = max(recs, key=lambda i: (recs[i].num_reg_images(), recs[i].num_points3D()))
-    best = recs[best_idx]
-    first = {best.images[i].name for i in best.reg_image_ids()}
+    order = sorted(recs, key=lambda i: (-recs[i].num_reg_images(), -recs[i].num_points3D()))
+    best = recs[order[0]]
+    first = _names(best)
     if len(first) >= n_images:
         return recs, None
-    info: dict[str, Any] = {"before": len(first), "after": len(first), "added": [], "trials": []}
+    info: dict[str, Any] = {"before": len(first), "after": len(first), "added": [], "merged": [], "steps": []}
+    err0 = best.compute_mean_reprojection_error()
     o.multiple_models = False
-    cur = best
-    for trial in JOIN_TRIALS:
-        seed_dir, join_dir = out / "join_input", out / "join"
-        for d in (seed_dir, join_dir):
-            shutil.rmtree(d, ignore_errors=True)
-            d.mkdir()
-        cur.write(str(seed_dir))
-        for k, v in trial.items():
-            setattr(o.mapper, k, v)
-        res = pycolmap.incremental_mapping(database, image_dir, str(join_dir), o, input_path=str(seed_dir))
-        shutil.rmtree(seed_dir, ignore_errors=True)
-        shutil.rmtree(join_dir, ignore_errors=True)
-        new = max(res.values(), key=lambda r: r.num_reg_images()) if res else None
-        got = new.num_reg_images() if new is not None else 0
-        info["trials"].append({**trial, "registered": max(got, cur.num_reg_images())})
-        if new is not None and got > cur.num_reg_images():
+    # the largest model's intrinsics are kept while joining: refined again on a drive along a line they
+    # drifted (focal +13 %, camera centres 3.7 % of the drive off in benchmarks/bench_reconstruct.py --ugv-drive)
+    o.ba_refine_focal_length = o.ba_refine_extra_params = o.ba_refine_principal_point = False
+    o.mapper.abs_pose_refine_focal_length = o.mapper.abs_pose_refine_extra_params = False
+    cur = pycolmap.Reconstruction(best)
+    for i in order[1:]:
+        other = pycolmap.Reconstruction(recs[i])
+        m = merge_models(database, cur, other)
+        if m is not None:
+            info["merged"].append({"model": int(i), **m})
+    if info["merged"]:
+        new = _continue(database, image_dir, out, o, cur)
+        # a wrong similarity shows as a jump of the reprojection error after bundle adjustment
+        if new is not None and new.compute_mean_reprojection_error() < max(2 * err0, err0 + 0.5):
             cur = new
+            info["steps"].append({"step": "merge + continue", "registered": cur.num_reg_images()})
+        else:
+            info["merged"], cur = [], pycolmap.Reconstruction(best)
+            info["steps"].append({"step": "merge rejected (reprojection error rose)", "registered": len(first)})
+    for name, relax in (("continue", {}), ("continue relaxed", JOIN_RELAXED)):
         if cur.num_reg_images() >= n_images:
             break
-    if cur is best:
+        for k, v in relax.items():
+            setattr(o.mapper, k, v)
+        new = _continue(database, image_dir, out, o, cur)
+        if new is not None and new.num_reg_images() > cur.num_reg_images():
+            cur = new
+        info["steps"].append({"step": name, **relax, "registered": cur.num_reg_images()})
+    names = _names(cur)
+    if len(names) <= len(first):
         return recs, info
-    names = {cur.images[i].name for i in cur.reg_image_ids()}
     info.update(after=len(names), added=sorted(names - first))
     out_recs = {0: cur}
-    for i, r in recs.items():
-        rest = {r.images[j].name for j in r.reg_image_ids()} - names
-        if i != best_idx and len(rest) >= 2:
-            out_recs[len(out_recs)] = r
+    for i in order[1:]:
+        if len(_names(recs[i]) - names) >= 2:
+            out_recs[len(out_recs)] = recs[i]
     return out_recs, info
 
 

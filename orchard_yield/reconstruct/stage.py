@@ -320,7 +320,7 @@ def run_reconstruct(
             map_key = hash_json({"images": {p.name: p.hash for p in photos.photos}, "mapper": opts.mapper,
                                  "fix": fix, "seed": opts.seed, "matcher": method, "ratio": opts.max_ratio,
                                  "overlap": opts.sequential_overlap,
-                                 "join": list(sfm.JOIN_TRIALS) if opts.join_models else False})[:12]  # fmt: skip
+                                 "join": ["merge3", sfm.JOIN_RELAXED] if opts.join_models else False})[:12]  # fmt: skip
             mdir = db_dir / "models" / map_key
             done = mdir / "mapped.json"
             if done.exists() and all(Path(m["path"]).exists() for m in json.loads(done.read_text())["models"]):
@@ -358,8 +358,9 @@ def run_reconstruct(
             j = res["joined"]
             report["joined"] = j
             if j["added"]:
+                how = "merged with the other models" if j["merged"] else "registered"
                 info(f"reconstruct: {len(j['added'])} frame(s) left out of the largest model ({j['before']} images) "
-                     f"registered into it with relaxed thresholds: {', '.join(j['added'][:6])}"
+                     f"{how} into it: {', '.join(j['added'][:6])}"
                      f"{' …' if len(j['added']) > 6 else ''}")  # fmt: skip
         with run.timed("georef"):
             from . import georef
