@@ -354,7 +354,9 @@ def reconstruct(
     crs: Annotated[str | None, typer.Option(help="enu (local, origin recorded) or utm.")] = None,
     config: Annotated[Path | None, typer.Option(help="YAML with reconstruct options (default: the shipped one).")] = None,
     threads: Annotated[int | None, typer.Option(help="CPU threads (default: all cores).")] = None,
-    fps: Annotated[float | None, typer.Option(help="A video: frames kept per second (the sharpest of each).")] = None,
+    fps: Annotated[
+        str | None, typer.Option(help="A video: frames kept per second (the sharpest of each), or 'motion'.")
+    ] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:

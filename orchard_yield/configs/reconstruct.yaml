@@ -18,7 +18,8 @@ reconstruct:
   gps_max_error: 5.0          # metres, RANSAC threshold of the GPS alignment
   gps_max_scale_error: 0.05   # GPS sets the scale only when sure of it to 5 % (error / (camera spread × √n)); else NOT metric
   scale_from: null            # without GPS: height:1.5 (camera height, m) or distance:A.jpg,B.jpg,2.0
-  video_fps: 2.0              # a video: frames kept per second (the sharpest of each 1/fps slot)
+  video_fps: 2.0              # a video: frames kept per second (the sharpest of each 1/fps slot), or motion
+  video_motion: 0.08          # video_fps motion: keep a frame once the median optical flow reaches 0.08 × the image size
   video_min_sharpness: 0.5    # a video: frames below 0.5 × the median sharpness (Laplacian variance) are dropped
   dense: true                 # dense cloud (CPU StereoSGBM, or CUDA patch-match when pycolmap has CUDA)
   dense_max_image_size: 640

@@ -52,7 +52,8 @@ class ReconstructOptions(BaseModel):
     gps_max_error: float = Field(5.0, gt=0)
     gps_max_scale_error: float = Field(0.05, gt=0)  # GPS fixes the scale only when it is this sure of it
     scale_from: str | None = None  # height:H or distance:A.jpg,B.jpg,D (no GPS)
-    video_fps: float = Field(2.0, gt=0)  # a video: frames per second kept (the sharpest of each slot)
+    video_fps: float | Literal["motion"] = 2.0  # a video: frames per second kept (the sharpest of each slot), or motion
+    video_motion: float = Field(0.08, gt=0, lt=1)  # video_fps motion: keep a frame after this × image size of flow
     video_min_sharpness: float = Field(0.5, ge=0)  # a video: drop frames below this × the median sharpness
     dense: bool = True
     dense_max_image_size: int = Field(640, ge=64)
@@ -89,6 +90,8 @@ class ReconstructOptions(BaseModel):
                                  f"params, got {n}")  # fmt: skip
         if self.camera_model is None:
             self.camera_model = "SIMPLE_RADIAL"
+        if self.video_fps != "motion" and not self.video_fps > 0:
+            raise ValueError("video_fps must be a positive number of frames per second, or motion")
         from .georef import parse_scale_from
 
         try:
@@ -265,11 +268,14 @@ def run_reconstruct(
         from .video import extract_frames
 
         vhash, frames_root = ws.file_hash(video), ws.root / STAGE / "frames"
-        if dry_run and not frames_done(frames_root, vhash, opts.video_fps, opts.video_min_sharpness):
+        if dry_run and not frames_done(frames_root, vhash, opts.video_fps, opts.video_min_sharpness, opts.video_motion):
             return run_stage(ws, STAGE, {"video": video}, opts.key_options(), lambda run: {}, CODE_VERSION,
                              force=force, dry_run=True)  # fmt: skip
-        info(f"reconstruct: frames of {video.name} at {opts.video_fps:g} fps")
-        images_dir, video_info = extract_frames(video, frames_root, opts.video_fps, opts.video_min_sharpness, vhash)
+        how = (f"by motion (every {opts.video_motion:g} × the image size)" if opts.video_fps == "motion"
+               else f"at {opts.video_fps:g} fps")  # fmt: skip
+        info(f"reconstruct: frames of {video.name} {how}")
+        images_dir, video_info = extract_frames(video, frames_root, opts.video_fps, opts.video_min_sharpness, vhash,
+                                                opts.video_motion)  # fmt: skip
         for r in video_info["dropped"]:
             warn(f"left out {r['name']} (t = {r['time_s']} s): {r['reason']}")
     photos = scan_photos(images_dir, opts.min_images, hasher=ws.file_hash)
