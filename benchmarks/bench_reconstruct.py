@@ -3,6 +3,7 @@ the wrapper's overhead against calling pycolmap directly, and the CPU densifier 
 
     .venv/bin/python benchmarks/bench_reconstruct.py --sizes 20 40 --width 400 --threads 2
     .venv/bin/python benchmarks/bench_reconstruct.py --sizes 0 --ugv-drive 40 --gap 30 1.2   # one model (#17)
+    .venv/bin/python benchmarks/bench_reconstruct.py --sizes 0 --video 300 --spacing 0.1      # a drive video
 
 Views come from orchard_yield.reconstruct.testscene (ray-cast textured scene, exact cameras), so
 accuracy is the camera-centre error after a similarity fit, relative to the 16 m scene extent."""
@@ -176,6 +177,59 @@ def ugv_drive(root: Path, n: int, width: int, gap: tuple[int, float] | None, thr
     return rows
 
 
+def video_drive(root: Path, n: int, width: int, spacing: float, threads: int, max_features: int,
+                modes: list[str], src_fps: float = 10.0) -> list[dict]:
+    """A UGV drive video (testscene, a view every ``spacing`` m, one frame each, Motion-JPEG) through
+    `reconstruct VIDEO`, at every frame (``--fps`` = the video's) and by motion."""
+    import cv2
+
+    from orchard_yield.reconstruct import ReconstructOptions, run_reconstruct
+    from orchard_yield.reconstruct.testscene import render_views, umeyama
+
+    base = root / f"video{n}"
+    shutil.rmtree(base, ignore_errors=True)
+    t = time.perf_counter()
+    truth = render_views(base, "ugv", n, width, width * 3 // 4, seed=0, spacing=spacing)
+    views = sorted((base / "images" / "ugv").glob("*.jpg"))
+    video = base / "drive.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), src_fps, (width, width * 3 // 4))
+    for v in views:
+        w.write(cv2.imread(str(v)))
+    w.release()
+    t_render = time.perf_counter() - t
+    c = np.array([truth["centres"][v.name] for v in views])
+    drive = float(np.linalg.norm(c.max(axis=0) - c.min(axis=0)))
+    f, _, cx, cy = truth["camera"]
+    rows = []
+    for mode in modes:
+        for calib in (True, False):
+            ws = base / f"ws_{mode}_{int(calib)}"
+            opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, dense=False,
+                                                  sensor="ugv", video_fps="motion" if mode == "motion" else src_fps,
+                                                  min_registered_fraction=0.1,
+                                                  camera_params=[f, f, cx, cy] if calib else None)  # fmt: skip
+            t = time.perf_counter()
+            run_reconstruct(video, ws, opts)
+            total = time.perf_counter() - t
+            rep = json.loads((ws / "reconstruct" / "report.json").read_text())
+            import pycolmap
+
+            rec = pycolmap.Reconstruction(str(ws / "reconstruct" / "sparse"))
+            est = {rec.images[i].name: np.asarray(rec.images[i].projection_center()) for i in rec.reg_image_ids()}
+            src = np.array(list(est.values()))
+            dst = np.array([c[int(k[6:12])] for k in est])  # frame_000123.jpg is view 123
+            s, R, tr = umeyama(src, dst)
+            err = float(np.linalg.norm(s * src @ R.T + tr - dst, axis=1).max())
+            rows.append({"mode": mode, "calibrated": calib, "frames": rep["usable"],
+                         "registered": rep["sparse"]["registered_images"],
+                         "other": [m["registered"] for m in rep["other_models"]],
+                         "joined": bool(rep.get("joined", {}) and rep["joined"].get("added")),
+                         "err_rel_drive": err / drive, "drive_m": drive, "total_s": total,
+                         "timings": rep["timings_s"], "render_s": t_render})  # fmt: skip
+            print(rows[-1], flush=True)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 40])
@@ -192,7 +246,9 @@ def main() -> None:
     ap.add_argument("--ugv-drive", type=int, default=0, help="also an N-frame UGV drive (testscene, no GPS)")
     ap.add_argument("--gap", type=float, nargs=2, default=None, metavar=("K", "M"),
                     help="with --ugv-drive: M m more between frames K and K+1")
-    ap.add_argument("--spacing", type=float, default=0.6, help="with --ugv-drive: metres between frames")
+    ap.add_argument("--spacing", type=float, default=0.6, help="with --ugv-drive/--video: metres between frames")
+    ap.add_argument("--video", type=int, default=0, help="also an N-frame UGV drive video through reconstruct VIDEO")
+    ap.add_argument("--video-modes", nargs="+", default=["all", "motion"], help="all frames and/or motion")
     a = ap.parse_args()
 
     import os
@@ -201,6 +257,23 @@ def main() -> None:
     from orchard_yield.reconstruct.testscene import evaluate, render_views
 
     root = a.out or Path(tempfile.mkdtemp(prefix="bench_rc_"))
+    if a.video:
+        rows = video_drive(root, a.video, a.width, a.spacing, a.threads, a.max_features, a.video_modes)
+        print(f"\nUGV drive video: {a.video} frames (10 fps), a view every {a.spacing} m, {a.width} px, "
+              f"{a.threads} threads, {a.max_features} SIFT features, no GPS, sparse only "
+              f"(nice -n 10, machine shared with other jobs: times inflated)\n")  # fmt: skip
+        print("| frames kept | intrinsics | frames | registered (main) | other models | joined | "
+              "centre err max (% of drive) | extract s | match s | map s | total s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            tm = r["timings"]
+            print(f"| {'every frame' if r['mode'] == 'all' else 'by motion'} | "
+                  f"{'calibrated' if r['calibrated'] else 'estimated'} | {r['frames']} | {r['registered']} | "
+                  f"{r['other'] or '–'} | {'yes' if r['joined'] else 'no'} | {100 * r['err_rel_drive']:.2f} "
+                  f"(drive {r['drive_m']:.1f} m) | {tm['extract']:.0f} | {tm['match']:.0f} | {tm['map']:.0f} | "
+                  f"{r['total_s']:.0f} |")  # fmt: skip
+        if not a.sizes or a.sizes == [0]:
+            return
     if a.ugv_drive:
         gap = (int(a.gap[0]), a.gap[1]) if a.gap else None
         rows = ugv_drive(root, a.ugv_drive, a.width, gap, a.threads, a.max_features, a.spacing)

@@ -444,6 +444,13 @@ def _range(lo: float, mid: float, hi: float, nd: int = 0) -> str:
     return f"{mid:,.{nd}f} ({lo:,.{nd}f}–{hi:,.{nd}f})"
 
 
+def _coordinates(summary: dict[str, Any]) -> str:
+    """The CRS in words (count summary ``crs_note``), and "not metric" when the scale is not known."""
+    crs = summary.get("crs") or {}
+    text = summary.get("crs_note") or (crs.get("name") if crs else None) or "no CRS recorded"
+    return f"{text}; not metric" if summary.get("metric") is False else text
+
+
 def render_html(entries: list[Entry], title: str) -> str:
     from importlib.resources import files
 
@@ -471,6 +478,11 @@ def render_html(entries: list[Entry], title: str) -> str:
     parts.append(_table(["block", "date", "rows", "trees", "fruits", "fruits/tree", "mean Ø (mm)", "yield kg (95 %)",
                          "kg/tree", "calibrated fruits (95 %)", "calibrated kg (95 %)", "orphan fruits",
                          "flagged trees"], rows, left=2, tid="yield-table"))  # fmt: skip
+    for e in es:  # a reconstruction without a known scale: sizes and kilograms are wrong (count summary)
+        if e.data["summary"].get("metric") is False:
+            note = e.data["summary"].get("metric_note") or "the scale is not known"
+            parts.append(f'<p class="note"><b>{html.escape(e.block)}, {e.date}: not metric</b> — '
+                         f"{html.escape(note)}; diameters and kilograms are wrong (reconstruct --scale-from).</p>")  # fmt: skip
     # per-block totals
     parts.append("<h2>Per-block totals</h2>")
     parts.append(_img("blocks", plots["blocks"], "yield per block"))
@@ -568,8 +580,8 @@ def render_html(entries: list[Entry], title: str) -> str:
     # sources
     parts.append("<h2>Sources</h2>")
     srows = [[e.block, e.date, str(e.workspace), ", ".join(map(str, e.rows)) if e.rows else "all",
-              e.data["manifest"].get("orchard_yield", "?")] for e in es]  # fmt: skip
-    parts.append(_table(["block", "date", "workspace", "rows", "version"], srows, left=4))
+              _coordinates(e.data["summary"]), e.data["manifest"].get("orchard_yield", "?")] for e in es]  # fmt: skip
+    parts.append(_table(["block", "date", "workspace", "rows", "coordinates", "version"], srows, left=5))
     tpl = Template(files("orchard_yield").joinpath("templates/report.html").read_text(encoding="utf-8"))
     return tpl.substitute(title=html.escape(title), body="\n".join(parts), version=html.escape(__version__))
 

@@ -219,3 +219,20 @@ def test_report_renders_in_chromium(blocks, tmp_path):
     # the page's text rendered (dark title pixels near the top)
     assert int((img[:120].sum(axis=2) < 200).sum()) > 200
     json.dumps({"screenshot": str(shot)})
+
+
+def test_report_shows_crs_and_not_metric(blocks):
+    """The Sources table names each block's CRS; a reconstruction of unknown scale is said to be not metric."""
+    from orchard_yield.report import _load, _totals, entry_for_workspace, render_html
+
+    es = [entry_for_workspace(blocks["a1"]), entry_for_workspace(blocks["b"])]
+    for e in es:
+        _load(e)
+        e.data["totals"] = _totals(e)
+    es[1].data["summary"].update(metric=False, metric_note="no GPS and no --scale-from", crs=None,
+                                 crs_note="no CRS: local coordinates of a reconstruction")  # fmt: skip
+    out = render_html(es, "t")
+    assert es[0].data["summary"]["crs_note"] in out
+    assert "no CRS: local coordinates of a reconstruction; not metric" in out
+    assert "blockB" in out and "not metric</b> — no GPS and no --scale-from" in out
+    assert out.count("not metric</b>") == 1
