@@ -370,3 +370,35 @@ def test_video_sharpest_frame_per_slot_blurred_dropped_then_resumes(tmp_path):
     plan = run_reconstruct(video, ws, opts)
     assert not plan.run
     assert next((ws / "reconstruct" / "frames").glob("*.json")).stat().st_mtime_ns == stamp
+
+
+def test_dji_xmp_gimbal_pitch_and_relative_altitude(tmp_path, uav):
+    """DJI XMP: gimbal pitch splits nadir from oblique views (only nadir ones give the UAV's up axis) and
+    the relative altitude is summarised (suggested for --scale-from height when the model is not metric)."""
+    from PIL import Image
+
+    from orchard_yield.reconstruct.georef import up_hint
+    from orchard_yield.reconstruct.images import scan_photos
+    from orchard_yield.reconstruct.stage import _dji
+
+    src = uav[0] / "images" / "uav"
+    pitches = {0: "-90.0", 1: "-89.9", 2: "-45.0", 3: "+0.0"}
+    for k, pitch in pitches.items():
+        xmp = (f'<x:xmpmeta xmlns:x="adobe:ns:meta/"><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
+               f'<rdf:Description xmlns:drone-dji="http://www.dji.com/drone-dji/1.0/" '
+               f'drone-dji:RelativeAltitude="+{30 + k}.50" drone-dji:GimbalPitchDegree="{pitch}"/></rdf:RDF>'
+               f"</x:xmpmeta>").encode()  # fmt: skip
+        with Image.open(src / f"uav_00{k}.jpg") as im:
+            im.save(tmp_path / f"uav_00{k}.jpg", xmp=xmp, quality=95)
+    ps = scan_photos(tmp_path)
+    got = {p.name: (p.relative_altitude, p.gimbal_pitch) for p in ps.photos}
+    assert got["uav_000.jpg"] == (30.5, -90.0) and got["uav_003.jpg"] == (33.5, 0.0)
+    nadir, info = _dji(ps)
+    assert nadir == {"uav_000.jpg", "uav_001.jpg"}
+    assert (info["nadir"], info["oblique"], info["relative_altitude_median_m"]) == (2, 2, 32.0)
+    rec = pycolmap.Reconstruction(str(uav[1] / "reconstruct" / "sparse"))
+    axes = [-np.asarray(rec.images[i].cam_from_world().rotation.matrix())[2] for i in rec.reg_image_ids()
+            if rec.images[i].name in nadir]  # fmt: skip
+    want = np.mean(axes, axis=0)
+    assert up_hint(rec, "uav", nadir) == pytest.approx(want / np.linalg.norm(want))
+    assert up_hint(rec, "uav", {"uav_000.jpg"}) == pytest.approx(up_hint(rec, "uav"))  # one is too few

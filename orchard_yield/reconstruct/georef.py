@@ -24,10 +24,17 @@ def _sim(rec, scale: float, R: np.ndarray, t: np.ndarray) -> None:
     rec.transform(pycolmap.Sim3d(float(scale), pycolmap.Rotation3d(np.asarray(R, float)), np.asarray(t, float)))
 
 
-def up_hint(rec, sensor: str) -> np.ndarray:
-    """Rough world 'up' from the cameras: UAV cameras look down; UGV cameras are upright (image y = down)."""
+def up_hint(rec, sensor: str, nadir: set[str] | None = None) -> np.ndarray:
+    """Rough world 'up' from the cameras: UAV cameras look down; UGV cameras are upright (image y = down).
+
+    ``nadir``: names of UAV views known to look straight down (DJI gimbal pitch); when at least 2 are
+    registered only they are used, since oblique views tilt the mean viewing direction."""
+    ids = list(rec.reg_image_ids())
+    if sensor == "uav" and nadir:
+        only = [i for i in ids if rec.images[i].name in nadir]
+        ids = only if len(only) >= 2 else ids
     axes = []
-    for i in rec.reg_image_ids():
+    for i in ids:
         R = np.asarray(rec.images[i].cam_from_world().rotation.matrix())
         axes.append(-R[2] if sensor == "uav" else -R[1])  # rows of R: camera axes in world coordinates
     u = np.mean(axes, axis=0)
@@ -84,9 +91,9 @@ def _any_perp(a: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def level_with_ground(rec, seed: int = 0, sensor: str = "uav") -> dict[str, Any]:
+def level_with_ground(rec, seed: int = 0, sensor: str = "uav", nadir: set[str] | None = None) -> dict[str, Any]:
     """Without GPS: rotate so the ground plane is z = 0 with +Z up and the camera path runs along +X."""
-    up = up_hint(rec, sensor)
+    up = up_hint(rec, sensor, nadir)
     gp = ground_plane(rec, seed, up)
     how = "ground plane"
     if gp is None:  # no clear ground: the cameras' up axis, the floor at the lowest 5 % of the points
@@ -213,7 +220,7 @@ def gps_trust(photos, names: list[str], centres: np.ndarray, residuals: np.ndarr
 
 def align_to_gps(
     rec, photos, crs: str = "enu", max_error: float = 5.0, seed: int = 0, sensor: str = "ugv",
-    max_scale_error: float = 0.05,
+    max_scale_error: float = 0.05, nadir: set[str] | None = None,
 ) -> dict[str, Any]:
     """Similarity alignment of the model to GPS positions (RANSAC); fixes roll with the ground on a line.
 
@@ -247,7 +254,7 @@ def align_to_gps(
     sv = np.linalg.svd(c, compute_uv=False) / math.sqrt(len(c))
     if sv[1] < max(1.0, 0.05 * sv[0]):
         axis = np.linalg.svd(c, full_matrices=False)[2][0]
-        up = up_hint(rec, sensor)
+        up = up_hint(rec, sensor, nadir)
         gp = ground_plane(rec, seed, up)
         # without a clear ground plane: the cameras' up axis (UGV upright; UAV near-nadir, gimbal-levelled)
         z = np.array([0, 0, 1.0])

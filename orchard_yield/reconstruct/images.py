@@ -29,6 +29,8 @@ class Photo:
     gps: tuple[float, float, float] | None = None  # (lat, lon, alt) WGS84 degrees, metres
     gps_error: float | None = None  # the receiver's stated horizontal error, metres (None: not stated)
     gps_error_source: str | None = None  # EXIF GPSHPositioningError, DJI XMP RtkStdLat/Lon, ...
+    relative_altitude: float | None = None  # DJI XMP RelativeAltitude: metres above the take-off point
+    gimbal_pitch: float | None = None  # DJI XMP GimbalPitchDegree: -90 looks straight down (nadir)
 
 
 @dataclass
@@ -96,6 +98,34 @@ def _xmp_value(xmp: str, key: str) -> float | None:
     return v if math.isfinite(v) and v >= 0 else None
 
 
+def _xmp_signed(xmp: str, key: str) -> float | None:
+    m = re.search(rf'{re.escape(key)}\s*=\s*"([^"]*)"', xmp) or re.search(rf"<{re.escape(key)}>([^<]*)<", xmp)
+    try:
+        v = float(m.group(1).strip()) if m else math.nan
+    except ValueError:
+        return None
+    return v if math.isfinite(v) else None
+
+
+def read_xmp(path: Path) -> str | None:
+    """The XMP packet of a JPEG (it sits in an APP1 segment near the start), or None."""
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 18)
+    a, b = head.find(b"<x:xmpmeta"), head.find(b"</x:xmpmeta>")
+    return head[a:b].decode("utf-8", errors="replace") if a >= 0 and b > a else None
+
+
+NADIR_PITCH = -80.0  # a gimbal pitched this far down or further counts as a nadir view
+
+
+def read_dji(xmp: str | None) -> tuple[float | None, float | None]:
+    """(relative altitude m, gimbal pitch degrees) from DJI's XMP (drone-dji:...), each None when absent."""
+    if not xmp:
+        return None, None
+    pitch = _xmp_signed(xmp, "drone-dji:GimbalPitchDegree")
+    return _xmp_signed(xmp, "drone-dji:RelativeAltitude"), pitch if pitch is None or -180 <= pitch <= 180 else None
+
+
 def read_gps_error(img, path: Path | None = None) -> tuple[float | None, str | None]:
     """(stated horizontal GPS error in metres, where it was read) from EXIF GPSHPositioningError or the
     XMP accuracy fields of DJI (RTK) and multispectral cameras; (None, None) when the photo states none."""
@@ -107,13 +137,7 @@ def read_gps_error(img, path: Path | None = None) -> tuple[float | None, str | N
                 return v, "EXIF GPSHPositioningError"
     except Exception:  # noqa: BLE001 - malformed EXIF means "not stated"
         pass
-    xmp = None
-    if path is not None:
-        with open(path, "rb") as fh:
-            head = fh.read(1 << 18)  # XMP sits in an APP1 segment near the start of a JPEG
-        a, b = head.find(b"<x:xmpmeta"), head.find(b"</x:xmpmeta>")
-        if a >= 0 and b > a:
-            xmp = head[a:b].decode("utf-8", errors="replace")
+    xmp = read_xmp(path) if path is not None else None
     if xmp:
         for keys in _XMP_ERRORS:
             vals = [_xmp_value(xmp, k) for k in keys]
@@ -142,9 +166,10 @@ def read_gps_sidecar(path: Path) -> dict[str, tuple[tuple[float, float, float], 
     return out
 
 
-def check_photo(path: Path) -> tuple[int, int, tuple[float, float, float] | None, tuple[float | None, str | None]]:
+def check_photo(path: Path) -> tuple[int, int, tuple[float, float, float] | None, tuple[float | None, str | None],
+                                     tuple[float | None, float | None]]:  # fmt: skip
     """Decode the whole image (a truncated or corrupt file raises ``ValueError`` with the reason):
-    (width, height, GPS or None, (stated GPS error, its source))."""
+    (width, height, GPS or None, (stated GPS error, its source), (DJI relative altitude, gimbal pitch))."""
     from PIL import Image, UnidentifiedImageError
 
     err: tuple[float | None, str | None] = (None, None)
@@ -162,7 +187,7 @@ def check_photo(path: Path) -> tuple[int, int, tuple[float, float, float] | None
         raise ValueError("corrupt or truncated: " + msg.split("\n")[0][:80]) from None
     if min(w, h) < MIN_SIDE:
         raise ValueError(f"too small ({w}×{h} px)")
-    return w, h, gps, err
+    return w, h, gps, err, read_dji(read_xmp(path))
 
 
 def scan_photos(folder: str | os.PathLike, min_images: int = 3, hasher=None) -> PhotoSet:
@@ -186,7 +211,7 @@ def scan_photos(folder: str | os.PathLike, min_images: int = 3, hasher=None) -> 
             out.left_out.append({"name": p.name, "reason": "empty file (0 bytes)"})
             continue
         try:
-            w, h, gps, (gerr, gsrc) = check_photo(p)
+            w, h, gps, (gerr, gsrc), (rel_alt, pitch) = check_photo(p)
         except ValueError as exc:
             out.left_out.append({"name": p.name, "reason": str(exc)})
             continue
@@ -195,7 +220,7 @@ def scan_photos(folder: str | os.PathLike, min_images: int = 3, hasher=None) -> 
             out.left_out.append({"name": p.name, "reason": f"byte-identical copy of {seen[h_]}"})
             continue
         seen[h_] = p.name
-        out.photos.append(Photo(p.name, p, h_, w, h, gps, gerr, gsrc))
+        out.photos.append(Photo(p.name, p, h_, w, h, gps, gerr, gsrc, rel_alt, pitch))
     sidecar = read_gps_sidecar(folder / GPS_SIDECAR)
     for ph in out.photos:
         if ph.gps is None and ph.name in sidecar:

@@ -212,6 +212,20 @@ def _left_out_unregistered(photos: PhotoSet, registered: set[str], models: list[
     return out
 
 
+def _dji(photos: PhotoSet) -> tuple[set[str], dict[str, Any]]:
+    """(names of nadir views, summary) from the DJI XMP of the photos (gimbal pitch, relative altitude)."""
+    from .images import NADIR_PITCH
+
+    pitched = [p for p in photos.photos if p.gimbal_pitch is not None]
+    alts = [p.relative_altitude for p in photos.photos if p.relative_altitude is not None]
+    if not pitched and not alts:
+        return set(), {}
+    nadir = {p.name for p in pitched if p.gimbal_pitch <= NADIR_PITCH}
+    return nadir, {"with_gimbal_pitch": len(pitched), "nadir": len(nadir), "oblique": len(pitched) - len(nadir),
+                   "nadir_pitch_deg": NADIR_PITCH,
+                   "relative_altitude_median_m": float(np.median(alts)) if len(alts) >= 3 else None}  # fmt: skip
+
+
 def _stats(rec) -> dict[str, Any]:
     return {"registered_images": rec.num_reg_images(), "points": rec.num_points3D(),
             "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
@@ -373,10 +387,13 @@ def run_reconstruct(
 
             offset = np.zeros(3)
             scale_spec = georef.parse_scale_from(opts.scale_from)
+            nadir, dji = _dji(photos)
+            if dji:
+                report["dji"] = dji
             gr = None
             if gps_ok:
                 gr = georef.align_to_gps(rec, photos.photos, opts.crs, opts.gps_max_error, opts.seed, opts.sensor,
-                                         opts.gps_max_scale_error)  # fmt: skip
+                                         opts.gps_max_scale_error, nadir)  # fmt: skip
                 if gr["metric"]:
                     offset = np.asarray(gr["origin"]["offset"], float)
                     if opts.scale_from:
@@ -384,7 +401,7 @@ def run_reconstruct(
                 else:  # GPS too coarse for this camera path: levelled (and scaled) as without GPS, no CRS
                     report["gps"] = gr
                     why = gr["trust"]["reason"]
-                    gr = georef.level_with_ground(rec, opts.seed, opts.sensor)
+                    gr = georef.level_with_ground(rec, opts.seed, opts.sensor, nadir)
                     gr["gps_not_used"] = why
                     if scale_spec:
                         gr.update(georef.apply_scale(rec, scale_spec))
@@ -393,12 +410,17 @@ def run_reconstruct(
                         gr["warning"] = (f"{why}: the model is NOT metric — sizes and kilograms are wrong; give "
                                          "--scale-from height:H (camera height, m) or distance:A.jpg,B.jpg,D (m)")  # fmt: skip
             if gr is None:
-                gr = georef.level_with_ground(rec, opts.seed, opts.sensor)
+                gr = georef.level_with_ground(rec, opts.seed, opts.sensor, nadir)
                 if scale_spec:
                     gr.update(georef.apply_scale(rec, scale_spec))
                 else:
                     gr["warning"] = ("no GPS and no --scale-from: the model is NOT metric; sizes and kilograms "
                                      "are wrong until it is scaled")  # fmt: skip
+            if not scale_spec and not gr.get("metric") and dji.get("relative_altitude_median_m"):
+                h = dji["relative_altitude_median_m"]
+                gr["warning"] = (f"{gr.get('warning') or 'the model is NOT metric'} (the DJI relative altitude "
+                                 f"suggests --scale-from height:{h:.1f}, if the drone took off at the block's "
+                                 "ground level)")  # fmt: skip
             if gr.get("warning"):
                 warn(gr["warning"])
                 report["warnings"].append(gr["warning"])
