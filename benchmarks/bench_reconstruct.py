@@ -178,39 +178,51 @@ def ugv_drive(root: Path, n: int, width: int, gap: tuple[int, float] | None, thr
 
 
 def video_drive(root: Path, n: int, width: int, spacing: float, threads: int, max_features: int,
-                modes: list[str], src_fps: float = 10.0) -> list[dict]:
+                modes: list[str], src_fps: float = 10.0, reuse: bool = False, calibs: tuple = (True, False)) -> list[dict]:
     """A UGV drive video (testscene, a view every ``spacing`` m, one frame each, Motion-JPEG) through
     `reconstruct VIDEO`, at every frame (``--fps`` = the video's) and by motion."""
+    import resource
+
     import cv2
 
     from orchard_yield.reconstruct import ReconstructOptions, run_reconstruct
     from orchard_yield.reconstruct.testscene import render_views, umeyama
 
     base = root / f"video{n}"
-    shutil.rmtree(base, ignore_errors=True)
-    t = time.perf_counter()
-    truth = render_views(base, "ugv", n, width, width * 3 // 4, seed=0, spacing=spacing)
-    views = sorted((base / "images" / "ugv").glob("*.jpg"))
     video = base / "drive.avi"
-    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), src_fps, (width, width * 3 // 4))
-    for v in views:
-        w.write(cv2.imread(str(v)))
-    w.release()
+    t = time.perf_counter()
+    if reuse and video.exists():  # the same render (same arguments and --out): only the workspaces are redone
+        truth = json.loads((base / "truth" / "ugv" / "centres.json").read_text())
+        for ws in base.glob("ws_*"):
+            shutil.rmtree(ws)
+    else:
+        shutil.rmtree(base, ignore_errors=True)
+        truth = render_views(base, "ugv", n, width, width * 3 // 4, seed=0, spacing=spacing)
+        w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), src_fps, (width, width * 3 // 4))
+        for v in sorted((base / "images" / "ugv").glob("*.jpg")):
+            w.write(cv2.imread(str(v)))
+        w.release()
+    views = sorted((base / "images" / "ugv").glob("*.jpg"))
     t_render = time.perf_counter() - t
     c = np.array([truth["centres"][v.name] for v in views])
     drive = float(np.linalg.norm(c.max(axis=0) - c.min(axis=0)))
     f, _, cx, cy = truth["camera"]
     rows = []
     for mode in modes:
-        for calib in (True, False):
+        for calib in calibs:
             ws = base / f"ws_{mode}_{int(calib)}"
             opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, dense=False,
                                                   sensor="ugv", video_fps="motion" if mode == "motion" else src_fps,
                                                   min_registered_fraction=0.1,
                                                   camera_params=[f, f, cx, cy] if calib else None)  # fmt: skip
             t = time.perf_counter()
+            ru0 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
             run_reconstruct(video, ws, opts)
             total = time.perf_counter() - t
+            # CPU seconds of this process and the pycolmap children: on a shared machine the wall time is
+            # inflated, CPU / threads is what 2 free cores would take (at best)
+            ru1 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+            cpu = sum(b.ru_utime + b.ru_stime - a.ru_utime - a.ru_stime for a, b in zip(ru0, ru1))
             rep = json.loads((ws / "reconstruct" / "report.json").read_text())
             import pycolmap
 
@@ -225,7 +237,7 @@ def video_drive(root: Path, n: int, width: int, spacing: float, threads: int, ma
                          "other": [m["registered"] for m in rep["other_models"]],
                          "joined": bool(rep.get("joined", {}) and rep["joined"].get("added")),
                          "err_rel_drive": err / drive, "drive_m": drive, "total_s": total,
-                         "timings": rep["timings_s"], "render_s": t_render})  # fmt: skip
+                         "timings": rep["timings_s"], "render_s": t_render, "cpu_s": cpu})  # fmt: skip
             print(rows[-1], flush=True)
     return rows
 
@@ -249,6 +261,8 @@ def main() -> None:
     ap.add_argument("--spacing", type=float, default=0.6, help="with --ugv-drive/--video: metres between frames")
     ap.add_argument("--video", type=int, default=0, help="also an N-frame UGV drive video through reconstruct VIDEO")
     ap.add_argument("--video-modes", nargs="+", default=["all", "motion"], help="all frames and/or motion")
+    ap.add_argument("--reuse", action="store_true", help="with --video and --out: reuse the rendered video")
+    ap.add_argument("--calibrated-only", action="store_true", help="with --video: only with known intrinsics")
     a = ap.parse_args()
 
     import os
@@ -258,20 +272,21 @@ def main() -> None:
 
     root = a.out or Path(tempfile.mkdtemp(prefix="bench_rc_"))
     if a.video:
-        rows = video_drive(root, a.video, a.width, a.spacing, a.threads, a.max_features, a.video_modes)
+        rows = video_drive(root, a.video, a.width, a.spacing, a.threads, a.max_features, a.video_modes,
+                           reuse=a.reuse, calibs=(True,) if a.calibrated_only else (True, False))
         print(f"\nUGV drive video: {a.video} frames (10 fps), a view every {a.spacing} m, {a.width} px, "
               f"{a.threads} threads, {a.max_features} SIFT features, no GPS, sparse only "
               f"(nice -n 10, machine shared with other jobs: times inflated)\n")  # fmt: skip
         print("| frames kept | intrinsics | frames | registered (main) | other models | joined | "
-              "centre err max (% of drive) | extract s | match s | map s | total s |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+              "centre err max (% of drive) | extract s | match s | map s | total s | CPU s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             tm = r["timings"]
             print(f"| {'every frame' if r['mode'] == 'all' else 'by motion'} | "
                   f"{'calibrated' if r['calibrated'] else 'estimated'} | {r['frames']} | {r['registered']} | "
                   f"{r['other'] or '–'} | {'yes' if r['joined'] else 'no'} | {100 * r['err_rel_drive']:.2f} "
                   f"(drive {r['drive_m']:.1f} m) | {tm['extract']:.0f} | {tm['match']:.0f} | {tm['map']:.0f} | "
-                  f"{r['total_s']:.0f} |")  # fmt: skip
+                  f"{r['total_s']:.0f} | {r['cpu_s']:.0f} |")  # fmt: skip
         if not a.sizes or a.sizes == [0]:
             return
     if a.ugv_drive:
