@@ -2,6 +2,8 @@
 the wrapper's overhead against calling pycolmap directly, and the CPU densifier against the sparse cloud.
 
     .venv/bin/python benchmarks/bench_reconstruct.py --sizes 20 40 --width 400 --threads 2
+    .venv/bin/python benchmarks/bench_reconstruct.py --sizes 0 --ugv-drive 40 --gap 30 1.2   # one model (#17)
+    .venv/bin/python benchmarks/bench_reconstruct.py --sizes 0 --video 300 --spacing 0.1      # a drive video
 
 Views come from reconstruct_scene (ray-cast textured scene, exact cameras), so
 accuracy is the camera-centre error after a similarity fit, relative to the 16 m scene extent."""
@@ -69,7 +71,8 @@ def direct(images: Path, work: Path, threads: int, max_features: int, truth: dic
 
 
 def wrapped(images: Path, ws: Path, threads: int, max_features: int, dense: bool, dense_size: int) -> tuple[dict, float]:
-    from orchard_yield.stages.reconstruct import ReconstructOptions, run_reconstruct
+    from orchard_yield.config import ReconstructOptions
+    from orchard_yield.stages.reconstruct import run_reconstruct
 
     opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, dense=dense,
                                           dense_max_image_size=dense_size)  # fmt: skip
@@ -86,8 +89,9 @@ def orchard(root: Path, kind: str, n: int, width: int, trees: int, threads: int,
     import pycolmap
     from reconstruct_scene import umeyama
 
+    from orchard_yield.config import ReconstructOptions
     from orchard_yield.io import read_cloud
-    from orchard_yield.stages.reconstruct import ReconstructOptions, run_reconstruct
+    from orchard_yield.stages.reconstruct import run_reconstruct
     from orchard_yield.synth.images import render_views as synth_views
     from orchard_yield.synth.scene import build_scene
 
@@ -142,6 +146,107 @@ def orchard(root: Path, kind: str, n: int, width: int, trees: int, threads: int,
     return res
 
 
+def ugv_drive(root: Path, n: int, width: int, gap: tuple[int, float] | None, threads: int, max_features: int,
+              spacing: float = 0.6) -> list[dict]:
+    """A UGV drive (testscene, no GPS) with and without joining the models, calibrated and not."""
+    from reconstruct_scene import evaluate, render_views
+
+    from orchard_yield.config import ReconstructOptions
+    from orchard_yield.stages.reconstruct import run_reconstruct
+
+    base = root / f"ugv{n}"
+    shutil.rmtree(base, ignore_errors=True)
+    truth = render_views(base, "ugv", n, width, width * 3 // 4, seed=0, spacing=spacing, gap=gap)
+    c = np.array(list(truth["centres"].values()))
+    drive = float(np.linalg.norm(c.max(axis=0) - c.min(axis=0)))
+    f, _, cx, cy = truth["camera"]
+    rows = []
+    for calib in (True, False):
+        for join in (False, True):
+            ws = base / f"ws_{int(calib)}{int(join)}"
+            opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, dense=False,
+                                                  max_image_size=width, sensor="ugv", join_models=join,
+                                                  min_registered_fraction=0.1,
+                                                  camera_params=[f, f, cx, cy] if calib else None)  # fmt: skip
+            t = time.perf_counter()
+            run_reconstruct(base / "images" / "ugv", ws, opts)
+            total = time.perf_counter() - t
+            rep = json.loads((ws / "reconstruct" / "report.json").read_text())
+            ev = evaluate(ws / "reconstruct", base / "truth" / "ugv")
+            rows.append({"calibrated": calib, "join": join, "registered": rep["sparse"]["registered_images"],
+                         "other": [m["registered"] for m in rep["other_models"]], "total_s": total,
+                         "map_s": rep["timings_s"]["map"], "drive_m": drive,
+                         "err_rel_drive": ev["centre_error_max_rel"] * truth["extent"] / drive,
+                         "reproj_px": rep["sparse"]["mean_reprojection_error_px"]})  # fmt: skip
+    return rows
+
+
+def video_drive(root: Path, n: int, width: int, spacing: float, threads: int, max_features: int,
+                modes: list[str], src_fps: float = 10.0, reuse: bool = False, calibs: tuple = (True, False)) -> list[dict]:
+    """A UGV drive video (testscene, a view every ``spacing`` m, one frame each, Motion-JPEG) through
+    `reconstruct VIDEO`, at every frame (``--fps`` = the video's) and by motion."""
+    import resource
+
+    import cv2
+    from reconstruct_scene import render_views, umeyama
+
+    from orchard_yield.config import ReconstructOptions
+    from orchard_yield.stages.reconstruct import run_reconstruct
+
+    base = root / f"video{n}"
+    video = base / "drive.avi"
+    t = time.perf_counter()
+    if reuse and video.exists():  # the same render (same arguments and --out): only the workspaces are redone
+        truth = json.loads((base / "truth" / "ugv" / "centres.json").read_text())
+        for ws in base.glob("ws_*"):
+            shutil.rmtree(ws)
+    else:
+        shutil.rmtree(base, ignore_errors=True)
+        truth = render_views(base, "ugv", n, width, width * 3 // 4, seed=0, spacing=spacing)
+        w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), src_fps, (width, width * 3 // 4))
+        for v in sorted((base / "images" / "ugv").glob("*.jpg")):
+            w.write(cv2.imread(str(v)))
+        w.release()
+    views = sorted((base / "images" / "ugv").glob("*.jpg"))
+    t_render = time.perf_counter() - t
+    c = np.array([truth["centres"][v.name] for v in views])
+    drive = float(np.linalg.norm(c.max(axis=0) - c.min(axis=0)))
+    f, _, cx, cy = truth["camera"]
+    rows = []
+    for mode in modes:
+        for calib in calibs:
+            ws = base / f"ws_{mode}_{int(calib)}"
+            opts = ReconstructOptions.from_config(threads=threads, max_num_features=max_features, dense=False,
+                                                  sensor="ugv", video_fps="motion" if mode == "motion" else src_fps,
+                                                  min_registered_fraction=0.1,
+                                                  camera_params=[f, f, cx, cy] if calib else None)  # fmt: skip
+            t = time.perf_counter()
+            ru0 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+            run_reconstruct(video, ws, opts)
+            total = time.perf_counter() - t
+            # CPU seconds of this process and the pycolmap children: on a shared machine the wall time is
+            # inflated, CPU / threads is what 2 free cores would take (at best)
+            ru1 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+            cpu = sum(b.ru_utime + b.ru_stime - a.ru_utime - a.ru_stime for a, b in zip(ru0, ru1))
+            rep = json.loads((ws / "reconstruct" / "report.json").read_text())
+            import pycolmap
+
+            rec = pycolmap.Reconstruction(str(ws / "reconstruct" / "sparse"))
+            est = {rec.images[i].name: np.asarray(rec.images[i].projection_center()) for i in rec.reg_image_ids()}
+            src = np.array(list(est.values()))
+            dst = np.array([c[int(k[6:12])] for k in est])  # frame_000123.jpg is view 123
+            s, R, tr = umeyama(src, dst)
+            err = float(np.linalg.norm(s * src @ R.T + tr - dst, axis=1).max())
+            rows.append({"mode": mode, "calibrated": calib, "frames": rep["usable"],
+                         "registered": rep["sparse"]["registered_images"],
+                         "other": [m["registered"] for m in rep["other_models"]],
+                         "joined": bool(rep.get("joined", {}) and rep["joined"].get("added")),
+                         "err_rel_drive": err / drive, "drive_m": drive, "total_s": total,
+                         "timings": rep["timings_s"], "render_s": t_render, "cpu_s": cpu})  # fmt: skip
+            print(rows[-1], flush=True)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 40])
@@ -155,6 +260,14 @@ def main() -> None:
     ap.add_argument("--trees", type=int, default=4)
     ap.add_argument("--orchard-kinds", nargs="+", default=["uav", "ugv"])
     ap.add_argument("--orchard-width", type=int, default=480)
+    ap.add_argument("--ugv-drive", type=int, default=0, help="also an N-frame UGV drive (testscene, no GPS)")
+    ap.add_argument("--gap", type=float, nargs=2, default=None, metavar=("K", "M"),
+                    help="with --ugv-drive: M m more between frames K and K+1")
+    ap.add_argument("--spacing", type=float, default=0.6, help="with --ugv-drive/--video: metres between frames")
+    ap.add_argument("--video", type=int, default=0, help="also an N-frame UGV drive video through reconstruct VIDEO")
+    ap.add_argument("--video-modes", nargs="+", default=["all", "motion"], help="all frames and/or motion")
+    ap.add_argument("--reuse", action="store_true", help="with --video and --out: reuse the rendered video")
+    ap.add_argument("--calibrated-only", action="store_true", help="with --video: only with known intrinsics")
     a = ap.parse_args()
 
     import os
@@ -163,6 +276,38 @@ def main() -> None:
     from reconstruct_scene import evaluate, render_views
 
     root = a.out or Path(tempfile.mkdtemp(prefix="bench_rc_"))
+    if a.video:
+        rows = video_drive(root, a.video, a.width, a.spacing, a.threads, a.max_features, a.video_modes,
+                           reuse=a.reuse, calibs=(True,) if a.calibrated_only else (True, False))
+        print(f"\nUGV drive video: {a.video} frames (10 fps), a view every {a.spacing} m, {a.width} px, "
+              f"{a.threads} threads, {a.max_features} SIFT features, no GPS, sparse only "
+              f"(nice -n 10, machine shared with other jobs: times inflated)\n")  # fmt: skip
+        print("| frames kept | intrinsics | frames | registered (main) | other models | joined | "
+              "centre err max (% of drive) | extract s | match s | map s | total s | CPU s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            tm = r["timings"]
+            print(f"| {'every frame' if r['mode'] == 'all' else 'by motion'} | "
+                  f"{'calibrated' if r['calibrated'] else 'estimated'} | {r['frames']} | {r['registered']} | "
+                  f"{r['other'] or '–'} | {'yes' if r['joined'] else 'no'} | {100 * r['err_rel_drive']:.2f} "
+                  f"(drive {r['drive_m']:.1f} m) | {tm['extract']:.0f} | {tm['match']:.0f} | {tm['map']:.0f} | "
+                  f"{r['total_s']:.0f} | {r['cpu_s']:.0f} |")  # fmt: skip
+        if not a.sizes or a.sizes == [0]:
+            return
+    if a.ugv_drive:
+        gap = (int(a.gap[0]), a.gap[1]) if a.gap else None
+        rows = ugv_drive(root, a.ugv_drive, a.width, gap, a.threads, a.max_features, a.spacing)
+        print(f"\nUGV drive: {a.ugv_drive} frames {a.spacing} m apart, gap {gap}, {a.width} px, {a.threads} threads, "
+              f"no GPS (machine shared: times inflated)\n")  # fmt: skip
+        print("| intrinsics | join models | registered (main) | other models | centre err max (% of drive) | "
+              "reproj px | map s | total s |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {'calibrated' if r['calibrated'] else 'estimated'} | {'yes' if r['join'] else 'no'} | "
+                  f"{r['registered']}/{a.ugv_drive} | {r['other'] or '–'} | {100 * r['err_rel_drive']:.2f} "
+                  f"(drive {r['drive_m']:.1f} m) | {r['reproj_px']:.2f} | {r['map_s']:.1f} | {r['total_s']:.1f} |")  # fmt: skip
+        if not a.sizes or a.sizes == [0]:
+            return
     if a.orchard:
         print("| orchard | images | registered | georef | camera err max m | dense s | total s | "
               "sparse pts / median err m / apples | dense pts / median err m / apples |")

@@ -356,7 +356,9 @@ def reconstruct(
     config: Annotated[Path | None, typer.Option(
         help="YAML with reconstruct options (a `reconstruct:` mapping; `orchard-yield defaults` lists them).")] = None,
     threads: Annotated[int | None, typer.Option(help="CPU threads (default: all cores).")] = None,
-    fps: Annotated[float | None, typer.Option(help="A video: frames kept per second (the sharpest of each).")] = None,
+    fps: Annotated[
+        str | None, typer.Option(help="A video: frames kept per second (the sharpest of each), or 'motion'.")
+    ] = None,
     force: Force = False,
     dry_run: DryRun = False,
 ) -> None:

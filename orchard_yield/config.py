@@ -89,6 +89,8 @@ class ReconstructOptions(Options):
     sequential_overlap: int = Field(10, ge=1, description="neighbours matched in a sequence (plus quadratic steps)")
     max_ratio: float = Field(0.8, gt=0, le=1, description="SIFT ratio test")
     mapper: Literal["incremental", "global"] = "incremental"
+    join_models: bool = Field(True, description="incremental: frames left out of the largest model (a gap in a "
+                              "drive) are registered into it with relaxed thresholds")
     max_image_size: int = Field(1600, ge=64, description="SIFT works on images scaled to this longest side (px)")
     max_num_features: int = Field(8192, ge=100)
     use_gps: bool = Field(True, description="EXIF GPS (or IMAGES/gps.csv) → similarity to local metric coordinates")
@@ -96,7 +98,10 @@ class ReconstructOptions(Options):
     gps_max_error: float = Field(5.0, gt=0, description="metres, RANSAC threshold of the GPS alignment")
     gps_max_scale_error: float = Field(0.05, gt=0, description="GPS fixes the scale only when this sure of it")
     scale_from: str | None = Field(None, description="without GPS: height:H (camera height, m) or distance:A,B,D")
-    video_fps: float = Field(2.0, gt=0, description="a video: frames kept per second (the sharpest of each slot)")
+    video_fps: float | Literal["motion"] = Field(
+        2.0, description="a video: frames kept per second (the sharpest of each slot), or motion")
+    video_motion: float = Field(0.08, gt=0, lt=1, description="video_fps motion: keep a frame once the median "
+                                "optical flow since the last kept one reaches this × the image size")
     video_min_sharpness: float = Field(0.5, ge=0, description="a video: drop frames below this × the median sharpness")
     dense: bool = Field(True, description="compute the dense cloud")
     dense_max_image_size: int = Field(640, ge=64)
@@ -133,6 +138,8 @@ class ReconstructOptions(Options):
                                  f"params, got {n}")  # fmt: skip
         if self.camera_model is None:
             self.camera_model = "SIMPLE_RADIAL"
+        if self.video_fps != "motion" and not self.video_fps > 0:
+            raise ValueError("video_fps must be a positive number of frames per second, or motion")
         from orchard_yield.photogrammetry.georef import parse_scale_from
 
         try:

@@ -18,7 +18,7 @@ from orchard_yield.runtime.files import atomic_write_json, hash_json
 from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "reconstruct"
-CODE_VERSION = "2"  # 2: CRS in report.json, cloud.ply and cloud.laz; GPS trust; video input
+CODE_VERSION = "3"  # 2: CRS in report.json, cloud.ply and cloud.laz; GPS trust; video input. 3: models joined
 Options = ReconstructOptions
 SOURCE = "images"  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = True
@@ -94,17 +94,35 @@ def _extract(run: StageRun, photos: PhotoSet, opts: ReconstructOptions, db: Path
     return {"extracted": extracted, "reused": len(sync["keep"]), "re_extracted": sync["dropped"]}
 
 
-def _left_out_unregistered(photos: PhotoSet, registered: set[str], models: list[dict]) -> list[dict[str, str]]:
-    other = {n: i for i, m in enumerate(models[1:], 1) for n in m["names"]}
+def _left_out_unregistered(photos: PhotoSet, registered: set[str], models: list[dict],
+                           db: Path | None = None) -> list[dict[str, str]]:  # fmt: skip
+    other = {n: i for i, m in enumerate(models[1:], 1) for n in m["names"] if n not in registered}
+    unreg = [n for n in photos.names if n not in registered]
+    link = sfm.links(db, unreg, registered) if db is not None and unreg else {}
     out = []
-    for n in photos.names:
-        if n in registered:
-            continue
+    for n in unreg:
+        partner, k = link.get(n, (None, 0))
+        why = (f"its best link to the main model is {k} verified matches with {partner}" if partner
+               else "no verified matches with any registered image")  # fmt: skip
         if n in other:
-            out.append({"name": n, "reason": f"registered only in a separate model #{other[n]} (no link to the main one)"})
+            out.append({"name": n, "reason": f"registered only in a separate model #{other[n]}; {why}"})
         else:
-            out.append({"name": n, "reason": "not registered (too few matches to the others)"})
+            out.append({"name": n, "reason": f"not registered: {why}"})
     return out
+
+
+def _dji(photos: PhotoSet) -> tuple[set[str], dict[str, Any]]:
+    """(names of nadir views, summary) from the DJI XMP of the photos (gimbal pitch, relative altitude)."""
+    from orchard_yield.photogrammetry.images import NADIR_PITCH
+
+    pitched = [p for p in photos.photos if p.gimbal_pitch is not None]
+    alts = [p.relative_altitude for p in photos.photos if p.relative_altitude is not None]
+    if not pitched and not alts:
+        return set(), {}
+    nadir = {p.name for p in pitched if p.gimbal_pitch <= NADIR_PITCH}
+    return nadir, {"with_gimbal_pitch": len(pitched), "nadir": len(nadir), "oblique": len(pitched) - len(nadir),
+                   "nadir_pitch_deg": NADIR_PITCH,
+                   "relative_altitude_median_m": float(np.median(alts)) if len(alts) >= 3 else None}  # fmt: skip
 
 
 def _stats(rec) -> dict[str, Any]:
@@ -163,11 +181,14 @@ def run_reconstruct(
         from orchard_yield.photogrammetry.video import extract_frames
 
         vhash, frames_root = ws.file_hash(video), ws.root / STAGE / "frames"
-        if dry_run and not frames_done(frames_root, vhash, opts.video_fps, opts.video_min_sharpness):
+        if dry_run and not frames_done(frames_root, vhash, opts.video_fps, opts.video_min_sharpness, opts.video_motion):
             return run_stage(ws, STAGE, {"video": video}, opts.model_dump(exclude=_RUNTIME), lambda run: {}, CODE_VERSION,
                              force=force, dry_run=True)  # fmt: skip
-        info(f"reconstruct: frames of {video.name} at {opts.video_fps:g} fps")
-        images_dir, video_info = extract_frames(video, frames_root, opts.video_fps, opts.video_min_sharpness, vhash)
+        how = (f"by motion (every {opts.video_motion:g} × the image size)" if opts.video_fps == "motion"
+               else f"at {opts.video_fps:g} fps")  # fmt: skip
+        info(f"reconstruct: frames of {video.name} {how}")
+        images_dir, video_info = extract_frames(video, frames_root, opts.video_fps, opts.video_min_sharpness, vhash,
+                                                opts.video_motion)  # fmt: skip
         for r in video_info["dropped"]:
             warn(f"left out {r['name']} (t = {r['time_s']} s): {r['reason']}")
     photos = scan_photos(images_dir, opts.min_images, hasher=ws.file_hash)
@@ -217,7 +238,8 @@ def run_reconstruct(
             # kept beside the database (not in .work) so that changing only dense/georef options reuses it
             map_key = hash_json({"images": {p.name: p.hash for p in photos.photos}, "mapper": opts.mapper,
                                  "fix": fix, "seed": opts.seed, "matcher": method, "ratio": opts.max_ratio,
-                                 "overlap": opts.sequential_overlap})[:12]  # fmt: skip
+                                 "overlap": opts.sequential_overlap,
+                                 "join": ["merge3", sfm.JOIN_RELAXED] if opts.join_models else False})[:12]  # fmt: skip
             mdir = db_dir / "models" / map_key
             done = mdir / "mapped.json"
             if done.exists() and all(Path(m["path"]).exists() for m in json.loads(done.read_text())["models"]):
@@ -228,7 +250,8 @@ def run_reconstruct(
                 info(f"reconstruct: {opts.mapper} mapping of {len(photos.photos)} images")
                 res = sfm.run_step("map", log, opts.step_timeout_s, database=str(db), image_dir=str(photos.folder),
                                    output=str(mdir / "out"), mapper=opts.mapper, names=photos.names,
-                                   fix_intrinsics=fix, threads=opts.threads, seed=opts.seed)  # fmt: skip
+                                   fix_intrinsics=fix, threads=opts.threads, seed=opts.seed,
+                                   join=opts.join_models)  # fmt: skip
                 atomic_write_json(done, res)
                 for old in (db_dir / "models").iterdir():  # keep the latest few mappings only
                     if old != mdir and old.stat().st_mtime < mdir.stat().st_mtime - 3600:
@@ -239,7 +262,7 @@ def run_reconstruct(
                                   f"({after['verified_pairs']} verified pairs)", "the photos must overlap more")  # fmt: skip
         rec = pycolmap.Reconstruction(models[0]["path"])
         registered = {rec.images[i].name for i in rec.reg_image_ids()}
-        unreg = _left_out_unregistered(photos, registered, models)
+        unreg = _left_out_unregistered(photos, registered, models, db)
         frac = len(registered) / len(photos.photos)
         if frac < opts.min_registered_fraction or len(registered) < 3:
             names = ", ".join(r["name"] for r in unreg[:8])
@@ -250,15 +273,26 @@ def run_reconstruct(
             warn(f"left out {r['name']}: {r['reason']}")
         report["left_out"] += unreg
         report["other_models"] = [{"registered": m["registered"], "names": m["names"]} for m in models[1:]]
+        if res.get("joined"):
+            j = res["joined"]
+            report["joined"] = j
+            if j["added"]:
+                how = "merged with the other models" if j["merged"] else "registered"
+                info(f"reconstruct: {len(j['added'])} frame(s) left out of the largest model ({j['before']} images) "
+                     f"{how} into it: {', '.join(j['added'][:6])}"
+                     f"{' …' if len(j['added']) > 6 else ''}")  # fmt: skip
         with run.timed("georef"):
             from orchard_yield.photogrammetry import georef
 
             offset = np.zeros(3)
             scale_spec = georef.parse_scale_from(opts.scale_from)
+            nadir, dji = _dji(photos)
+            if dji:
+                report["dji"] = dji
             gr = None
             if gps_ok:
                 gr = georef.align_to_gps(rec, photos.photos, opts.crs, opts.gps_max_error, opts.seed, opts.sensor,
-                                         opts.gps_max_scale_error)  # fmt: skip
+                                         opts.gps_max_scale_error, nadir)  # fmt: skip
                 if gr["metric"]:
                     offset = np.asarray(gr["origin"]["offset"], float)
                     if opts.scale_from:
@@ -266,7 +300,7 @@ def run_reconstruct(
                 else:  # GPS too coarse for this camera path: levelled (and scaled) as without GPS, no CRS
                     report["gps"] = gr
                     why = gr["trust"]["reason"]
-                    gr = georef.level_with_ground(rec, opts.seed, opts.sensor)
+                    gr = georef.level_with_ground(rec, opts.seed, opts.sensor, nadir)
                     gr["gps_not_used"] = why
                     if scale_spec:
                         gr.update(georef.apply_scale(rec, scale_spec))
@@ -275,12 +309,17 @@ def run_reconstruct(
                         gr["warning"] = (f"{why}: the model is NOT metric — sizes and kilograms are wrong; give "
                                          "--scale-from height:H (camera height, m) or distance:A.jpg,B.jpg,D (m)")  # fmt: skip
             if gr is None:
-                gr = georef.level_with_ground(rec, opts.seed, opts.sensor)
+                gr = georef.level_with_ground(rec, opts.seed, opts.sensor, nadir)
                 if scale_spec:
                     gr.update(georef.apply_scale(rec, scale_spec))
                 else:
                     gr["warning"] = ("no GPS and no --scale-from: the model is NOT metric; sizes and kilograms "
                                      "are wrong until it is scaled")  # fmt: skip
+            if not scale_spec and not gr.get("metric") and dji.get("relative_altitude_median_m"):
+                h = dji["relative_altitude_median_m"]
+                gr["warning"] = (f"{gr.get('warning') or 'the model is NOT metric'} (the DJI relative altitude "
+                                 f"suggests --scale-from height:{h:.1f}, if the drone took off at the block's "
+                                 "ground level)")  # fmt: skip
             if gr.get("warning"):
                 warn(gr["warning"])
                 report["warnings"].append(gr["warning"])
