@@ -230,16 +230,7 @@ def _img(pid: str, b64: str, alt: str) -> str:
     return f'<img class="plot" id="plot-{pid}" alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
 
 
-def _plots(entries: list[Entry]) -> dict[str, str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out: dict[str, str] = {}
-    blocks = sorted({e.block for e in entries})
-    latest = {b: max((e for e in entries if e.block == b), key=lambda e: e.date) for b in blocks}
-
+def _plot_blocks(plt, entries: list[Entry], blocks: list[str], latest: dict, out: dict[str, str]) -> None:
     # totals per block (latest date)
     fig, ax = plt.subplots(figsize=(max(5, 1.3 * len(blocks) + 3), 3.4))
     kg = [latest[b].data["totals"]["yield_kg"] for b in blocks]
@@ -260,6 +251,8 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
         ax.legend(h[:1], lab[:1], loc="best")
     out["blocks"] = _png(fig)
 
+
+def _plot_rows(plt, entries: list[Entry], blocks: list[str], latest: dict, out: dict[str, str]) -> None:
     # per-row totals (latest date per block)
     labels, vals = [], []
     for b in blocks:
@@ -274,6 +267,9 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
     ax.set_title("Fruits per row (latest date)")
     out["rows"] = _png(fig)
 
+
+def _plot_map(plt, entries: list[Entry], blocks: list[str], latest: dict, out: dict[str, str]) -> None:
+    n = len(blocks)
     # map of trees coloured by fruit count, one panel per block
     n = len(blocks)
     fig, axes = plt.subplots(1, n, figsize=(min(16, 5.5 * n), 4.6), squeeze=False)
@@ -302,6 +298,9 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
         ax.set_title(f"Block {b}, {latest[b].date}")
     out["map"] = _png(fig)
 
+
+def _plot_sizes(plt, entries: list[Entry], blocks: list[str], latest: dict, out: dict[str, str]) -> None:
+    n = len(blocks)
     # fruit-size histograms per block (dates overlaid): measured diameters of the sized fruit only
     fig, axes = plt.subplots(1, n, figsize=(min(16, 5.5 * n), 3.4), squeeze=False)
     bins = np.arange(40, 112, 2)
@@ -316,6 +315,9 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
         ax.legend(fontsize=8)
     out["sizes"] = _png(fig)
 
+
+def _plot_size_classes(plt, entries: list[Entry], blocks: list[str], latest: dict, out: dict[str, str]) -> None:
+    n = len(blocks)
     # size classes per block (dates side by side): expected fruits on trees per class, unsized included
     fig, axes = plt.subplots(1, n, figsize=(min(16, 5.5 * n), 3.4), squeeze=False)
     for ax, b in zip(axes[0], blocks):
@@ -332,6 +334,8 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
         ax.legend(fontsize=8)
     out["size_classes"] = _png(fig)
 
+
+def _plot_dates(plt, entries: list[Entry], blocks: list[str], latest: dict, out: dict[str, str]) -> None:
     # comparison across dates
     dates = sorted({e.date for e in entries})
     if len(dates) > 1:
@@ -353,6 +357,19 @@ def _plots(entries: list[Entry]) -> dict[str, str]:
             a.xaxis.set_major_locator(loc)
             a.xaxis.set_major_formatter(mdates.ConciseDateFormatter(loc))
         out["dates"] = _png(fig)
+
+
+def _plots(entries: list[Entry]) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out: dict[str, str] = {}
+    blocks = sorted({e.block for e in entries})
+    latest = {b: max((e for e in entries if e.block == b), key=lambda e: e.date) for b in blocks}
+    for plot in (_plot_blocks, _plot_rows, _plot_map, _plot_sizes, _plot_size_classes, _plot_dates):
+        plot(plt, entries, blocks, latest, out)
     return out
 
 
@@ -395,20 +412,8 @@ def _coordinates(summary: dict[str, Any]) -> str:
     return f"{text}; not metric" if summary.get("metric") is False else text
 
 
-def render_html(entries: list[Entry], title: str) -> str:
-    from importlib.resources import files
-
-    from orchard_yield import __version__
-
-    plots = _plots(entries)
-    es = sorted(entries, key=lambda e: (e.block, e.date))
-    parts = []
-    dates = sorted({e.date for e in es})
-    parts.append(
-        f"<p>{len({e.block for e in es})} block(s), {len(dates)} date(s) ({html.escape(', '.join(dates))}), "
-        f"{sum(e.data['totals']['trees'] for e in es):,} trees.</p>"
-    )
-    # yield table
+def _html_yield_table(es: list[Entry], plots: dict[str, str]) -> list[str]:
+    parts: list[str] = []
     parts.append("<h2>Yield table</h2>")
     rows = []
     for e in es:
@@ -427,10 +432,18 @@ def render_html(entries: list[Entry], title: str) -> str:
             note = e.data["summary"].get("metric_note") or "the scale is not known"
             parts.append(f'<p class="note"><b>{html.escape(e.block)}, {e.date}: not metric</b> — '
                          f"{html.escape(note)}; diameters and kilograms are wrong (reconstruct --scale-from).</p>")  # fmt: skip
-    # per-block totals
+    return parts
+
+
+def _html_blocks(es: list[Entry], plots: dict[str, str]) -> list[str]:
+    parts: list[str] = []
     parts.append("<h2>Per-block totals</h2>")
     parts.append(_img("blocks", plots["blocks"], "yield per block"))
-    # per-row totals
+    return parts
+
+
+def _html_rows(es: list[Entry], plots: dict[str, str]) -> list[str]:
+    parts: list[str] = []
     parts.append("<h2>Per-row totals</h2>")
     rrows = []
     for e in es:
@@ -442,7 +455,11 @@ def render_html(entries: list[Entry], title: str) -> str:
     parts.append(_table(["block", "date", "row", "trees", "fruits", "yield (kg)", "calibrated kg"], rrows, left=2,
                         tid="row-table"))  # fmt: skip
     parts.append(_img("rows", plots["rows"], "fruits per row"))
-    # map
+    return parts
+
+
+def _html_map(es: list[Entry], plots: dict[str, str]) -> list[str]:
+    parts: list[str] = []
     parts.append("<h2>Map of trees</h2>")
     parts.append(
         '<p class="note">Tree positions coloured by detected fruit count, the rows found drawn through their '
@@ -450,7 +467,11 @@ def render_html(entries: list[Entry], title: str) -> str:
         "coordinates in the tables).</p>"
     )
     parts.append(_img("map", plots["map"], "map of trees coloured by fruit count"))
-    # sizes
+    return parts
+
+
+def _html_sizes(es: list[Entry], plots: dict[str, str]) -> list[str]:
+    parts: list[str] = []
     parts.append("<h2>Fruit sizes</h2>")
     srows = []
     for e in es:
@@ -478,7 +499,11 @@ def render_html(entries: list[Entry], title: str) -> str:
     if crows:
         parts.append(_table(["block", "date", *labels], crows, left=2, tid="class-table"))
     parts.append(_img("size_classes", plots["size_classes"], "fruits per size class"))
-    # dates
+    return parts
+
+
+def _html_dates(es: list[Entry], plots: dict[str, str]) -> list[str]:
+    parts: list[str] = []
     if "dates" in plots:
         parts.append("<h2>Comparison across dates</h2>")
         crow = []
@@ -491,7 +516,11 @@ def render_html(entries: list[Entry], title: str) -> str:
         parts.append(_table(["block", "dates", "Δ fruits", "Δ yield (kg)", "Δ mean Ø (mm)"], crow, left=2,
                             tid="date-table"))  # fmt: skip
         parts.append(_img("dates", plots["dates"], "comparison across dates"))
-    # calibration
+    return parts
+
+
+def _html_calibration(es: list[Entry], plots: dict[str, str]) -> list[str]:
+    parts: list[str] = []
     parts.append("<h2>Calibration</h2>")
     for e in es:
         s = e.data["summary"]
@@ -501,7 +530,11 @@ def render_html(entries: list[Entry], title: str) -> str:
         parts.append('<p class="note">Uncalibrated counts are fruit seen by the sensor; fruit hidden inside the canopy '
                      "is missed, so hand counts are usually higher. Pass <code>count --calibration hand.csv</code> "
                      "with a few hand-counted trees to correct every tree.</p>")  # fmt: skip
-    # quality
+    return parts
+
+
+def _html_quality(es: list[Entry], plots: dict[str, str]) -> list[str]:
+    parts: list[str] = []
     parts.append("<h2>Quality flags</h2>")
     qrows = []
     for e in es:
@@ -521,11 +554,34 @@ def render_html(entries: list[Entry], title: str) -> str:
         "points (sizes unreliable); orphans_nearby: many fruit not assigned to a tree around it; "
         "low_confidence: low segmentation confidence; no_trunk: tree seen only through its fruit.</p>"
     )
-    # sources
+    return parts
+
+
+def _html_sources(es: list[Entry], plots: dict[str, str]) -> list[str]:
+    parts: list[str] = []
     parts.append("<h2>Sources</h2>")
     srows = [[e.block, e.date, str(e.workspace), ", ".join(map(str, e.rows)) if e.rows else "all",
               _coordinates(e.data["summary"]), e.data["manifest"].get("orchard_yield", "?")] for e in es]  # fmt: skip
     parts.append(_table(["block", "date", "workspace", "rows", "coordinates", "version"], srows, left=5))
+    return parts
+
+
+def render_html(entries: list[Entry], title: str) -> str:
+    from importlib.resources import files
+
+    from orchard_yield import __version__
+
+    plots = _plots(entries)
+    es = sorted(entries, key=lambda e: (e.block, e.date))
+    parts = []
+    dates = sorted({e.date for e in es})
+    parts.append(
+        f"<p>{len({e.block for e in es})} block(s), {len(dates)} date(s) ({html.escape(', '.join(dates))}), "
+        f"{sum(e.data['totals']['trees'] for e in es):,} trees.</p>"
+    )
+    for section in (_html_yield_table, _html_blocks, _html_rows, _html_map, _html_sizes, _html_dates,
+                    _html_calibration, _html_quality, _html_sources):
+        parts += section(es, plots)
     tpl = Template(files("orchard_yield").joinpath("templates/report.html").read_text(encoding="utf-8"))
     return tpl.substitute(title=html.escape(title), body="\n".join(parts), version=html.escape(__version__))
 
