@@ -6,7 +6,10 @@
    x/y tilt U(-15°, 15°), six shear terms U(-0.2, 0.2);
 4. colour ``c' = a·c + b`` (a U(0.8, 1.2), b U(-0.2, 0.2)), then hue and saturation shifts U(-0.15, 0.15);
 5. elastic distortion: granularity U(0.01, 0.1) m, magnitude 2 × granularity (a Gaussian noise grid
-   smoothed by box filters and interpolated trilinearly).
+   smoothed by box filters and interpolated trilinearly);
+6. LiDAR ``intensity`` (when the tile has it; not in the reference): a per-point log-normal factor
+   ``exp(N(0, 0.1))``. A global gain needs none: nn.preprocess divides by the tile's 99th percentile.
+   Drawn last, so the points and colours of a tile are the same with or without an intensity field.
 
 Normalisation (z-range scaling) and voxelization follow in :func:`orchard_yield.nn.preprocess.prepare_tile`.
 Every random draw comes from the ``numpy.random.Generator`` passed in, so a seed fixes the result."""
@@ -40,6 +43,7 @@ class AugmentConfig(BaseModel):
     elastic_max_cells: int = Field(
         4_000_000, ge=1000, description="noise-grid cap; a coarser granularity is used above it"
     )
+    intensity_noise: float = Field(0.1, ge=0, le=1, description="sigma of the per-point log-normal intensity factor")
 
 
 def ground_center(xyz: np.ndarray, semantic: np.ndarray | None) -> np.ndarray:
@@ -135,4 +139,9 @@ def augment_tile(cloud: PointCloud, rng: np.random.Generator, cfg: AugmentConfig
         rgb = np.clip(np.rint(rgb01 * 255.0), 0, 255).astype(np.uint8)
     gran = rng.uniform(*cfg.elastic_granularity_m)
     xyz = elastic_distortion(xyz, gran, cfg.elastic_magnitude * gran, rng, cfg.elastic_max_cells)
-    return PointCloud(xyz, np.zeros(3), rgb, dict(sub.fields))
+    fields = dict(sub.fields)
+    if "intensity" in fields and cfg.intensity_noise > 0:
+        inten = np.asarray(fields["intensity"])
+        factor = np.exp(rng.normal(0.0, cfg.intensity_noise, size=len(inten)))
+        fields["intensity"] = (inten * factor).astype(inten.dtype if inten.dtype.kind == "f" else np.float32)
+    return PointCloud(xyz, np.zeros(3), rgb, fields)

@@ -96,7 +96,8 @@ def model_predictor(model_path: str | os.PathLike | None = None, device: str = "
     model, cfg, _ = load_model(path, device=device)
 
     def predict(cloud: PointCloud):
-        return predict_tile(model, cfg, cloud.xyz, cloud.colors, device=device)
+        return predict_tile(model, cfg, cloud.xyz, cloud.colors, device=device,
+                            intensity=cloud.fields.get("intensity"))
 
     return predict, str(path)
 
@@ -137,7 +138,9 @@ def evaluate_split(
     with bar(f"evaluate {split}", len(tiles)) as b:
         for sensor, path in tiles:
             gt = read_tile(path)
-            unlabelled = PointCloud(gt.xyz, gt.offset, gt.rgb, {})
+            # no labels; the intensity stays (colourless models read it)
+            unlabelled = PointCloud(gt.xyz, gt.offset, gt.rgb,
+                                    {k: v for k, v in gt.fields.items() if k == "intensity"})
             t1 = time.perf_counter()
             sem, inst, tree = _as_prediction(predictor(unlabelled), len(gt))
             dt = time.perf_counter() - t1

@@ -49,7 +49,11 @@ class SegmentOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    model: str | None = Field(None, description="model file (.pt); default: the shipped model")
+    model: str | None = Field(None, description="model file (.pt); default: the shipped model, or for a cloud "
+                              "without colour the colourless model (colourless_model)")
+    colourless_model: str | None = Field(
+        None, description="model for clouds without colour when `model` is not given; default: the shipped "
+        "orchard_yield/models/colourless.pt when it exists (else the colour model on uniform grey)")
     device: Literal["auto", "cpu", "cuda"] = "auto"
     workers: int = Field(1, ge=1, le=256, description="tiles segmented in parallel processes")
     threads: int = Field(1, ge=1, le=256, description="torch CPU threads per tile (part of the result key)")
@@ -99,7 +103,10 @@ def resolve_device(device: str) -> str:
 
 
 class NetworkPredictor:
-    """The HAPT3D network as a predictor. Picklable: only the path travels; each process loads once."""
+    """The HAPT3D network as a predictor. Picklable: only the path travels; each process loads once.
+    It also takes the tile's LiDAR ``intensity`` (used by colourless models only)."""
+
+    takes_intensity = True
 
     def __init__(self, model_path: str | os.PathLike, device: str = "cpu") -> None:
         self.model_path = str(Path(model_path).absolute())
@@ -119,13 +126,15 @@ class NetworkPredictor:
         return _MODEL_CACHE[k]
 
     def __call__(
-        self, xyz_local: np.ndarray, rgb: np.ndarray, ground_z: float | None = None
-    ) -> dict[str, Any]:
+        self, xyz_local: np.ndarray, rgb: np.ndarray, ground_z: float | None = None,
+        intensity: np.ndarray | None = None,
+    ) -> dict[str, Any]:  # fmt: skip
         from .nn.inference import predict_tile
 
         model, cfg, _ = self.load()
         timings: dict[str, Any] = {}
-        out = predict_tile(model, cfg, xyz_local, rgb, self.device, ground_z=ground_z, timings=timings)
+        out = predict_tile(model, cfg, xyz_local, rgb, self.device, ground_z=ground_z, timings=timings,
+                           intensity=intensity)  # fmt: skip
         return {**out, "timings": timings}
 
 
@@ -136,6 +145,41 @@ def default_model() -> Path:
     except ImportError:  # the network package is optional until it lands
         return Path(__file__).parent / "models" / "default.pt"
     return Path(default_model_path())
+
+
+def colourless_model() -> Path:
+    """The shipped colourless model (``orchard_yield/models/colourless.pt``; it may not exist)."""
+    return default_model().parent / "colourless.pt"
+
+
+def _cloud_has_rgb(cloud: str | os.PathLike) -> bool:
+    """Whether a PLY/LAS/LAZ file has colours, from its header (the test the tile stage's scan makes);
+    True when the header cannot be read (the tile stage then reports the file)."""
+    try:
+        p = Path(cloud)
+        if p.suffix.lower() == ".ply":
+            from .io.ply import COLOR_NAMES, read_header
+
+            names = {n for n, _ in read_header(p).vertex.props}
+            return any(set(cn) <= names for cn in COLOR_NAMES)
+        import laspy
+
+        with laspy.open(p) as r:
+            return {"red", "green", "blue"} <= set(r.header.point_format.dimension_names)
+    except Exception:  # noqa: BLE001 -- unreadable here means: let run_tile say why, in one line
+        return True
+
+
+def choose_model(opts: SegmentOptions, has_rgb: bool) -> tuple[Path, str | None]:
+    """(model file, why) for a cloud with or without colour: ``--model`` always; else for a cloud
+    without colour the colourless model when there is one (``why`` says so); else the shipped model."""
+    if opts.model:
+        return Path(opts.model), None
+    if not has_rgb:
+        p = Path(opts.colourless_model) if opts.colourless_model else colourless_model()
+        if opts.colourless_model or p.exists():
+            return p, "the cloud has no colour"
+    return default_model(), None
 
 
 # ============================================================================ one tile
@@ -150,7 +194,11 @@ def segment_tile(tile: dict[str, np.ndarray], predictor: Predictor) -> dict[str,
     if rgb is None:
         rgb = np.full((n, 3), 128, dtype=np.uint8)  # no colour: mid grey, like PointCloud.colors
     t0 = time.perf_counter()
-    pred = predictor(tile["xyz"], rgb, ground_z=None)
+    inten = tile.get("field_intensity")
+    if inten is not None and getattr(predictor, "takes_intensity", False):
+        pred = predictor(tile["xyz"], rgb, ground_z=None, intensity=inten)
+    else:
+        pred = predictor(tile["xyz"], rgb, ground_z=None)
     wall = time.perf_counter() - t0
     for name in ("semantic", "confidence", "instance", "tree"):
         if name not in pred or len(pred[name]) != n:
@@ -389,11 +437,15 @@ def run_segment(
     from .progress import bar, info
 
     opts = options or SegmentOptions()
+    has_rgb = True
     if cloud is None:
-        _tiles_of(Workspace(workspace, create=False))  # no tiles: say so before looking at the model
+        has_rgb = bool(_tiles_of(Workspace(workspace, create=False))[2].get("has_rgb"))  # no tiles: says so
+    else:
+        has_rgb = _cloud_has_rgb(cloud)
     model_path: Path | None = None
+    why: str | None = None
     if predictor is None:  # check the model before any work: a bad file is one line, exit 2
-        model_path = Path(opts.model) if opts.model else default_model()
+        model_path, why = choose_model(opts, has_rgb)
         if not model_path.exists():
             raise InputError(f"model file {model_path} does not exist",
                              "pass --model PATH or train one with `orchard-yield train`")  # fmt: skip
@@ -431,10 +483,18 @@ def run_segment(
         tree_map = read_tree_map(opts.tree_map, np.array(cloud_info["min"]), np.array(cloud_info["max"]))[:2]
     n_points = int(cloud_info["points"])
     has_rgb = bool(cloud_info.get("has_rgb"))
+    model_info: dict[str, Any] = {}
     if not has_rgb and isinstance(predictor, NetworkPredictor) and not dry_run:
         from .progress import warn
 
-        warn("the cloud has no colours: the network sees uniform grey and will segment poorly")
+        features = predictor.load()[1].input_features
+        model_info = {"model": str(model_path), "input_features": features,
+                      "chosen": f"{why}: colourless model" if why else "--model" if opts.model else "default"}
+        if features == "rgb":
+            warn("the cloud has no colours: the network sees uniform grey and will segment poorly")
+        else:
+            info(f"segment: {why or 'the cloud has no colour'}; using the colourless model {model_path} "
+                 f"(input: {features})")  # fmt: skip
 
     def body(run: StageRun) -> dict[str, Path]:
         t_start = time.perf_counter()
@@ -519,6 +579,8 @@ def run_segment(
                           apples=int((df["kind"] == "apple").sum()), trunks=int((df["kind"] == "trunk").sum()),
                           merged_instances=rep.merges["instance"])  # fmt: skip
         run.extra.update(delineation=_delineation_summary(trees.delineation))
+        if model_info:  # clouds without colour only: which model and why
+            run.extra.update(model_choice=model_info)
         run.extra.update(device=device, workers=opts.workers, points_per_s=round(pts_s, 1),
                          phases={k: round(v, 4) for k, v in phase.items()})  # fmt: skip
         info(f"segment: {n_points:,} points, {len(tiles)} tiles in {elapsed:.1f} s — {pts_s:,.0f} points/s; "

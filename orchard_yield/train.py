@@ -302,7 +302,7 @@ def train_step(model, optimizer, cloud: PointCloud, cfg: TrainConfig, weights, d
     from .nn.preprocess import prepare_tile
 
     f = cloud.fields
-    batch = prepare_tile(cloud.xyz, cloud.colors, cfg.model,
+    batch = prepare_tile(cloud.xyz, cloud.colors, cfg.model, intensity=f.get("intensity"),
                          labels={"semantic": f["semantic"], "instance": f["instance"], "tree": f["tree"]})
     if device.type != "cpu":
         batch = batch.to(device)
@@ -351,7 +351,7 @@ def recalibrate_batchnorm(model, model_cfg: ModelConfig, paths: list[Path], devi
     with torch.no_grad():
         for p in paths:
             c = read_tile(p)
-            model(prepare_tile(c.xyz, c.colors, model_cfg).to(device))
+            model(prepare_tile(c.xyz, c.colors, model_cfg, intensity=c.fields.get("intensity")).to(device))
     for b, mom in zip(bns, momenta):
         b.momentum = mom
     model.train(was_training)
@@ -366,7 +366,7 @@ def validate(model, model_cfg: ModelConfig, val: list[tuple[str, Path]], device)
     ev = PanopticEvaluator()
     for _, path in val:
         gt = read_tile(path)
-        pred = predict_tile(model, model_cfg, gt.xyz, gt.colors, device=device)
+        pred = predict_tile(model, model_cfg, gt.xyz, gt.colors, device=device, intensity=gt.fields.get("intensity"))
         f = gt.fields
         ev.add(f["semantic"], f["instance"], f["tree"], pred["semantic"], pred["instance"], pred["tree"])
     model.train()

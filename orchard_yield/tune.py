@@ -69,7 +69,7 @@ def _prepare(model, cfg, tiles, device) -> list[_Tile]:
         for _, path in tiles:
             gt = read_tile(path)
             f = gt.fields
-            batch = prepare_tile(gt.xyz, gt.colors, cfg)
+            batch = prepare_tile(gt.xyz, gt.colors, cfg, intensity=f.get("intensity"))
             with torch.inference_mode():
                 out = model(batch.to(device))
             pos = batch.positions.numpy()
@@ -92,7 +92,7 @@ def _inference_metrics(model, cfg, tiles: list, device: str) -> dict:
     for _, p in tiles:  # (sensor, path)
         gt = read_tile(p)
         f = gt.fields
-        pr = predict_tile(model, cfg, gt.xyz, gt.colors, device)
+        pr = predict_tile(model, cfg, gt.xyz, gt.colors, device, intensity=f.get("intensity"))
         ev.add(f["semantic"], f["instance"], f["tree"], pr["semantic"], pr["instance"], pr["tree"])
     return _metrics_pct(ev.result())
 

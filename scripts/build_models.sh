@@ -20,8 +20,8 @@
 #   $ROOT/nocolor     the TLS and UGV tiles of $ROOT/random/test again, without colour
 #                     (same seeds, same scenes): the colourless test
 # Models: $RUNS/shipped (the 0.1.0 default.pt recipe), $RUNS/random (issue 16 colour model,
-# configs/train/random_cpu.yaml), $RUNS/colourless (configs/train/colourless_cpu.yaml; skipped
-# until nn/ has `model.input_features`).
+# configs/train/random_cpu.yaml), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
+# geometry + intensity; skipped on an older checkout without `model.input_features`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

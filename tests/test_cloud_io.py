@@ -201,7 +201,7 @@ def test_las_fields_same_in_every_chunk(tmp_path):
 
     p = corpus.las_classification_half_zero(tmp_path)
     chunks = list(iter_cloud(p, chunk_points=1000))
-    assert [sorted(ch.fields) for ch in chunks] == [["classification"]] * 4
+    assert [sorted(ch.fields) for ch in chunks] == [["classification", "intensity"]] * 4
     assert chunks[0].fields["classification"].max() == 0 and chunks[-1].fields["classification"].min() == 2
 
 

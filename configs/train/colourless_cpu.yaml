@@ -1,12 +1,13 @@
-# Issue 16, colourless model: geometry + LiDAR intensity as input, no RGB. Same recipe and data as
-# random_cpu.yaml (`synth --random` writes an `intensity` field for TLS, UGV and UAV tiles; SfM tiles
-# have none and read as intensity 0 with the mask feature off).
-# NEEDS nn/ support that does not exist yet: `model.input_features` (rgb | geometry |
-# geometry+intensity) and the matching feature building in nn/preprocess.prepare_tile; until then
-# `orchard-yield train` rejects this file (unknown key) and scripts/build_models.sh skips this model.
+# Issue 16, colourless model: geometry + LiDAR intensity as input, no RGB (model.input_features:
+# per voxel [intensity / the tile's 99th percentile, intensity-present flag, 1]; docs/model-card.md).
+# Same recipe and data as random_cpu.yaml (`synth --random` writes an `intensity` field for TLS, UGV
+# and UAV tiles; SfM tiles have none and read as [0, 0, 1], geometry only). It starts from the shipped
+# colour model's weights (`init: default`: the same 3 input channels, so the weights load; only the
+# meaning of the stem's input changes) with the fine-tuning learning rate.
 #   orchard-yield train --data $ROOT/random --config configs/train/colourless_cpu.yaml --out $RUNS/colourless
 seed: 0
-epochs: 60
+init: default
+epochs: 12
 threads: 2
 device: auto
 validate_every: 2
@@ -21,7 +22,7 @@ model:
   var_inst: 0.0002
   var_trunk: 0.01
 optimizer:
-  lr: 0.005
+  lr: 0.002
   weight_decay: 0.01
 scheduler:
   gamma: 0.95

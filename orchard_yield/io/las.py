@@ -140,7 +140,9 @@ def las_fields(point_format) -> tuple[list[tuple[str, str, int | None]], list[st
 
     Extra bytes become fields; an array extra byte (e.g. ``normal`` of 3 floats) becomes ``normal_0`` …;
     scaled extra bytes and integers that may not fit int32 (uint32, 64-bit) are float fields. The ASPRS
-    ``classification`` is a field whenever there is no ``semantic`` extra byte, also when all zero."""
+    ``intensity`` (uint16, in every point format) is always a field, also when all zero (a scanner that
+    wrote none: nn.preprocess treats an all-zero intensity as absent). The ASPRS ``classification`` is a
+    field whenever there is no ``semantic`` extra byte, also when all zero."""
     layout: list[tuple[str, str, int | None]] = []
     floats: list[str] = []
     extra = [d for d in point_format.extra_dimension_names if d not in _STANDARD]
@@ -155,6 +157,8 @@ def las_fields(point_format) -> tuple[list[tuple[str, str, int | None]], list[st
             layout.append((fname, name, k))
             if is_float:
                 floats.append(fname)
+    if "intensity" in set(point_format.dimension_names):
+        layout.append(("intensity", "intensity", None))
     if "semantic" not in extra and "classification" in set(point_format.dimension_names):
         layout.append(("classification", "classification", None))
     return layout, floats
@@ -242,6 +246,18 @@ def make_header(lo: np.ndarray, hi: np.ndarray, extras: list[tuple[str, type]], 
     return header
 
 
+def _las_intensity(values: np.ndarray) -> np.ndarray:
+    """An ``intensity`` field as the LAS uint16 dimension: integers clipped to 0..65535; floats in
+    0..1 (synth, many PLY exports) scaled by 65535, larger floats rounded as counts."""
+    a = np.asarray(values)
+    if a.dtype.kind == "f":
+        a = np.where(np.isfinite(a), a, 0.0)
+        if a.size and float(a.max()) <= 1.0:
+            a = a * 65535.0
+        a = np.rint(a)
+    return np.clip(a, 0, 65535).astype(np.uint16)
+
+
 def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_000_000, crs: dict | None = None,
               scale: dict | None = None) -> None:  # fmt: skip
     """Write ``cloud`` atomically as LAS or LAZ (by extension), absolute coordinates at 0.1 mm, ``crs``
@@ -254,8 +270,10 @@ def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_
         lo, hi = absolute.min(axis=0), absolute.max(axis=0)
     else:
         lo = hi = cloud.offset
+    standard = ("classification", "intensity")  # LAS dimensions of their own, not extra bytes
     extras = [(name, np.int32 if np.issubdtype(arr.dtype, np.integer) else arr.dtype.type)
-              for name, arr in cloud.fields.items() if name != "classification"]  # fmt: skip
+              for name, arr in cloud.fields.items() if name not in standard]  # fmt: skip
+    inten = _las_intensity(cloud.fields["intensity"]) if "intensity" in cloud.fields else None
     header = make_header(lo, hi, extras, crs, scale)
     sem = cloud.fields.get("semantic")
     with atomic_path(path, suffix=path.suffix) as tmp:
@@ -268,9 +286,11 @@ def write_las(path: str | os.PathLike, cloud: PointCloud, chunk_points: int = 2_
                     c = cloud.rgb[s:e].astype(np.uint16) * 257
                     rec.red, rec.green, rec.blue = c[:, 0], c[:, 1], c[:, 2]
                 for name, arr in cloud.fields.items():
-                    if name == "classification":
+                    if name in standard:
                         continue
                     rec[name] = arr[s:e]
+                if inten is not None:
+                    rec.intensity = inten[s:e]
                 if sem is not None:
                     lut = np.ones(max(int(sem.max(initial=0)) + 1, 6), dtype=np.uint8)
                     for k, v in LAS_CLASSIFICATION.items():

@@ -12,6 +12,7 @@ from ..errors import InputError
 from ..labels import CLASS_NAMES
 
 SkipScheme = Literal["A", "B", "C", "D"]
+InputFeatures = Literal["rgb", "geometry", "geometry+intensity"]
 
 
 class PostprocessConfig(BaseModel):
@@ -59,6 +60,11 @@ class ModelConfig(BaseModel):
     init_dim: int = 32
     planes: tuple[int, int, int, int, int, int, int, int] = (32, 64, 128, 256, 128, 128, 96, 96)
     in_channels: int = 3
+    input_features: InputFeatures = Field(
+        "rgb", description="what the 3 input channels per voxel hold: 'rgb' mean colour in [0, 1]; "
+        "'geometry+intensity' [normalised LiDAR intensity, intensity-present flag, 1] (a cloud without "
+        "intensity gives [0, 0, 1]); 'geometry' [0, 0, 1] (occupancy only). Three channels for all, so "
+        "that the shipped colour weights initialise a colourless model (nn.preprocess.point_features)")
     num_classes: int = Field(len(CLASS_NAMES), ge=2)
     class_names: tuple[str, ...] = CLASS_NAMES
     bn_momentum: float = 0.1

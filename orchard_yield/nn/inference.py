@@ -66,6 +66,12 @@ def default_model_path() -> Path:
     return Path(__file__).resolve().parents[1] / "models" / "default.pt"
 
 
+def colourless_model_path() -> Path:
+    """Where the packaged colourless model (geometry + intensity input) lives, when it is shipped:
+    ``orchard_yield/models/colourless.pt``."""
+    return Path(__file__).resolve().parents[1] / "models" / "colourless.pt"
+
+
 def _plain(v: Any) -> Any:
     """Numpy scalars/arrays and paths -> plain Python, so ``torch.load(weights_only=True)`` accepts them."""
     if isinstance(v, dict):
@@ -144,20 +150,22 @@ def predict_tile(
     model: HAPT3D,
     cfg: ModelConfig,
     xyz_local: np.ndarray,
-    rgb: np.ndarray,
+    rgb: np.ndarray | None,
     device: str | torch.device = "cpu",
     ground_z: float | None = None,
     timings: dict[str, Any] | None = None,
     precision: str = "float32",
+    intensity: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Per ORIGINAL point: ``semantic`` int32 (1..5), ``confidence`` float32 (softmax max), ``instance``
     int32 (fruit/trunk id, 0 none), ``tree`` int32 (tree id, 0 none), ``tree_embed``/``inst_embed`` float32
     (N, 3) in normalised units (the embeddings that were clustered: p + s*o, s from ``cfg.postprocess``). If given, ``timings`` receives seconds per phase (voxelize, network,
     clustering) and n_voxels, min_sizes, centre, scale, precision. ``precision``: "float32" (default),
     "bfloat16" (convolutions in bfloat16: 2-5x faster on AMX CPUs; check the metrics first) or "auto"
-    (whichever a quick probe on this machine finds faster)."""
+    (whichever a quick probe on this machine finds faster). ``rgb`` (N, 3) feeds 'rgb' models and
+    ``intensity`` (N,) 'geometry+intensity' models (``cfg.input_features``); the other is ignored."""
     t0 = time.perf_counter()
-    batch = prepare_tile(xyz_local, rgb, cfg, ground_z=ground_z)
+    batch = prepare_tile(xyz_local, rgb, cfg, ground_z=ground_z, intensity=intensity)
     t1 = time.perf_counter()
     model.eval()
     dt = _compute_dtype(precision, device)

@@ -1,4 +1,5 @@
-"""Tile -> network input: ground-centred, z-range-scaled positions, voxel mean colours, voxel labels."""
+"""Tile -> network input: ground-centred, z-range-scaled positions, voxel mean features (colours, or
+LiDAR intensity for a colourless model: ``ModelConfig.input_features``), voxel labels."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ GROUND_BAND_M = 0.25  # points within this height above the robust ground z stan
 @dataclass
 class TileBatch:
     """One tile voxelized for HAPT3D (batch size 1). Per voxel: ``coords`` (V, 3) int32 (sorted by key),
-    ``feats`` (V, 3) float32 mean RGB in [0, 1], ``positions`` (V, 3) float32 mean normalised position;
+    ``feats`` (V, 3) float32 mean input features (:func:`point_features`), ``positions`` (V, 3) float32 mean normalised position;
     ``inverse`` (N,) int64 point -> voxel; labels (V,) int64 by majority vote when given, else None.
     ``centre`` (3,) and ``scale`` map local metres to normalised units: p = (xyz - centre) / scale."""
 
@@ -101,32 +102,75 @@ def majority_vote(inverse: np.ndarray, values: np.ndarray, n_groups: int) -> np.
     return out
 
 
+INTENSITY_PERCENTILE = 99.0  # per tile, intensity / its 99th percentile (clipped to 1): sensor units drop out
+
+
+def normalised_intensity(intensity: np.ndarray | None, n: int) -> np.ndarray | None:
+    """Per-point intensity in [0, 1]: divided by the tile's 99th percentile and clipped (raw LAS counts,
+    0..1 floats and any sensor gain read alike); non-finite values count as 0. None when the tile has no
+    usable intensity (no field, or all values <= 0, as in a LAS file whose scanner wrote none)."""
+    if intensity is None:
+        return None
+    a = np.asarray(intensity, dtype=np.float64).reshape(-1)
+    if len(a) != n:
+        raise InputError(f"intensity must have one value per point ({n}), got {len(a)}")
+    a = np.where(np.isfinite(a), a, 0.0)
+    ref = float(np.percentile(a, INTENSITY_PERCENTILE)) if n else 0.0
+    if not ref > 0:
+        ref = float(a.max(initial=0.0))
+    if not ref > 0:
+        return None
+    return np.clip(a / ref, 0.0, 1.0)
+
+
+def point_features(
+    cfg: ModelConfig, n: int, rgb: np.ndarray | None, intensity: np.ndarray | None = None
+) -> np.ndarray:
+    """The (N, 3) float64 per-point input of ``cfg.input_features`` (averaged per voxel by prepare_tile):
+    'rgb': colour / 255; 'geometry+intensity': [normalised intensity, 1, 1], or [0, 0, 1] without
+    intensity; 'geometry': [0, 0, 1]. The constant channel lets the network see occupancy alone."""
+    if cfg.input_features == "rgb":
+        if rgb is None:
+            raise InputError("this model needs point colours (RGB)",
+                             "use a coloured cloud or a colourless model (model.input_features: geometry+intensity)")
+        rgb = np.asarray(rgb)
+        if rgb.shape != (n, 3):
+            raise InputError(f"rgb must be (N, 3) like xyz, got {rgb.shape}")
+        return rgb.astype(np.float64) / 255.0
+    feats = np.zeros((n, 3), np.float64)
+    feats[:, 2] = 1.0
+    inten = normalised_intensity(intensity, n) if cfg.input_features == "geometry+intensity" else None
+    if inten is not None:
+        feats[:, 0] = inten
+        feats[:, 1] = 1.0
+    return feats
+
+
 def prepare_tile(
     xyz_local: np.ndarray,
-    rgb: np.ndarray,
+    rgb: np.ndarray | None,
     cfg: ModelConfig,
     ground_z: float | None = None,
     labels: dict | None = None,
+    intensity: np.ndarray | None = None,
 ) -> TileBatch:
     """Voxelize one tile at ``cfg.voxel_size`` metres. ``labels``: optional dict with per-point
-    ``semantic`` (0..5), ``instance`` and ``tree`` ids; ground-centring then uses the GT ground points."""
+    ``semantic`` (0..5), ``instance`` and ``tree`` ids; ground-centring then uses the GT ground points.
+    ``rgb`` is used by 'rgb' models only (may be None otherwise), ``intensity`` (N,) by
+    'geometry+intensity' models only."""
     xyz = np.asarray(xyz_local, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) == 0:
         raise InputError(f"a tile needs (N, 3) coordinates with N > 0, got shape {xyz.shape}")
     if not np.isfinite(xyz).all():
         raise InputError("the tile has non-finite coordinates", "drop NaN/inf points before prediction")
-    if rgb is None:
-        raise InputError("HAPT3D needs point colours (RGB)", "use a coloured cloud")
-    rgb = np.asarray(rgb)
-    if rgb.shape != xyz.shape:
-        raise InputError(f"rgb must be (N, 3) like xyz, got {rgb.shape}")
+    point_feats = point_features(cfg, len(xyz), rgb, intensity)
     sem = None if labels is None else np.asarray(labels["semantic"])
     centre, scale, gz = normalisation(xyz, cfg, ground_z, sem)
     vox = voxelize(xyz, cfg.voxel_size, origin=centre)
     inv = vox.inverse.astype(np.int64)
     n_vox = len(vox)
     p = (xyz - centre) / scale
-    feats = vox.mean(rgb.astype(np.float64) / 255.0).astype(np.float32)
+    feats = vox.mean(point_feats).astype(np.float32)
     pos = vox.mean(p).astype(np.float32)
     batch = TileBatch(
         coords=torch.from_numpy(vox.coords.astype(np.int32)),
