@@ -190,7 +190,11 @@ class SegmentOptions(Options):
     """Tiles → one labelled cloud, trees and rows (orchard_yield.stages.segment); ``workers`` and
     ``chunk_points`` do not change the results."""
 
-    model: str | None = Field(None, description="model file (.pt); default: the shipped model")
+    model: str | None = Field(None, description="model file (.pt); default: the shipped model, or for a cloud "
+                              "without colour the colourless model (colourless_model)")
+    colourless_model: str | None = Field(
+        None, description="model for clouds without colour when `model` is not given; default: the shipped "
+        "orchard_yield/models/colourless.pt when it exists (else the colour model on uniform grey)")
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto, cpu or cuda")
     workers: int = Field(1, ge=1, le=256, description="tiles segmented in parallel processes")
     threads: int = Field(1, ge=1, le=256, description="torch CPU threads per tile (part of the result key)")

@@ -17,6 +17,24 @@ def default_model_path() -> Path:
     return MODELS / "default.pt"
 
 
+def colourless_model_path() -> Path:
+    """The shipped model for clouds without colour: ``orchard_yield/models/colourless.pt`` (may not exist)."""
+    return MODELS / "colourless.pt"
+
+
+def choose_model(model: str | None, colourless: str | None, has_rgb: bool) -> tuple[Path, str | None]:
+    """(checked model file, why) for a cloud with or without colour: ``model`` (``--model``) always; else
+    for a cloud without colour the colourless model when there is one (``why`` says so); else the shipped
+    model."""
+    if model:
+        return model_path(model), None
+    if not has_rgb:
+        p = Path(colourless) if colourless else colourless_model_path()
+        if colourless or p.exists():
+            return model_path(p), "the cloud has no colour"
+    return model_path(None), None
+
+
 def model_path(given: str | os.PathLike | None = None) -> Path:
     """``given`` (``--model``), else the shipped model; one clear line when it is not a file."""
     path = Path(given) if given is not None else default_model_path()

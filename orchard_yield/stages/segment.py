@@ -61,7 +61,10 @@ _MODEL_CACHE: dict[tuple[str, str], tuple[Any, Any, Any]] = {}
 
 
 class NetworkPredictor:
-    """The HAPT3D network as a predictor. Picklable: only the path travels; each process loads once."""
+    """The HAPT3D network as a predictor. Picklable: only the path travels; each process loads once.
+    It also takes the tile's LiDAR ``intensity`` (used by colourless models only)."""
+
+    takes_intensity = True
 
     def __init__(self, model_path: str | os.PathLike, device: str = "cpu") -> None:
         self.model_path = str(Path(model_path).absolute())
@@ -81,14 +84,34 @@ class NetworkPredictor:
         return _MODEL_CACHE[k]
 
     def __call__(
-        self, xyz_local: np.ndarray, rgb: np.ndarray, ground_z: float | None = None
-    ) -> dict[str, Any]:
+        self, xyz_local: np.ndarray, rgb: np.ndarray, ground_z: float | None = None,
+        intensity: np.ndarray | None = None,
+    ) -> dict[str, Any]:  # fmt: skip
         from orchard_yield.nn.inference import predict_tile
 
         model, cfg, _ = self.load()
         timings: dict[str, Any] = {}
-        out = predict_tile(model, cfg, xyz_local, rgb, self.device, ground_z=ground_z, timings=timings)
+        out = predict_tile(model, cfg, xyz_local, rgb, self.device, ground_z=ground_z, timings=timings,
+                           intensity=intensity)  # fmt: skip
         return {**out, "timings": timings}
+
+
+def _cloud_has_rgb(cloud: str | os.PathLike) -> bool:
+    """Whether a PLY/LAS/LAZ file has colours, from its header (the test the tile stage's scan makes);
+    True when the header cannot be read (the tile stage then reports the file)."""
+    try:
+        p = Path(cloud)
+        if p.suffix.lower() == ".ply":
+            from orchard_yield.io.ply import COLOR_NAMES, read_header
+
+            names = {n for n, _ in read_header(p).vertex.props}
+            return any(set(cn) <= names for cn in COLOR_NAMES)
+        import laspy
+
+        with laspy.open(p) as r:
+            return {"red", "green", "blue"} <= set(r.header.point_format.dimension_names)
+    except Exception:  # noqa: BLE001 -- unreadable here means: let run_tile say why, in one line
+        return True
 
 
 # ============================================================================ one tile
@@ -103,7 +126,11 @@ def segment_tile(tile: dict[str, np.ndarray], predictor: Predictor) -> dict[str,
     if rgb is None:
         rgb = np.full((n, 3), 128, dtype=np.uint8)  # no colour: mid grey, like PointCloud.colors
     t0 = time.perf_counter()
-    pred = predictor(tile["xyz"], rgb, ground_z=None)
+    inten = tile.get("field_intensity")
+    if inten is not None and getattr(predictor, "takes_intensity", False):
+        pred = predictor(tile["xyz"], rgb, ground_z=None, intensity=inten)
+    else:
+        pred = predictor(tile["xyz"], rgb, ground_z=None)
     wall = time.perf_counter() - t0
     for name in ("semantic", "confidence", "instance", "tree"):
         if name not in pred or len(pred[name]) != n:
@@ -342,11 +369,15 @@ def run_segment(
     from orchard_yield.runtime.progress import bar, info
 
     opts = options or SegmentOptions()
+    has_rgb = True
     if cloud is None:
-        _tiles_of(Workspace(workspace, create=False))  # no tiles: say so before looking at the model
+        has_rgb = bool(_tiles_of(Workspace(workspace, create=False))[2].get("has_rgb"))  # no tiles: says so
+    else:
+        has_rgb = _cloud_has_rgb(cloud)
     model_path: Path | None = None
+    why: str | None = None
     if predictor is None:  # check the model before any work: a bad file is one line, exit 2
-        model_path = resolve.model_path(opts.model)
+        model_path, why = resolve.choose_model(opts.model, opts.colourless_model, has_rgb)
         device = resolve.device(opts.device)
         predictor = NetworkPredictor(model_path, device)
         if not dry_run:
@@ -379,10 +410,18 @@ def run_segment(
         tree_map = read_tree_map(opts.tree_map, np.array(cloud_info["min"]), np.array(cloud_info["max"]))[:2]
     n_points = int(cloud_info["points"])
     has_rgb = bool(cloud_info.get("has_rgb"))
+    model_info: dict[str, Any] = {}
     if not has_rgb and isinstance(predictor, NetworkPredictor) and not dry_run:
         from orchard_yield.runtime.progress import warn
 
-        warn("the cloud has no colours: the network sees uniform grey and will segment poorly")
+        features = predictor.load()[1].input_features
+        model_info = {"model": str(model_path), "input_features": features,
+                      "chosen": f"{why}: colourless model" if why else "--model" if opts.model else "default"}
+        if features == "rgb":
+            warn("the cloud has no colours: the network sees uniform grey and will segment poorly")
+        else:
+            info(f"segment: {why or 'the cloud has no colour'}; using the colourless model {model_path} "
+                 f"(input: {features})")  # fmt: skip
 
     def body(run: StageRun) -> dict[str, Path]:
         t_start = time.perf_counter()
@@ -467,6 +506,8 @@ def run_segment(
                           apples=int((df["kind"] == "apple").sum()), trunks=int((df["kind"] == "trunk").sum()),
                           merged_instances=rep.merges["instance"])  # fmt: skip
         run.extra.update(delineation=_delineation_summary(trees.delineation))
+        if model_info:  # clouds without colour only: which model and why
+            run.extra.update(model_choice=model_info)
         run.extra.update(device=device, workers=opts.workers, points_per_s=round(pts_s, 1),
                          phases={k: round(v, 4) for k, v in phase.items()})  # fmt: skip
         info(f"segment: {n_points:,} points, {len(tiles)} tiles in {elapsed:.1f} s — {pts_s:,.0f} points/s; "
