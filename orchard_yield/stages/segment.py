@@ -22,6 +22,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -366,29 +367,14 @@ def run_segment(
     device, picklable for ``workers`` > 1); its ``key`` attribute then stands for the model.
     ``executor`` (any ``concurrent.futures.Executor``, e.g. a Dask ``Client.get_executor()``) runs the
     tiles instead of local processes; the workers must see the workspace's files. Same bytes either way."""
-    from orchard_yield.runtime.progress import bar, info
+    from orchard_yield.runtime.progress import info
 
     opts = options or SegmentOptions()
-    has_rgb = True
     if cloud is None:
         has_rgb = bool(_tiles_of(Workspace(workspace, create=False))[2].get("has_rgb"))  # no tiles: says so
     else:
         has_rgb = _cloud_has_rgb(cloud)
-    model_path: Path | None = None
-    why: str | None = None
-    if predictor is None:  # check the model before any work: a bad file is one line, exit 2
-        model_path, why = resolve.choose_model(opts.model, opts.colourless_model, has_rgb)
-        device = resolve.device(opts.device)
-        predictor = NetworkPredictor(model_path, device)
-        if not dry_run:
-            predictor.load()  # a foreign, truncated or wrong-class model raises InputError here
-        key_opts = {**opts.key_options(device), "predictor": "network"}
-    else:
-        device = "n/a"
-        key_opts = {
-            **opts.key_options(device),
-            "predictor": str(getattr(predictor, "key", type(predictor).__name__)),
-        }
+    choice = _choose_predictor(opts, predictor, has_rgb, dry_run)
     if cloud is not None:
         from orchard_yield.stages.tile import TileOptions, run_tile
 
@@ -400,94 +386,29 @@ def run_segment(
     tile_m, tiles, cloud_info = _tiles_of(ws)
     inputs: dict[str, Any] = {"tiles": [ws.root / tile_m["outputs"]["index"]["path"]]
                               + [ws.root / "tile" / r["file"] for r in tiles]}  # fmt: skip
-    if model_path is not None:
-        inputs["model"] = model_path
+    if choice.model_path is not None:
+        inputs["model"] = choice.model_path
     tree_map = None
     if opts.tree_map:
         from orchard_yield.orchard.delineation import read_tree_map
 
         inputs["tree_map"] = Path(opts.tree_map).absolute()
         tree_map = read_tree_map(opts.tree_map, np.array(cloud_info["min"]), np.array(cloud_info["max"]))[:2]
-    n_points = int(cloud_info["points"])
     has_rgb = bool(cloud_info.get("has_rgb"))
-    model_info: dict[str, Any] = {}
-    if not has_rgb and isinstance(predictor, NetworkPredictor) and not dry_run:
-        from orchard_yield.runtime.progress import warn
-
-        features = predictor.load()[1].input_features
-        model_info = {"model": str(model_path), "input_features": features,
-                      "chosen": f"{why}: colourless model" if why else "--model" if opts.model else "default"}
-        if features == "rgb":
-            warn("the cloud has no colours: the network sees uniform grey and will segment poorly")
-        else:
-            info(f"segment: {why or 'the cloud has no colour'}; using the colourless model {model_path} "
-                 f"(input: {features})")  # fmt: skip
+    model_info = {} if has_rgb or dry_run else _say_model_choice(choice, opts)
 
     def body(run: StageRun) -> dict[str, Path]:
         t_start = time.perf_counter()
-        phase = dict.fromkeys(PHASES, 0.0)
         tile_files = [str(ws.root / "tile" / r["file"]) for r in tiles]
         units = [run.unit_path(r["tile_id"]) for r in tiles]
         metas = [run.unit_path(r["tile_id"], ".json") for r in tiles]
-        todo = [k for k in range(len(tiles)) if not _unit_done(units[k], metas[k])]
-        if len(todo) < len(tiles):
-            info(f"segment: resuming, {len(tiles) - len(todo)} of {len(tiles)} tiles already done")
-        with run.timed("tiles"), bar("segment: tiles", len(tiles)) as b:
-            b.advance(len(tiles) - len(todo))
-            todo_set = set(todo)
-            for k in range(len(tiles)):
-                if k not in todo_set:
-                    run.log("skip_unit", unit=tiles[k]["tile_id"])
-
-            def done(k: int, meta: dict[str, Any]) -> None:
-                run.log("unit", unit=tiles[k]["tile_id"], points=meta["points"], timings=meta["timings"])
-                b.advance()
-
-            workers = min(opts.workers, max(1, len(todo)))
-            if executor is not None and todo:
-                _run_on(executor, opts.threads, todo, tile_files, units, metas, predictor, done)
-            elif workers <= 1:
-                with _torch_threads(opts.threads, isinstance(predictor, NetworkPredictor)):
-                    for k in todo:
-                        done(k, _run_unit(tile_files[k], str(units[k]), str(metas[k]), predictor))
-            else:
-                _run_pool(workers, opts.threads, todo, tile_files, units, metas, predictor, done)
-        unit_points = 0
-        for mf in metas:
-            meta = json.loads(Path(mf).read_text())
-            unit_points += meta["points"]
-            for p, v in meta["timings"].items():
-                phase[p] = phase.get(p, 0.0) + float(v)
-        # stitch into per-point memmaps of N (file-backed: bounded RSS for any cloud size)
+        _segment_tiles(run, tiles, tile_files, units, metas, opts, choice.predictor, executor)
+        phase, unit_points = _unit_phases(metas)
         t0 = time.perf_counter()
-        mm_dir = run.work / "assemble"
-        mm_dir.mkdir(exist_ok=True)
-
-        def mm(name: str, dtype, shape) -> np.ndarray:
-            a = np.lib.format.open_memmap(mm_dir / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
-            _reserve(mm_dir / f"{name}.npy")
-            return a
-
-        out = {"semantic": mm("semantic", np.int32, (n_points,)), "confidence": mm("confidence", np.float32, (n_points,)),
-               "instance": mm("instance", np.int32, (n_points,)), "tree": mm("tree", np.int32, (n_points,)),
-               "owner": mm("owner", np.int32, (n_points,)), "best": mm("best", np.float32, (n_points,))}  # fmt: skip
-        xyz_mm = mm("xyz", np.float64, (n_points, 3))
-        xyz_mm[:] = np.nan
-        rgb_mm = mm("rgb", np.uint8, (n_points, 3)) if has_rgb else None
-        from orchard_yield.stages.tile import load_tile
-
-        def on_owned(k: int, unit: dict[str, np.ndarray], mine: np.ndarray) -> None:
-            t = load_tile(tile_files[k])
-            idx = unit["point_index"][mine]
-            xyz_mm[idx] = t["xyz"][mine] + t["offset"]
-            if rgb_mm is not None:
-                rgb_mm[idx] = t["rgb"][mine]
-
-        rep = stitch([TilePos(r["tile_id"], int(r["i"]), int(r["j"])) for r in tiles],
-                     lambda k: load_npz(units[k]), n_points, out, opts.min_overlap, opts.min_shared_points,
-                     on_owned=on_owned, chunk=opts.chunk_points)  # fmt: skip
+        out, xyz_mm, rgb_mm, rep = _assemble(run, tiles, tile_files, units, int(cloud_info["points"]), has_rgb, opts)
         phase["stitching"] += time.perf_counter() - t0
         run.timings["stitching"] = time.perf_counter() - t0
+        n_points = int(cloud_info["points"])
         with run.timed("delineate"):
             trees = write_delineation(run.dir, out["semantic"], out["instance"], out["tree"], xyz_mm, n_points, opts,
                                       tree_map)  # fmt: skip
@@ -497,24 +418,139 @@ def run_segment(
                                      cloud_info.get("scale"), trees.instance_tree)  # fmt: skip
             phase["write"] += time.perf_counter() - t0
         outputs.update(trees=run.dir / "trees.parquet", rows=run.dir / "rows.parquet")
-        elapsed = time.perf_counter() - t_start
-        pts_s = n_points / elapsed if elapsed > 0 else float("inf")
         df = outputs.pop("_table")
         run.counts.update(points=n_points, tiles=len(tiles), tile_points=unit_points,
                           unassigned=rep.unassigned, trees=trees.delineation.n,
                           rows=len(trees.delineation.rows.rows),
                           apples=int((df["kind"] == "apple").sum()), trunks=int((df["kind"] == "trunk").sum()),
                           merged_instances=rep.merges["instance"])  # fmt: skip
+        elapsed = time.perf_counter() - t_start
+        pts_s = n_points / elapsed if elapsed > 0 else float("inf")
         run.extra.update(delineation=_delineation_summary(trees.delineation))
         if model_info:  # clouds without colour only: which model and why
             run.extra.update(model_choice=model_info)
-        run.extra.update(device=device, workers=opts.workers, points_per_s=round(pts_s, 1),
+        run.extra.update(device=choice.device, workers=opts.workers, points_per_s=round(pts_s, 1),
                          phases={k: round(v, 4) for k, v in phase.items()})  # fmt: skip
         info(f"segment: {n_points:,} points, {len(tiles)} tiles in {elapsed:.1f} s — {pts_s:,.0f} points/s; "
              f"{run.counts['trees']} trees, {run.counts['apples']} apples, {run.counts['trunks']} trunks")  # fmt: skip
         return outputs
 
-    return run_stage(ws, STAGE, inputs, key_opts, body, CODE_VERSION, force=force, dry_run=dry_run)
+    return run_stage(ws, STAGE, inputs, choice.key_options, body, CODE_VERSION, force=force, dry_run=dry_run)
+
+
+@dataclass
+class _Choice:
+    """The predictor a segment run uses, its model file and device, and the options of its stage key."""
+
+    predictor: Any
+    model_path: Path | None
+    why: str | None
+    device: str
+    key_options: dict[str, Any]
+
+
+def _choose_predictor(opts: SegmentOptions, predictor, has_rgb: bool, dry_run: bool) -> _Choice:
+    """The network (the model for a cloud with or without colour) unless a predictor is given; the model
+    is checked before any work, so a bad file is one line, exit 2."""
+    if predictor is not None:
+        return _Choice(predictor, None, None, "n/a", {
+            **opts.key_options("n/a"), "predictor": str(getattr(predictor, "key", type(predictor).__name__))})
+    model_path, why = resolve.choose_model(opts.model, opts.colourless_model, has_rgb)
+    device = resolve.device(opts.device)
+    net = NetworkPredictor(model_path, device)
+    if not dry_run:
+        net.load()  # a foreign, truncated or wrong-class model raises InputError here
+    return _Choice(net, model_path, why, device, {**opts.key_options(device), "predictor": "network"})
+
+
+def _say_model_choice(choice: _Choice, opts: SegmentOptions) -> dict[str, Any]:
+    """For a cloud without colour: which model and why (one info line, or the grey warning), for the manifest."""
+    from orchard_yield.runtime.progress import info, warn
+
+    if not isinstance(choice.predictor, NetworkPredictor):
+        return {}
+    features = choice.predictor.load()[1].input_features
+    why = choice.why
+    if features == "rgb":
+        warn("the cloud has no colours: the network sees uniform grey and will segment poorly")
+    else:
+        info(f"segment: {why or 'the cloud has no colour'}; using the colourless model {choice.model_path} "
+             f"(input: {features})")  # fmt: skip
+    return {"model": str(choice.model_path), "input_features": features,
+            "chosen": f"{why}: colourless model" if why else "--model" if opts.model else "default"}  # fmt: skip
+
+
+def _segment_tiles(run: StageRun, tiles, tile_files, units, metas, opts: SegmentOptions, predictor, executor) -> None:
+    """Every tile not yet done through the predictor: here, in worker processes or on ``executor``."""
+    from orchard_yield.runtime.progress import bar, info
+
+    todo = [k for k in range(len(tiles)) if not _unit_done(units[k], metas[k])]
+    if len(todo) < len(tiles):
+        info(f"segment: resuming, {len(tiles) - len(todo)} of {len(tiles)} tiles already done")
+    with run.timed("tiles"), bar("segment: tiles", len(tiles)) as b:
+        b.advance(len(tiles) - len(todo))
+        todo_set = set(todo)
+        for k in range(len(tiles)):
+            if k not in todo_set:
+                run.log("skip_unit", unit=tiles[k]["tile_id"])
+
+        def done(k: int, meta: dict[str, Any]) -> None:
+            run.log("unit", unit=tiles[k]["tile_id"], points=meta["points"], timings=meta["timings"])
+            b.advance()
+
+        workers = min(opts.workers, max(1, len(todo)))
+        if executor is not None and todo:
+            _run_on(executor, opts.threads, todo, tile_files, units, metas, predictor, done)
+        elif workers <= 1:
+            with _torch_threads(opts.threads, isinstance(predictor, NetworkPredictor)):
+                for k in todo:
+                    done(k, _run_unit(tile_files[k], str(units[k]), str(metas[k]), predictor))
+        else:
+            _run_pool(workers, opts.threads, todo, tile_files, units, metas, predictor, done)
+
+
+def _unit_phases(metas) -> tuple[dict[str, float], int]:
+    """Seconds per phase summed over the tiles, and the points the tiles held (overlaps counted twice)."""
+    phase = dict.fromkeys(PHASES, 0.0)
+    unit_points = 0
+    for mf in metas:
+        meta = json.loads(Path(mf).read_text())
+        unit_points += meta["points"]
+        for p, v in meta["timings"].items():
+            phase[p] = phase.get(p, 0.0) + float(v)
+    return phase, unit_points
+
+
+def _assemble(run: StageRun, tiles, tile_files, units, n_points: int, has_rgb: bool, opts: SegmentOptions):
+    """The tiles' predictions stitched into per-point memmaps of N (file-backed: bounded RSS for any cloud)."""
+    from orchard_yield.stages.tile import load_tile
+
+    mm_dir = run.work / "assemble"
+    mm_dir.mkdir(exist_ok=True)
+
+    def mm(name: str, dtype, shape) -> np.ndarray:
+        a = np.lib.format.open_memmap(mm_dir / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+        _reserve(mm_dir / f"{name}.npy")
+        return a
+
+    out = {"semantic": mm("semantic", np.int32, (n_points,)), "confidence": mm("confidence", np.float32, (n_points,)),
+           "instance": mm("instance", np.int32, (n_points,)), "tree": mm("tree", np.int32, (n_points,)),
+           "owner": mm("owner", np.int32, (n_points,)), "best": mm("best", np.float32, (n_points,))}  # fmt: skip
+    xyz_mm = mm("xyz", np.float64, (n_points, 3))
+    xyz_mm[:] = np.nan
+    rgb_mm = mm("rgb", np.uint8, (n_points, 3)) if has_rgb else None
+
+    def on_owned(k: int, unit: dict[str, np.ndarray], mine: np.ndarray) -> None:
+        t = load_tile(tile_files[k])
+        idx = unit["point_index"][mine]
+        xyz_mm[idx] = t["xyz"][mine] + t["offset"]
+        if rgb_mm is not None:
+            rgb_mm[idx] = t["rgb"][mine]
+
+    rep = stitch([TilePos(r["tile_id"], int(r["i"]), int(r["j"])) for r in tiles],
+                 lambda k: load_npz(units[k]), n_points, out, opts.min_overlap, opts.min_shared_points,
+                 on_owned=on_owned, chunk=opts.chunk_points)  # fmt: skip
+    return out, xyz_mm, rgb_mm, rep
 
 
 def write_delineation(d: Path, semantic, instance, tree_out, xyz, n: int, opts: SegmentOptions | None = None,
