@@ -17,9 +17,9 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -372,6 +372,100 @@ def validate(model, model_cfg: ModelConfig, val: list[tuple[str, Path]], device)
     return ev.result()
 
 
+@dataclass
+class _Training:
+    """What one training run carries from epoch to epoch, and how it validates, keeps and saves."""
+
+    run: Path
+    cfg: TrainConfig
+    model: Any
+    opt: Any
+    sched: Any
+    weights: np.ndarray
+    device: Any
+    val: list
+    bn_paths: list
+    start: int = 0
+    history: list = field(default_factory=list)
+    best_mpq: float | None = None
+    best_epoch: int | None = None
+    best_loss: float = math.inf
+    pending: bool = False  # last.pt was written before a validation that did not finish
+
+    @property
+    def last(self) -> Path:
+        return self.run / "last.pt"
+
+    def checkpoint(self, epoch: int, hist: list[dict], pending_val: bool = False) -> dict:
+        return {
+            "version": CHECKPOINT_VERSION, "epoch": epoch + 1, "config": self.cfg.model_dump(mode="json"),
+            "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(), "rng": _rng_state(), "history": hist,
+            "best_mpq": self.best_mpq, "best_epoch": self.best_epoch, "best_loss": self.best_loss,
+            "class_weights": self.weights.tolist(), "pending_val": pending_val,
+        }  # fmt: skip
+
+    def resume(self) -> None:
+        import torch
+
+        from orchard_yield.runtime.progress import info
+
+        ck = load_checkpoint(self.last)
+        saved = ck.get("config")
+        if saved is not None and _resumable(saved) != _resumable(self.cfg.model_dump(mode="json")):
+            raise InputError(f"--resume: the config differs from the one {self.run} was started with",
+                             f"use {self.run / 'config.yaml'} (only epochs may change)")  # fmt: skip
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.sched.load_state_dict(ck["scheduler"])
+        torch.set_rng_state(ck["rng"]["torch"])
+        self.start = int(ck["epoch"])
+        self.history = list(ck["history"])
+        self.best_mpq, self.best_epoch, self.best_loss = ck["best_mpq"], ck["best_epoch"], ck["best_loss"]
+        self.pending = bool(ck.get("pending_val", False))
+        info(f"resuming {self.run} after epoch {self.start}")
+
+    def validated(self, row: dict, epoch: int) -> bool:
+        """Validate (BatchNorm statistics recomputed first), add the metrics to ``row``; True when best."""
+        recalibrate_batchnorm(self.model, self.cfg.model, self.bn_paths, self.device)
+        m = validate(self.model, self.cfg.model, self.val, self.device)
+        row.update(val_miou=m.miou, val_pq=m.pq, val_pq_tree=m.pq_tree, val_mpq=m.mpq)
+        is_best = self.best_mpq is None or m.mpq > self.best_mpq
+        if is_best:
+            self.best_mpq, self.best_epoch = m.mpq, epoch
+        return is_best
+
+    def keep(self, row: dict, epoch0: int, is_best: bool) -> None:
+        """Record epoch ``epoch0 + 1``: history, best.pt when best, last.pt, metrics.csv."""
+        row["best"] = int(is_best)
+        self.history.append(row)
+        if is_best:
+            from orchard_yield.nn.inference import save_model
+
+            save_model(self.run / "best.pt", self.model, self.cfg.model, extra={
+                "epoch": epoch0 + 1, "val_mpq": row.get("val_mpq"), "train_loss": row["loss"],
+                "seed": self.cfg.seed, "class_weights": self.weights.tolist()})  # fmt: skip
+        save_checkpoint(self.last, self.checkpoint(epoch0, self.history))
+        atomic_write_text(self.run / "metrics.csv", _csv_text(self.history))
+
+
+def _check_run_dir(run: Path, resume: bool) -> None:
+    if run.exists() and not run.is_dir():
+        raise InputError(f"run folder {run} is a file")
+    if not resume and (run / "last.pt").exists():
+        raise InputError(f"{run} already holds a run (last.pt)", "pass --resume to continue it or choose a new --out")
+    if resume and not (run / "last.pt").exists():
+        raise InputError(f"--resume: {run} holds no last.pt", "start without --resume")
+
+
+def _loss_weights(cfg: TrainConfig, tiles) -> np.ndarray:
+    if cfg.loss.class_weights == "auto":
+        return class_weights(tiles())
+    if len(cfg.loss.class_weights) != NUM_CLASSES:
+        raise InputError(f"loss.class_weights needs {NUM_CLASSES} numbers (void first)")
+    return np.asarray(cfg.loss.class_weights, dtype=np.float64)
+
+
 def train(
     data_root: str | os.PathLike,
     cfg: TrainConfig,
@@ -383,23 +477,14 @@ def train(
     import yaml
 
     from orchard_yield.nn.model import HAPT3D
-    from orchard_yield.runtime.progress import bar, info
 
     run = Path(run_dir)
-    last = run / "last.pt"
-    if run.exists() and not run.is_dir():
-        raise InputError(f"run folder {run} is a file")
-    if not resume and last.exists():
-        raise InputError(f"{run} already holds a run (last.pt)", "pass --resume to continue it or choose a new --out")
-    if resume and not last.exists():
-        raise InputError(f"--resume: {run} holds no last.pt", "start without --resume")
-
+    _check_run_dir(run, resume)
     data = find_data(data_root, cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     device = _device(cfg)
     _seed_all(cfg.seed, cfg.deterministic, device)
-
     cache: dict[int, PointCloud] = {}
 
     def tile(i: int) -> PointCloud:
@@ -410,126 +495,64 @@ def train(
             cache[i] = c
         return c
 
-    if cfg.loss.class_weights == "auto":
-        weights = class_weights([tile(i) for i in range(len(data.train))])
-    else:
-        if len(cfg.loss.class_weights) != NUM_CLASSES:
-            raise InputError(f"loss.class_weights needs {NUM_CLASSES} numbers (void first)")
-        weights = np.asarray(cfg.loss.class_weights, dtype=np.float64)
-    w_t = torch.as_tensor(weights, dtype=torch.float32, device=device)
-
+    weights = _loss_weights(cfg, lambda: [tile(i) for i in range(len(data.train))])
     model = HAPT3D(cfg.model).to(device)
     opt = torch.optim.AdamW(
         model.parameters(), lr=cfg.optimizer.lr, weight_decay=cfg.optimizer.weight_decay, betas=cfg.optimizer.betas
     )
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.scheduler.gamma)
-    start, history, best_mpq, best_epoch, best_loss = 0, [], None, None, math.inf
-    pending = False
+    st = _Training(run, cfg, model, opt, sched, weights, device, data.val,
+                   recalibration_tiles(data.train, cfg.bn_recalibration_tiles))  # fmt: skip
     if cfg.init and not resume:
         init_from(model, cfg)
     if resume:
-        ck = load_checkpoint(last)
-        saved = ck.get("config")
-        if saved is not None and _resumable(saved) != _resumable(cfg.model_dump(mode="json")):
-            raise InputError(f"--resume: the config differs from the one {run} was started with",
-                             f"use {run / 'config.yaml'} (only epochs may change)")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        torch.set_rng_state(ck["rng"]["torch"])
-        start = int(ck["epoch"])
-        history = list(ck["history"])
-        best_mpq, best_epoch, best_loss = ck["best_mpq"], ck["best_epoch"], ck["best_loss"]
-        pending = bool(ck.get("pending_val", False))
-        info(f"resuming {run} after epoch {start}")
+        st.resume()
     run.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run / "config.yaml", yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
-
-    def checkpoint(epoch: int, hist: list[dict], pending_val: bool = False) -> dict:
-        return {
-            "version": CHECKPOINT_VERSION,
-            "epoch": epoch + 1,
-            "config": cfg.model_dump(mode="json"),
-            "model": model.state_dict(),
-            "optimizer": opt.state_dict(),
-            "scheduler": sched.state_dict(),
-            "rng": _rng_state(),
-            "history": hist,
-            "best_mpq": best_mpq,
-            "best_epoch": best_epoch,
-            "best_loss": best_loss,
-            "class_weights": weights.tolist(),
-            "pending_val": pending_val,
-        }
-
-    bn_paths = recalibration_tiles(data.train, cfg.bn_recalibration_tiles)
-    if resume and pending and data.val:
+    if resume and st.pending and data.val:
         # Killed during the validation of epoch `start`: its steps are in last.pt, its metrics are not.
-        row = history.pop()
-        recalibrate_batchnorm(model, cfg.model, bn_paths, device)
-        m = validate(model, cfg.model, data.val, device)
-        row.update(val_miou=m.miou, val_pq=m.pq, val_pq_tree=m.pq_tree, val_mpq=m.mpq)
-        row["best"] = int(best_mpq is None or m.mpq > best_mpq)
-        if row["best"]:
-            from orchard_yield.nn.inference import save_model
+        row = st.history.pop()
+        st.keep(row, st.start - 1, st.validated(row, st.start))
+    _epochs(st, tile, len(data.train), torch.as_tensor(weights, dtype=torch.float32, device=device))
+    return TrainResult(run, cfg.epochs, st.best_epoch, st.best_mpq, st.history, weights.tolist())
 
-            best_mpq, best_epoch = m.mpq, start
-            save_model(run / "best.pt", model, cfg.model, extra={
-                "epoch": start, "val_mpq": m.mpq, "train_loss": row["loss"],
-                "seed": cfg.seed, "class_weights": weights.tolist()})
-        history.append(row)
-        save_checkpoint(last, checkpoint(start - 1, history))
-        atomic_write_text(run / "metrics.csv", _csv_text(history))
 
-    n = len(data.train)
-    model.train()
-    with bar("train", (cfg.epochs - start) * n) as b:
-        for epoch in range(start, cfg.epochs):
+def _epochs(st: _Training, tile, n: int, w_t) -> None:
+    """The epochs from ``st.start`` on; the epoch's steps are saved before its (long) validation."""
+    from orchard_yield.runtime.progress import bar, info
+
+    cfg = st.cfg
+    st.model.train()
+    with bar("train", (cfg.epochs - st.start) * n) as b:
+        for epoch in range(st.start, cfg.epochs):
             t0 = time.perf_counter()
             order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
             sums: dict[str, float] = {}
             for step, i in enumerate(order):
                 rng = np.random.default_rng([cfg.seed, epoch, step])
                 sample = augment_tile(tile(int(i)), rng, cfg.augment)
-                parts = train_step(model, opt, sample, cfg, w_t, device)
+                parts = train_step(st.model, st.opt, sample, cfg, w_t, st.device)
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + v
                 b.advance()
                 b.update(status=f"epoch {epoch + 1}/{cfg.epochs} loss {parts['loss']:.3f}")
-            lr = opt.param_groups[0]["lr"]
-            sched.step()
+            lr = st.opt.param_groups[0]["lr"]
+            st.sched.step()
             secs = time.perf_counter() - t0
             row = {"epoch": epoch + 1, "lr": lr, "seconds": secs, "s_per_it": secs / n}
             row.update({k: v / n for k, v in sums.items()})
             is_best = False
-            due = bool(data.val) and ((epoch + 1) % cfg.validate_every == 0 or epoch + 1 == cfg.epochs)
-            if due:
-                # The epoch's steps are saved before the (long) validation: a kill there loses no steps.
-                save_checkpoint(last, checkpoint(epoch, history + [row], pending_val=True))
-                recalibrate_batchnorm(model, cfg.model, bn_paths, device)
-                m = validate(model, cfg.model, data.val, device)
-                row.update(val_miou=m.miou, val_pq=m.pq, val_pq_tree=m.pq_tree, val_mpq=m.mpq)
-                is_best = best_mpq is None or m.mpq > best_mpq
-                if is_best:
-                    best_mpq, best_epoch = m.mpq, epoch + 1
-            elif not data.val and row["loss"] < best_loss:
-                is_best, best_loss, best_epoch = True, row["loss"], epoch + 1
-            row["best"] = int(is_best)
-            history.append(row)
-            if is_best:
-                from orchard_yield.nn.inference import save_model
-
-                save_model(run / "best.pt", model, cfg.model, extra={
-                    "epoch": epoch + 1, "val_mpq": row.get("val_mpq"), "train_loss": row["loss"],
-                    "seed": cfg.seed, "class_weights": weights.tolist()})
-            save_checkpoint(last, checkpoint(epoch, history))
-            atomic_write_text(run / "metrics.csv", _csv_text(history))
+            if bool(st.val) and ((epoch + 1) % cfg.validate_every == 0 or epoch + 1 == cfg.epochs):
+                save_checkpoint(st.last, st.checkpoint(epoch, st.history + [row], pending_val=True))
+                is_best = st.validated(row, epoch + 1)
+            elif not st.val and row["loss"] < st.best_loss:
+                is_best, st.best_loss, st.best_epoch = True, row["loss"], epoch + 1
+            st.keep(row, epoch, is_best)
             if not sys.stderr.isatty():  # logs get one line per epoch (the bar only draws on a terminal)
                 val = f" val mIoU {row['val_miou']:.3f} mPQ {row['val_mpq']:.3f}" if "val_mpq" in row else ""
                 info(f"epoch {epoch + 1}/{cfg.epochs}: loss {row['loss']:.4f}, {row['s_per_it']:.2f} s/it{val}")
             b.update(status=f"epoch {epoch + 1}/{cfg.epochs} loss {row['loss']:.3f}"
-                            + (f" val mPQ {row['val_mpq']:.3f}" if "val_mpq" in row else ""))
-    return TrainResult(run, cfg.epochs, best_epoch, best_mpq, history, weights.tolist())
+                            + (f" val mPQ {row['val_mpq']:.3f}" if "val_mpq" in row else ""))  # fmt: skip
 
 
 def run_train(
