@@ -155,8 +155,8 @@ def tune_model(
     ``out_path`` (the weights are unchanged; the sweep is recorded in the file's ``extra``)."""
     from orchard_yield.io.hops import list_tiles
     from orchard_yield.nn import resolve
-    from orchard_yield.nn.inference import load_model, save_model
-    from orchard_yield.runtime.progress import bar, info
+    from orchard_yield.nn.inference import load_model
+    from orchard_yield.runtime.progress import bar
 
     src = resolve.model_path(model_path)
     device = resolve.device(device)
@@ -166,13 +166,7 @@ def tune_model(
     if not taus or not scales or min(taus) < 0 or min(scales) < 0:
         raise InputError("the tau and scale grids must be non-empty and non-negative")
     model, cfg, meta = load_model(src, device=device)
-    weights = meta["extra"].get("class_weights")
-    if weights is None or len(weights) != cfg.num_classes:
-        if any(t != 0 for t in taus):
-            raise InputError(f"{src} records no class weights, so the prior correction is unknown",
-                             "pass --tau 0 to tune only the offset scales")  # fmt: skip
-        weights = [1.0] * cfg.num_classes
-    logw = np.log(np.asarray(weights, dtype=np.float64)).astype(np.float32)
+    logw = _log_class_weights(meta, cfg, taus, src)
     tiles = list_tiles(data_root, split, sensors)
     if max_tiles:
         tiles = tiles[:max_tiles]
@@ -185,73 +179,112 @@ def tune_model(
     pp = cfg.postprocess
     res = TuneResult(out, 0.0, pp.inst_offset_scale, pp.trunk_offset_scale, pp.tree_offset_scale)
     base_bias = np.asarray(cfg.semantic_bias or [0.0] * cfg.num_classes, np.float32)
-    sems0 = [_semantic(t, base_bias) for t in cache]
     total = len(taus) + 2 * len(scales) + 4 + (2 if bn_paths else 0)
     with bar("tune: sweep", total * len(cache)) as b:
-
-        from orchard_yield.nn.postprocess import min_cluster_sizes
-
-        memo: dict[int, tuple[list, list[dict]]] = {}
-
-        def sizes_of(sems):  # the minimum sizes depend on the semantics only: once per prediction
-            if id(sems) not in memo:
-                memo[id(sems)] = (sems, [min_cluster_sizes(sem, t.vox_xyz, pp) for t, sem in zip(cache, sems)])
-            return memo[id(sems)][1]
-
-        def things(sems, s, trunk_s=None):
-            r = []
-            for t, sem, sz in zip(cache, sems, sizes_of(sems)):
-                r.append(_things(t, sem, sz, s, pp, trunk_s))
-                b.advance()
-            return r
-
-        def trees(sems, s):
-            r = []
-            for t, sem, sz in zip(cache, sems, sizes_of(sems)):
-                r.append(_trees(t, sem, sz, s, pp))
-                b.advance()
-            return r
-
-        res.before = _metrics_pct(_score(cache, sems0, things(sems0, pp.inst_offset_scale, pp.trunk_offset_scale),
-                                         trees(sems0, pp.tree_offset_scale)))  # fmt: skip
+        sc = _Scorer(cache, pp, b)
+        res.before = sc.metrics([_semantic(t, base_bias) for t in cache], pp.inst_offset_scale,
+                                pp.trunk_offset_scale, pp.tree_offset_scale)  # fmt: skip
         if bn_paths:
             from orchard_yield.training.train import recalibrate_batchnorm
 
             recalibrate_batchnorm(model, cfg, bn_paths, device)
             model.eval()
-            cache = _prepare(model, cfg, tiles, device)
-            sems0 = [_semantic(t, base_bias) for t in cache]
-            res.recalibrated = _metrics_pct(_score(cache, sems0, things(sems0, pp.inst_offset_scale, pp.trunk_offset_scale),
-                                                   trees(sems0, pp.tree_offset_scale)))  # fmt: skip
-        best = None
-        for tau in taus:
-            sems = [_semantic(t, -tau * logw) for t in cache]
-            miou = 100 * _score(cache, sems).miou
-            b.advance(len(cache))
-            res.sweep.append({"step": "tau", "value": tau, "score": miou, "metric": "mIoU"})
-            if best is None or miou > best[0] + 1e-9:
-                best = (miou, tau, sems)
-        _, res.tau, sems = best
-        best_f = best_t = None
-        for s in scales:
-            m = _score(cache, sems, insts=things(sems, s))
-            fruit, trunk = 100 * m.pq_class["apple"], 100 * m.pq_class["trunk"]
-            res.sweep.append({"step": "inst_offset_scale", "value": s, "score": fruit, "metric": "PQ fruit"})
-            res.sweep.append({"step": "trunk_offset_scale", "value": s, "score": trunk, "metric": "PQ trunk"})
-            if best_f is None or fruit > best_f[0] + 1e-9:
-                best_f = (fruit, s)
-            if best_t is None or trunk > best_t[0] + 1e-9:
-                best_t = (trunk, s)
-        res.inst_offset_scale, res.trunk_offset_scale = best_f[1], best_t[1]
-        best = None
-        for s in scales:
-            score = 100 * _score(cache, sems, trees=trees(sems, s)).pq_tree
-            res.sweep.append({"step": "tree_offset_scale", "value": s, "score": score, "metric": "PQ_T"})
-            if best is None or score > best[0] + 1e-9:
-                best = (score, s)
-        res.tree_offset_scale = best[1]
-        res.after = _metrics_pct(_score(cache, sems, things(sems, res.inst_offset_scale, res.trunk_offset_scale),
-                                        trees(sems, res.tree_offset_scale)))  # fmt: skip
+            sc = _Scorer(_prepare(model, cfg, tiles, device), pp, b)
+            res.recalibrated = sc.metrics([_semantic(t, base_bias) for t in sc.cache], pp.inst_offset_scale,
+                                          pp.trunk_offset_scale, pp.tree_offset_scale)  # fmt: skip
+        sems = _pick_tau(sc, taus, logw, res)
+        _pick_scales(sc, sems, scales, res)
+        res.after = sc.metrics(sems, res.inst_offset_scale, res.trunk_offset_scale, res.tree_offset_scale)
+    _save_tuned(model, cfg, meta, src, out, split, len(sc.cache), logw, bn_paths, tiles, device, res)
+    return res
+
+
+def _log_class_weights(meta: dict, cfg, taus, src: Path) -> np.ndarray:
+    """log of the training's class weights (the prior the correction undoes); all 1 when unrecorded."""
+    weights = meta["extra"].get("class_weights")
+    if weights is None or len(weights) != cfg.num_classes:
+        if any(t != 0 for t in taus):
+            raise InputError(f"{src} records no class weights, so the prior correction is unknown",
+                             "pass --tau 0 to tune only the offset scales")  # fmt: skip
+        weights = [1.0] * cfg.num_classes
+    return np.log(np.asarray(weights, dtype=np.float64)).astype(np.float32)
+
+
+class _Scorer:
+    """Clusters and scores the prepared tiles for a semantic prediction and offset scales."""
+
+    def __init__(self, cache: list, pp, bar) -> None:
+        self.cache, self.pp, self.bar = cache, pp, bar
+        self._memo: dict[int, tuple[list, list[dict]]] = {}
+
+    def sizes_of(self, sems):  # the minimum sizes depend on the semantics only: once per prediction
+        from orchard_yield.nn.postprocess import min_cluster_sizes
+
+        if id(sems) not in self._memo:
+            self._memo[id(sems)] = (sems, [min_cluster_sizes(sem, t.vox_xyz, self.pp)
+                                           for t, sem in zip(self.cache, sems)])  # fmt: skip
+        return self._memo[id(sems)][1]
+
+    def things(self, sems, s, trunk_s=None):
+        r = []
+        for t, sem, sz in zip(self.cache, sems, self.sizes_of(sems)):
+            r.append(_things(t, sem, sz, s, self.pp, trunk_s))
+            self.bar.advance()
+        return r
+
+    def trees(self, sems, s):
+        r = []
+        for t, sem, sz in zip(self.cache, sems, self.sizes_of(sems)):
+            r.append(_trees(t, sem, sz, s, self.pp))
+            self.bar.advance()
+        return r
+
+    def metrics(self, sems, inst_s, trunk_s, tree_s) -> dict:
+        return _metrics_pct(_score(self.cache, sems, self.things(sems, inst_s, trunk_s), self.trees(sems, tree_s)))
+
+
+def _pick_tau(sc: _Scorer, taus, logw: np.ndarray, res: TuneResult) -> list:
+    """The prior-correction strength with the best mIoU; returns its semantic predictions."""
+    best = None
+    for tau in taus:
+        sems = [_semantic(t, -tau * logw) for t in sc.cache]
+        miou = 100 * _score(sc.cache, sems).miou
+        sc.bar.advance(len(sc.cache))
+        res.sweep.append({"step": "tau", "value": tau, "score": miou, "metric": "mIoU"})
+        if best is None or miou > best[0] + 1e-9:
+            best = (miou, tau, sems)
+    _, res.tau, sems = best
+    return sems
+
+
+def _pick_scales(sc: _Scorer, sems, scales, res: TuneResult) -> None:
+    """Fruit and trunk offset scales by their PQ, then the tree offset scale by PQ_T."""
+    best_f = best_t = None
+    for s in scales:
+        m = _score(sc.cache, sems, insts=sc.things(sems, s))
+        fruit, trunk = 100 * m.pq_class["apple"], 100 * m.pq_class["trunk"]
+        res.sweep.append({"step": "inst_offset_scale", "value": s, "score": fruit, "metric": "PQ fruit"})
+        res.sweep.append({"step": "trunk_offset_scale", "value": s, "score": trunk, "metric": "PQ trunk"})
+        if best_f is None or fruit > best_f[0] + 1e-9:
+            best_f = (fruit, s)
+        if best_t is None or trunk > best_t[0] + 1e-9:
+            best_t = (trunk, s)
+    res.inst_offset_scale, res.trunk_offset_scale = best_f[1], best_t[1]
+    best = None
+    for s in scales:
+        score = 100 * _score(sc.cache, sems, trees=sc.trees(sems, s)).pq_tree
+        res.sweep.append({"step": "tree_offset_scale", "value": s, "score": score, "metric": "PQ_T"})
+        if best is None or score > best[0] + 1e-9:
+            best = (score, s)
+    res.tree_offset_scale = best[1]
+
+
+def _save_tuned(model, cfg, meta, src: Path, out: Path, split: str, n_tiles: int, logw, bn_paths, tiles, device,
+                res: TuneResult) -> None:  # fmt: skip
+    from orchard_yield.nn.inference import save_model
+    from orchard_yield.runtime.progress import info
+
+    pp = cfg.postprocess
     new_pp = pp.model_copy(update={"inst_offset_scale": res.inst_offset_scale,
                                    "trunk_offset_scale": res.trunk_offset_scale,
                                    "tree_offset_scale": res.tree_offset_scale})  # fmt: skip
@@ -261,7 +294,7 @@ def tune_model(
     # predict_tile (apple logit offset and point-level fruit instances included)
     res.after_sweep, res.after = res.after, _inference_metrics(model, new_cfg, tiles, device)
     extra = dict(meta["extra"])
-    extra["tuned"] = {"from": src.name, "split": split, "tiles": len(cache), "tau": res.tau,
+    extra["tuned"] = {"from": src.name, "split": split, "tiles": n_tiles, "tau": res.tau,
                       "inst_offset_scale": res.inst_offset_scale, "trunk_offset_scale": res.trunk_offset_scale,
                       "tree_offset_scale": res.tree_offset_scale,
                       "bn_tiles": len(bn_paths), "sweep": res.sweep, "before": res.before,
@@ -270,9 +303,8 @@ def tune_model(
     if bn_paths:
         info(f"BatchNorm statistics from {len(bn_paths)} training tiles: mIoU {res.before['miou']:.1f} → "
              f"{res.recalibrated['miou']:.1f}, PQ_T {res.before['pq_tree']:.1f} → {res.recalibrated['pq_tree']:.1f}")
-    info(f"tuned on {len(cache)} {split} tiles: tau {res.tau}, fruit/trunk offset scale {res.inst_offset_scale}/"
+    info(f"tuned on {n_tiles} {split} tiles: tau {res.tau}, fruit/trunk offset scale {res.inst_offset_scale}/"
          f"{res.trunk_offset_scale}, "
          f"tree offset scale {res.tree_offset_scale}; mIoU {res.before['miou']:.1f} → {res.after['miou']:.1f}, "
          f"PQ {res.before['pq']:.1f} → {res.after['pq']:.1f}, PQ_T {res.before['pq_tree']:.1f} → "
          f"{res.after['pq_tree']:.1f}; wrote {out}")  # fmt: skip
-    return res
