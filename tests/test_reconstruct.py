@@ -338,8 +338,7 @@ def test_video_sharpest_frame_per_slot_blurred_dropped_then_resumes(tmp_path):
     """A drone video (6 fps, 3 frames per view: soft, sharp, soft; one slot all out of focus) at 2 fps: the
     sharp frame of each slot is kept, the blurred slot dropped and said, the frames reconstruct as a sequence.
 
-    (A UGV drive rendered the same way splits into two models after the video round trip: issue #17's
-    "UGV drives stay one model", not done here.)"""
+    (UGV drive videos, frames by motion and models joined: tests/test_video.py, tests/test_ugv_drive.py.)"""
     import cv2
 
     render_views(tmp_path, "uav", 10, W, H, seed=0)
