@@ -172,7 +172,7 @@ class TileOptions(Options):
     # 2 m of buffer each side holds a whole crown around every core point, so objects cut by a core
     # border are seen whole by the tiles on both sides (docs/workspace.md)
     overlap: float = Field(4.0, description="overlap between neighbouring tiles in metres, half on each side")
-    chunk_points: int = Field(2_000_000, description="points read per chunk (bounds memory, not the result)")
+    chunk_points: int = Field(2_000_000, ge=1000, description="points read per chunk (bounds memory, not the result)")
 
     @model_validator(mode="after")
     def _check(self) -> TileOptions:
@@ -180,8 +180,6 @@ class TileOptions(Options):
         if not (math.isfinite(self.overlap) and 0 <= self.overlap < 2 * self.tile_size):  # a buffer reaches one tile
             raise InputError(f"--overlap must be ≥ 0 and smaller than twice --tile-size "
                              f"(got overlap {self.overlap}, tile {self.tile_size})")  # fmt: skip
-        if self.chunk_points < 1000:
-            raise InputError("chunk size must be at least 1000 points")
         return self
 
 
@@ -249,7 +247,7 @@ class CountOptions(Options):
     seed: int = Field(0, description="random seed (sphere fits, bootstrap)")
     calibration: str | None = Field(None, description="hand counts CSV (tree_id,hand_count or x,y,hand_count); "
                                     "hashed as an input, not an option")
-    chunk_points: int = 2_000_000
+    chunk_points: int = Field(2_000_000, ge=1000)
 
     @field_validator("size_classes", mode="before")
     @classmethod
@@ -296,8 +294,6 @@ class CountOptions(Options):
         if not (math.isfinite(o.merge_extent) and 1 < o.merge_extent <= 10) or not 1 <= o.max_merged <= 10:
             raise InputError(f"merged fruit: need 1 < merge_extent ≤ 10 and 1 ≤ max_merged ≤ 10 "
                              f"(got {o.merge_extent}, {o.max_merged})")  # fmt: skip
-        if o.chunk_points < 1000:
-            raise InputError("chunk size must be at least 1000 points")
         return o
 
 

@@ -529,20 +529,6 @@ def size_class_table(tree: np.ndarray, row: np.ndarray, post_mean: np.ndarray, p
                                        "fruits_measured"])  # fmt: skip
 
 
-def validate_classes(edges) -> tuple[float, ...]:
-    """Strictly increasing finite edges in mm (at least one)."""
-    from orchard_yield.errors import InputError
-
-    try:
-        e = tuple(float(v) for v in edges)
-    except (TypeError, ValueError):
-        raise InputError(f"size classes must be numbers in mm (got {edges!r})") from None
-    if not e or not all(math.isfinite(v) and 0 < v < 500 for v in e) or any(b <= a for a, b in zip(e, e[1:])):
-        raise InputError(f"size class edges must increase strictly, in (0, 500) mm (got {list(e)})",
-                         "e.g. 60,65,70,75,80,85,90")  # fmt: skip
-    return e
-
-
 # ============================================================================ the count stage's view
 @dataclass
 class BlockSizes:
