@@ -396,79 +396,30 @@ class BatchSpec(BaseModel):
 
 
 # ============================================================================ YAML with line numbers
-def _line_of(node: Any, loc: tuple) -> int | None:
-    """The YAML line of the value at a pydantic error location."""
-    import yaml
-
-    line = node.start_mark.line + 1 if node is not None else None
-    for key in loc:
-        if isinstance(node, yaml.MappingNode):
-            nxt = None
-            for k, v in node.value:
-                if k.value == key:
-                    nxt, line = v, k.start_mark.line + 1
-                    break
-            if nxt is None:
-                break
-            node = nxt
-        elif isinstance(node, yaml.SequenceNode) and isinstance(key, int) and key < len(node.value):
-            node = node.value[key]
-            line = node.start_mark.line + 1
-        else:
-            break
-    return line
-
-
-def read_yaml(path: str | os.PathLike, what: str = "file") -> dict[str, Any]:
-    """A YAML mapping, or one clear line (missing file, bad YAML with its line, not a mapping)."""
-    return _read_yaml(Path(path), what)[0]
-
-
-def _read_yaml(path: Path, what: str) -> tuple[dict[str, Any], Any]:
-    import yaml
-
-    if not path.is_file():
-        raise InputError(f"{what} {path} does not exist", "see pipelines/ for ready files")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise InputError(f"{what} {path} is not UTF-8 text") from None
-    class _Loader(yaml.SafeLoader):
-        """SafeLoader that leaves dates as text: a bad date is then reported as one, not a crash."""
-
-    _Loader.yaml_implicit_resolvers = {
-        k: [r for r in v if r[0] != "tag:yaml.org,2002:timestamp"] for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()
-    }
-    try:
-        node = yaml.compose(text)
-        data = yaml.load(text, Loader=_Loader)  # noqa: S506 (a SafeLoader)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" line {mark.line + 1}" if mark else ""
-        raise InputError(f"{path}{where}: not valid YAML ({getattr(exc, 'problem', exc)})") from None
-    if not isinstance(data, dict):
-        raise InputError(f"{path}: expected a mapping of keys at the top level")
-    return data, node
-
-
 M = TypeVar("M", bound=BaseModel)
 
 
+def read_yaml(path: str | os.PathLike, what: str = "file") -> dict[str, Any]:
+    from orchard_yield.runtime.yamlfiles import read_yaml as read
+
+    return read(path, what, "see pipelines/ for ready files")
+
+
 def load_yaml_model(path: str | os.PathLike, model: type[M], what: str = "file") -> M:
-    """Parse ``path`` into ``model``; an error names the bad key and its line."""
+    """Parse ``path`` into ``model``; an error names the bad key and its line (a stage's own check, e.g.
+    overlap against tile size, names the stage)."""
+    from orchard_yield.runtime import yamlfiles
+
     path = Path(path)
-    data, node = _read_yaml(path, what)
+    data, node = yamlfiles.read_yaml_node(path, what, "see pipelines/ for ready files")
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        loc = tuple(exc.errors()[0]["loc"])
-        key, what_wrong = describe_error(exc, prefix="")
-        raise InputError(f"{path} line {_line_of(node, loc)}: '{key or '(top level)'}': {what_wrong}",
-                         "fix the key or its value") from None  # fmt: skip
-    except OrchardError as exc:  # a stage's own check (e.g. overlap vs tile size)
+        raise yamlfiles.validation_error(path, node, exc) from None
+    except OrchardError as exc:  # raised by a stage's own check
         stage = next((s for s in StageOptions.model_fields if isinstance(data.get("stages"), dict)
                       and s in data["stages"] and _fails(s, data["stages"][s])), None)  # fmt: skip
-        line = _line_of(node, ("stages", stage)) if stage else None
+        line = yamlfiles.line_of(node, ("stages", stage)) if stage else None
         where = f"{path} line {line}: stages.{stage}: " if stage else f"{path}: "
         raise InputError(f"{where}{exc.message}", exc.hint or "fix the key or its value") from None
 

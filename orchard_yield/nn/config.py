@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from orchard_yield.errors import InputError
 from orchard_yield.labels import CLASS_NAMES
 
 SkipScheme = Literal["A", "B", "C", "D"]
@@ -102,17 +100,6 @@ class ModelConfig(BaseModel):
 
 def load_model_config(path: str | os.PathLike) -> ModelConfig:
     """Read a ModelConfig from YAML; one clear InputError on a missing or invalid file."""
-    import yaml
-    from pydantic import ValidationError
+    from orchard_yield.runtime.yamlfiles import load_yaml_model
 
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(
-            f"model config {p} does not exist", "pass a file such as configs/model/hapt3d_cpu.yaml"
-        )
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-        return ModelConfig.model_validate(data)
-    except (yaml.YAMLError, ValidationError) as e:
-        first = str(e).splitlines()[0:3]
-        raise InputError(f"model config {p} is invalid: {' '.join(first)}") from None
+    return load_yaml_model(path, ModelConfig, "model config", "pass a file such as configs/model/hapt3d_cpu.yaml")

@@ -332,8 +332,7 @@ def _tiles_of(ws: Workspace) -> tuple[dict[str, Any], list[dict[str, Any]], dict
     if m is None:
         raise InputError(f"workspace {ws.root} has no tiles (no finished 'tile' stage)",
                          "run `orchard-yield tile CLOUD -w WS` or `orchard-yield segment CLOUD -w WS`")  # fmt: skip
-    index = ws.root / m["outputs"]["index"]["path"]
-    cloud_json = ws.root / m["outputs"]["cloud"]["path"]
+    index, cloud_json = ws.output("tile", "index"), ws.output("tile", "cloud")
     for p in (index, cloud_json):
         if not p.exists():
             raise InputError(f"tile output {p} is missing", "rerun `orchard-yield tile` with --force")
@@ -383,9 +382,8 @@ def run_segment(
             info(f"[bold]{STAGE}[/]: would run — after tiling")
             return None
     ws = Workspace(workspace, create=False)
-    tile_m, tiles, cloud_info = _tiles_of(ws)
-    inputs: dict[str, Any] = {"tiles": [ws.root / tile_m["outputs"]["index"]["path"]]
-                              + [ws.root / "tile" / r["file"] for r in tiles]}  # fmt: skip
+    _, tiles, cloud_info = _tiles_of(ws)
+    inputs: dict[str, Any] = {"tiles": [ws.output("tile", "index")] + [ws.root / "tile" / r["file"] for r in tiles]}
     if choice.model_path is not None:
         inputs["model"] = choice.model_path
     tree_map = None

@@ -188,21 +188,15 @@ def _check(r: Ranges) -> None:
 
 def load_ranges(spec: str | os.PathLike | None = None) -> tuple[Ranges, dict, str]:
     """(validated ranges, their plain dict, sha256 of the file) for a shipped name or a YAML path."""
-    import yaml
 
     spec = "train" if spec is None else spec
     path = SHIPPED.get(str(spec), Path(spec))
     if not path.is_file():
         raise InputError(f"ranges file {spec} not found", f"pass a YAML path or one of {', '.join(SHIPPED)}")
+    from orchard_yield.runtime.yamlfiles import read_yaml
+
     text = path.read_bytes()
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        where = getattr(exc, "problem_mark", None)
-        at = f" (line {where.line + 1})" if where is not None else ""
-        raise InputError(f"{path}: not valid YAML{at}", "fix the ranges file") from None
-    if not isinstance(raw, dict):
-        raise InputError(f"{path}: a ranges file is a YAML mapping", "start from orchard_yield/synth/ranges.yaml")
+    raw = read_yaml(path, "ranges file", "start from orchard_yield/synth/ranges.yaml")
     try:
         r = Ranges.model_validate(raw)
         _check(r)

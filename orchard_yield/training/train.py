@@ -109,17 +109,10 @@ def _first_error(e: ValidationError) -> str:
 
 def load_train_config(path: str | os.PathLike, **overrides) -> TrainConfig:
     """Read a training recipe from YAML (overrides use dotted keys, e.g. ``{"model.skip_scheme": "B"}``)."""
-    import yaml
+    from orchard_yield.runtime.yamlfiles import read_yaml
 
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"training config {p} does not exist", "pass a file such as configs/train/cpu_short.yaml")
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise InputError(f"training config {p} is not valid YAML: {str(e).splitlines()[0]}") from None
-    if not isinstance(data, dict):
-        raise InputError(f"training config {p} must be a mapping of keys to values")
+    data = read_yaml(p, "training config", "pass a file such as configs/train/cpu_short.yaml")
     for key, value in overrides.items():
         if value is None:
             continue
