@@ -32,7 +32,7 @@ from conftest import run_cli
 
 FAST_TRIALS = {"tile": 2, "segment": 2, "count": 1, "report": 1, "train": 1, "reconstruct": 1}  # ~3 min in all
 SLOW_TRIALS = int(os.environ.get("KILL_TRIALS", "20"))
-TILE = ["--tile-size", "4", "--overlap", "1", "--voxel-size", "0.04", "--chunk-points", "5000"]
+TILE = ["--tile-size", "4", "--overlap", "1", "--chunk-points", "5000"]
 STATS: dict[str, dict[str, int]] = {}  # stage -> {"trials", "killed_running", "failures"}: printed at the end
 
 

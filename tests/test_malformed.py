@@ -19,7 +19,7 @@ import corpus  # noqa: E402
 from orchard_yield.cli import app  # noqa: E402
 from orchard_yield.io import write_cloud  # noqa: E402
 
-TILE = ["--tile-size", "4", "--voxel-size", "0.05"]
+TILE = ["--tile-size", "4"]
 
 
 def _invoke(*args) -> tuple[int, str]:
