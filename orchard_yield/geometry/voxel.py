@@ -53,7 +53,7 @@ def voxelize_coords(ijk: np.ndarray) -> Voxels:
     if rel.max() > _MASK:  # too wide for a packed key: slower row-wise unique, same ordering (x, y, z)
         uniq_rows, inverse, counts = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
         if np.abs(uniq_rows).max() >= 2**31:
-            raise InputError("voxel coordinates overflow int32", "use a larger --voxel-size or tile the cloud")
+            raise InputError("voxel coordinates overflow int32", "tile the cloud into smaller tiles (--tile-size)")
         return Voxels(uniq_rows.astype(np.int32), inverse.astype(np.int32).reshape(-1), counts.astype(np.int32))
     keys = (rel[:, 0] << (2 * _BITS)) | (rel[:, 1] << _BITS) | rel[:, 2]
     # np.unique sorts (O(N log N)) but gives a deterministic voxel order, needed for identical bytes.

@@ -342,7 +342,7 @@ def plan_stage(
 
 
 def _remove_stray_temporaries(d: Path) -> None:
-    """Temporary files of writes cut short by a kill (see fsutil.atomic_path) are never complete."""
+    """Temporary files of writes cut short by a kill (see runtime.files.atomic_path) are never complete."""
     if d.exists():
         for p in d.rglob(".*.tmp*"):
             if p.is_file():
