@@ -15,7 +15,7 @@ ALLOWED = {  # layer -> the layers it may import (besides itself and BASE)
     "geometry": {"runtime"},
     "nn": {"geometry", "io", "runtime"},
     "photogrammetry": {"geometry", "io", "runtime"},
-    "config": {"photogrammetry"},  # one option check (scale_from) parses with photogrammetry.georef
+    "config": {"photogrammetry", "runtime"},  # scale_from is parsed by photogrammetry.georef; YAML by runtime
     "orchard": {"config", "geometry", "io", "runtime"},
     "synth": {"geometry", "io", "runtime"},
     "stages": {"config", "geometry", "io", "nn", "orchard", "photogrammetry", "runtime"},
