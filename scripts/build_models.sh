@@ -118,12 +118,27 @@ model_colourless() {
     SKIPPED=1
     return
   fi
+  # stage 1 at 40 k points (3 epochs), its last weights as a model file, stage 2 at 150 k points
+  # (docs/model-card.md, "Colourless model"); tuned on the LiDAR val tiles
   train_run "$ROOT/random" configs/train/colourless_cpu.yaml "$RUNS/colourless"
-  [[ -f $RUNS/colourless/tuned.pt ]] || $OY tune --data "$ROOT/random" --model "$RUNS/colourless/best.pt" --out "$RUNS/colourless/tuned.pt" --bn-tiles 40
+  [[ -f $RUNS/colourless/epoch3.pt ]] || $PY -c "
+import sys, torch
+from orchard_yield.nn.inference import save_model
+from orchard_yield.nn.model import HAPT3D
+from orchard_yield.train import TrainConfig
+ck = torch.load(sys.argv[1], map_location='cpu', weights_only=True)
+cfg = TrainConfig.model_validate(ck['config'])
+m = HAPT3D(cfg.model)
+m.load_state_dict(ck['model'])
+save_model(sys.argv[2], m, cfg.model, extra={'epoch': ck['epoch'], 'class_weights': ck['class_weights'], 'seed': cfg.seed})
+" "$RUNS/colourless/last.pt" "$RUNS/colourless/epoch3.pt"
+  (cd "$RUNS" && train_run "$ROOT/random" "$OLDPWD/configs/train/colourless_cpu_finetune.yaml" colourless_ft)
+  [[ -f $RUNS/colourless_ft/tuned.pt ]] || $OY tune --data "$ROOT/random" --model "$RUNS/colourless_ft/best.pt" \
+    --out "$RUNS/colourless_ft/tuned.pt" --sensor TLS --sensor UAV --sensor UGV --bn-tiles 24
 }
 
 evaluate_all() {  # in-distribution, shifted and colourless test sets, per model present
-  for m in "$RUNS/shipped/default.pt" "$RUNS/random/tuned.pt" "$RUNS/colourless/tuned.pt"; do
+  for m in "$RUNS/shipped/default.pt" "$RUNS/random/tuned.pt" "$RUNS/colourless_ft/tuned.pt"; do
     [[ -f $m ]] || continue
     local name
     name=$(basename "$(dirname "$m")")

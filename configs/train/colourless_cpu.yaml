@@ -4,15 +4,17 @@
 # and UAV tiles; SfM tiles have none and read as [0, 0, 1], geometry only). It starts from the shipped
 # colour model's weights (`init: default`: the same 3 input channels, so the weights load; only the
 # meaning of the stem's input changes) with the fine-tuning learning rate.
-# Sized for the session that built the shipped colourless.pt (2 CPU cores shared with the colour
-# model's training): tiles subsampled to 40 k points (a 150 k-point step took 15-25 s there, < 1 epoch
-# of 160 tiles in the time), validated every epoch so that every finished epoch can become best.pt;
-# best.pt chosen on the TLS, UAV and UGV val tiles (the first 8 of the sorted list held no UGV);
-# stopped by hand after the epochs that fitted (docs/model-card.md, "Colourless model").
+# Stage 1 of 2, sized for the session that built the shipped colourless.pt (2 CPU cores shared with
+# the colour model's training and other sessions): tiles subsampled to 40 k points (2.8-3.3 s per
+# step there), validated every epoch on the TLS, UAV and UGV val tiles (the first 8 of the sorted
+# list held no UGV). 3 epochs (12 were planned): at full val density the untuned val mIoU stayed at
+# 35-39 (epochs 1-3) while 40 k-point subsamples of the same tiles scored 5-10 points higher, so the
+# time went into stage 2 at 150 k points (configs/train/colourless_cpu_finetune.yaml, which starts
+# from this run's last weights; scripts/build_models.sh colourless runs both).
 #   orchard-yield train --data $ROOT/random --config configs/train/colourless_cpu.yaml --out $RUNS/colourless
 seed: 0
 init: default
-epochs: 12
+epochs: 3
 threads: 2
 device: auto
 validate_every: 1
