@@ -211,3 +211,24 @@ def test_segment_tile_hands_the_intensity_to_the_network(synth_tiles, tmp_path) 
     assert np.array_equal(got["confidence"], want["confidence"])
     without = predict_tile(model, cfg, c.xyz, None, "cpu")
     assert not np.array_equal(without["confidence"], want["confidence"])
+
+
+def test_the_shipped_colourless_model_is_chosen_by_default(synth_tiles, tmp_path) -> None:
+    """With orchard_yield/models/colourless.pt shipped, a cloud without colour gets it without options."""
+    import torch
+
+    from orchard_yield.nn.inference import colourless_model_path, load_model
+    from orchard_yield.segment import SegmentOptions, run_segment
+    from orchard_yield.tiling import TileOptions
+
+    p = colourless_model_path()
+    if not p.exists():
+        pytest.skip("no colourless model shipped")
+    assert p.stat().st_size <= 25_000_000
+    torch.load(p, weights_only=True)
+    assert load_model(p)[1].input_features == "geometry+intensity"
+    _, grey = synth_tiles
+    run_segment(tmp_path / "ws", SegmentOptions(device="cpu"), cloud=grey,
+                tile_options=TileOptions(tile_size=20.0, overlap=0.5, voxel_size=0.02))  # fmt: skip
+    choice = json.loads((tmp_path / "ws" / "segment" / "manifest.json").read_text())["extra"]["model_choice"]
+    assert Path(choice["model"]).resolve() == p.resolve() and "no colour" in choice["chosen"]
