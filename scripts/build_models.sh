@@ -125,7 +125,7 @@ model_colourless() {
 import sys, torch
 from orchard_yield.nn.inference import save_model
 from orchard_yield.nn.model import HAPT3D
-from orchard_yield.train import TrainConfig
+from orchard_yield.training.train import TrainConfig
 ck = torch.load(sys.argv[1], map_location='cpu', weights_only=True)
 cfg = TrainConfig.model_validate(ck['config'])
 m = HAPT3D(cfg.model)

@@ -219,8 +219,8 @@ def test_the_shipped_colourless_model_is_chosen_by_default(synth_tiles, tmp_path
     import torch
 
     from orchard_yield.nn.inference import colourless_model_path, load_model
-    from orchard_yield.segment import SegmentOptions, run_segment
-    from orchard_yield.tiling import TileOptions
+    from orchard_yield.stages.segment import SegmentOptions, run_segment
+    from orchard_yield.stages.tile import TileOptions
 
     p = colourless_model_path()
     if not p.exists():
