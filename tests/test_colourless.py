@@ -230,6 +230,6 @@ def test_the_shipped_colourless_model_is_chosen_by_default(synth_tiles, tmp_path
     assert load_model(p)[1].input_features == "geometry+intensity"
     _, grey = synth_tiles
     run_segment(tmp_path / "ws", SegmentOptions(device="cpu"), cloud=grey,
-                tile_options=TileOptions(tile_size=20.0, overlap=0.5, voxel_size=0.02))  # fmt: skip
+                tile_options=TileOptions(tile_size=20.0, overlap=0.5))  # fmt: skip
     choice = json.loads((tmp_path / "ws" / "segment" / "manifest.json").read_text())["extra"]["model_choice"]
     assert Path(choice["model"]).resolve() == p.resolve() and "no colour" in choice["chosen"]
