@@ -445,4 +445,5 @@ def defaults_yaml() -> str:
     import yaml
 
     tree = PipelineSpec().model_dump(mode="json")
+    tree["stages"]["reconstruct"]["camera_model"] = None  # the validator fills it; unset, it follows camera_params
     return yaml.safe_dump(tree, sort_keys=False, allow_unicode=True)

@@ -163,3 +163,36 @@ def test_a_video_file_is_an_image_input(tmp_path):
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(InputError, match="neither a folder of images, a video nor"):
         input_kind(tmp_path / "notes.txt")
+
+
+def test_run_without_input_continues_a_tiled_workspace(setup, tmp_path):
+    """`run -w WS` with no INPUT on a workspace tiled from a cloud: tile takes the cloud it was made from."""
+    d = setup
+    ws = tmp_path / "ws"
+    env = {"ORCHARD_YIELD_QUIET": "0"}
+    r = run_cli("run", d / "block1.ply", "-w", ws, "--pipeline", d / "p.yaml", "--end-with", "tile", env=env)
+    assert r.returncode == 0, r.stderr
+    r = run_cli("run", "-w", ws, "--pipeline", d / "p.yaml", "--dry-run", env=env)
+    assert r.returncode == 0, r.stderr
+    got = _outcomes(r.stderr)
+    assert got["tile"] == "would skip" and got["segment"] == "would run", r.stderr
+    r = run_cli("run", "-w", ws, "--pipeline", d / "p.yaml", env=env)
+    assert r.returncode == 0, r.stderr
+    assert _outcomes(r.stderr)["tile"] == "skipped" and (ws / "count" / "per_tree.csv").is_file()
+
+
+def test_defaults_are_a_pipeline_file_that_loads_back(tmp_path):
+    """`orchard-yield defaults` prints every option; read back it gives the same options (camera_model left
+    unset, so that giving only camera_params still picks the model from their count)."""
+    import yaml
+
+    from orchard_yield.config import PipelineSpec, defaults_yaml, load_pipeline
+
+    p = tmp_path / "defaults.yaml"
+    p.write_text(defaults_yaml())
+    assert yaml.safe_load(p.read_text())["stages"]["reconstruct"]["camera_model"] is None
+    assert load_pipeline(p) == PipelineSpec()
+    doc = yaml.safe_load(p.read_text())
+    doc["stages"]["reconstruct"]["camera_params"] = [500.0, 500.0, 320.0, 240.0]
+    p.write_text(yaml.safe_dump(doc))
+    assert load_pipeline(p).stages.reconstruct.camera_model == "PINHOLE"

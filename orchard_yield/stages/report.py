@@ -724,7 +724,12 @@ def _run_as_stage(e: Entry, title: str, force: bool = False, dry_run: bool = Fal
 def run(ws: Workspace, options: ReportOptions, *, source: Path | None = None, force: bool = False,
         dry_run: bool = False, executor: Any = None) -> Plan:
     """The stage contract (orchard_yield.stages): the workspace's own report, from its count."""
-    e = entry_for_workspace(ws.root)
+    try:
+        e = entry_for_workspace(ws.root)
+    except InputError as exc:
+        if dry_run:  # says why the real run would stop, without stopping the dry run
+            return Plan(STAGE, True, exc.message, "")
+        raise
     title = options.title or f"Orchard yield report — block {e.block}"
     return _run_as_stage(e, title, force or options.force, dry_run)
 

@@ -329,7 +329,19 @@ def run(ws: Workspace, options: TileOptions, *, source: Path | None = None, forc
         dry_run: bool = False, executor: Any = None) -> Plan:  # fmt: skip
     """The stage contract (orchard_yield.stages): ``source`` is the cloud; without one, reconstruct's cloud."""
     if source is None:
-        if dry_run and ws.manifest("reconstruct") is None:
-            return Plan(STAGE, True, "after reconstruct", "")
-        source = ws.output("reconstruct", "cloud_ply")
+        source = _source_in(ws)
+        if source is None:
+            if dry_run:
+                return Plan(STAGE, True, "after reconstruct", "")
+            source = ws.output("reconstruct", "cloud_ply")  # says what is missing
     return run_tile(source, ws.root, options, force=force, dry_run=dry_run)
+
+
+def _source_in(ws: Workspace) -> Path | None:
+    """Without a cloud given: reconstruct's cloud, else the cloud the finished tile stage was made from."""
+    if ws.manifest("reconstruct") is not None:
+        return ws.output("reconstruct", "cloud_ply")
+    if ws.manifest("tile") is not None:
+        src = json.loads(ws.output("tile", "cloud").read_text()).get("source")
+        return Path(src) if src else None
+    return None
