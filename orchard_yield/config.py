@@ -29,13 +29,11 @@ DEFAULT_MIN_P = 0.3  # fruit verifier: F1-best of 0.2-0.5 on the synth val tiles
 
 
 def describe_error(exc: ValidationError, prefix: str = "--") -> tuple[str, str]:
-    """(key, what) of the first error of a pydantic validation: the one formatter of them all."""
-    e = exc.errors()[0]
-    key = ".".join(str(k) for k in e.get("loc", ()))
-    what = "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")
-    what = what[:1].lower() + what[1:]
-    if e["type"] != "extra_forbidden" and "input" in e and not isinstance(e["input"], dict):
-        what = f"{what} (got {e['input']!r})"
+    """(key, what) of the first error of a pydantic validation; ``--key-name`` for the command line."""
+    from orchard_yield.runtime.yamlfiles import error_text
+
+    loc, what = error_text(exc)
+    key = ".".join(str(k) for k in loc)
     return (f"{prefix}{key.replace('_', '-')}" if prefix == "--" else key), what
 
 
@@ -52,14 +50,6 @@ class Options(BaseModel):
         except ValidationError as exc:
             key, what = describe_error(exc)
             raise InputError(f"{key}: {what}") from None
-
-    def replace(self: T, **changes: Any) -> T:
-        return type(self).model_validate({**self.model_dump(), **changes})
-
-
-def default_of(model: type[BaseModel], name: str) -> Any:
-    """The default of one option (for help texts)."""
-    return model.model_fields[name].default
 
 
 def _positive(name: str, v: float, hi: float = math.inf, unit: str = "m") -> None:

@@ -104,7 +104,8 @@ def run_pipeline(
     last = STAGES.index(end_with) if end_with else len(STAGES) - 1
 
     with ws.lock("orchard-yield run"), dask_client(dask if client is None else None) as dclient:
-        executor = (client or dclient).get_executor() if (client or dclient) is not None else None
+        cluster = client or dclient
+        executor = cluster.get_executor() if cluster is not None else None
         upstream_runs = False
         for name in STAGES[: last + 1]:
             stage = stage_module(name)

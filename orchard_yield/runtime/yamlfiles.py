@@ -71,15 +71,20 @@ def read_yaml_node(path: Path, what: str = "file", hint: str | None = None) -> t
     return data, node
 
 
-def validation_error(path: Path, node: Any, exc: ValidationError) -> InputError:
-    """``FILE line N: 'key.path': what is wrong`` for the first error of a validation."""
+def error_text(exc: ValidationError) -> tuple[tuple, str]:
+    """(location, what is wrong) of the first error of a pydantic validation, in the project's words."""
     e = exc.errors()[0]
-    loc = tuple(e["loc"])
-    key = ".".join(str(k) for k in loc)
     what = "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")
     what = what[:1].lower() + what[1:]
     if e["type"] != "extra_forbidden" and "input" in e and not isinstance(e["input"], dict):
         what = f"{what} (got {e['input']!r})"
+    return tuple(e.get("loc", ())), what
+
+
+def validation_error(path: Path, node: Any, exc: ValidationError) -> InputError:
+    """``FILE line N: 'key.path': what is wrong`` for the first error of a validation."""
+    loc, what = error_text(exc)
+    key = ".".join(str(k) for k in loc)
     return InputError(f"{path} line {line_of(node, loc)}: '{key or '(top level)'}': {what}", "fix the key or its value")
 
 
