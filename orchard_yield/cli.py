@@ -200,6 +200,8 @@ def evaluate(
         "--through-stages", help="Run tile → segment → count --per-tree on each cloud, score trees and fruits.")] = False,
     work: Annotated[Path | None, typer.Option(
         "--work", help="Workspaces of --through-stages (default OUT/stages, else a temporary folder).")] = None,
+    fruit_verifier: Annotated[Path | None, typer.Option(
+        "--fruit-verifier", help="--through-stages: the count stage's verifier file (default the shipped one).")] = None,
 ) -> None:
     """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split; --through-stages: per tree and per fruit."""
     from orchard_yield.training.evaluate import run_evaluate, run_evaluate_stages
@@ -210,7 +212,7 @@ def evaluate(
         _fail(f"--device must be auto, cpu or cuda (got '{device}')", 2)
     if through_stages:
         run_cli(run_evaluate_stages, data, split, sensor or None, model_path=model, out_dir=out, work_dir=work,
-                max_tiles=max_tiles, device=device)
+                max_tiles=max_tiles, device=device, fruit_verifier=fruit_verifier)
         return
     run_cli(run_evaluate, data, split, sensor or None, model_path=model, out_dir=out, max_tiles=max_tiles,
             device=device)
@@ -256,9 +258,11 @@ def segment(
         Path | None, typer.Argument(help="Cloud to tile first (.ply, .las, .laz); default: the workspace's tiles.")
     ] = None,
     model: Annotated[Path | None, typer.Option(help="Model file (.pt); default: the shipped model.")] = None,
+    colourless_model: Annotated[Path | None, typer.Option(help=_h("SegmentOptions", "colourless_model"))] = None,
     workers: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "workers"))] = None,
     threads: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "threads"))] = None,
     device: Annotated[str | None, typer.Option(help=_h("SegmentOptions", "device"))] = None,
+    precision: Annotated[str | None, typer.Option(help=_h("SegmentOptions", "precision"))] = None,
     tree_spacing: Annotated[
         float | None, typer.Option(help="Tree spacing along the rows (m); estimated when not given.")
     ] = None,
@@ -277,8 +281,9 @@ def segment(
     from orchard_yield.config import SegmentOptions
     from orchard_yield.stages.segment import run_segment
 
-    opts = run_cli(SegmentOptions.build, model=str(model) if model else None, workers=workers, threads=threads,
-                   device=device, tree_spacing=tree_spacing, row_spacing=row_spacing,
+    opts = run_cli(SegmentOptions.build, model=str(model) if model else None,
+                   colourless_model=str(colourless_model) if colourless_model else None, workers=workers, threads=threads,
+                   device=device, precision=precision, tree_spacing=tree_spacing, row_spacing=row_spacing,
                    tree_map=str(tree_map) if tree_map else None, tree_vote=tree_vote)  # fmt: skip
     run_cli(run_segment, workspace, opts, cloud=cloud, force=force, dry_run=dry_run)
 
@@ -297,6 +302,7 @@ def count(
     min_points: Annotated[int | None, typer.Option(help=_h("CountOptions", "min_points"))] = None,
     min_fruit_points: Annotated[int | None, typer.Option(help=_h("CountOptions", "min_fruit_points"))] = None,
     min_p_fruit: Annotated[float | None, typer.Option(help=_h("CountOptions", "min_p_fruit"))] = None,
+    fruit_verifier: Annotated[Path | None, typer.Option(help=_h("CountOptions", "fruit_verifier"))] = None,
     canopy_voxel: Annotated[float | None, typer.Option(help=_h("CountOptions", "canopy_voxel"))] = None,
     border_margin: Annotated[float | None, typer.Option(help=_h("CountOptions", "border_margin"))] = None,
     seed: Annotated[int | None, typer.Option(help=_h("CountOptions", "seed"))] = None,
@@ -312,6 +318,7 @@ def count(
         min_diameter=min_diameter, max_diameter=max_diameter, min_points=min_points, min_fruit_points=min_fruit_points,
         min_p_fruit=min_p_fruit, canopy_voxel=canopy_voxel, border_margin=border_margin,
         seed=seed, calibration=str(calibration) if calibration else None,
+        fruit_verifier=str(fruit_verifier) if fruit_verifier else None,
     )  # fmt: skip
     run_cli(run_count, workspace, opts, force=force, dry_run=dry_run)
 

@@ -184,6 +184,9 @@ class SegmentOptions(Options):
         None, description="model for clouds without colour when `model` is not given; default: the shipped "
         "orchard_yield/models/colourless.pt when it exists (else the colour model on uniform grey)")
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto, cpu or cuda")
+    precision: Literal["float32", "bfloat16", "auto"] = Field(
+        "float32", description="the network's convolutions: float32, bfloat16 (~1.5x faster on CPU, metrics "
+        "within 0.5 points in docs/model-card.md) or auto (bfloat16 where a probe finds it faster)")
     workers: int = Field(1, ge=1, le=256, description="tiles segmented in parallel processes")
     threads: int = Field(1, ge=1, le=256, description="torch CPU threads per tile (part of the result key)")
     min_overlap: float = Field(0.5, gt=0, le=1, description="overlap coefficient that merges two tiles' instances")
@@ -200,7 +203,9 @@ class SegmentOptions(Options):
         return {"device": device, "threads": self.threads, "min_overlap": self.min_overlap,
                 "min_shared_points": self.min_shared_points, "preview_points": self.preview_points,
                 "tree_spacing": self.tree_spacing, "row_spacing": self.row_spacing,
-                "tree_vote": self.tree_vote}  # fmt: skip
+                "tree_vote": self.tree_vote,
+                # float32 (the default) stays out of the key: workspaces made before the option stay valid
+                **({"precision": self.precision} if self.precision != "float32" else {})}  # fmt: skip
 
 
 # ============================================================================ count
@@ -233,6 +238,9 @@ class CountOptions(Options):
     uncertain_p: float = 0.8  # fruit whose tree assignment confidence is below this widen the count interval
     min_p_fruit: float = Field(DEFAULT_MIN_P, description="apple instances the fruit verifier gives a lower "
                                "p_fruit are not counted (0 counts all)")
+    fruit_verifier: str | None = Field(None, description="fruit verifier file (.json, training.fruit_verifier); "
+                                       "default: the shipped orchard_yield/models/fruit_verifier.json; hashed "
+                                       "as an input, not an option")
     calibration_radius: float = 1.0  # m, hand-count position → nearest trunk
     seed: int = Field(0, description="random seed (sphere fits, bootstrap)")
     calibration: str | None = Field(None, description="hand counts CSV (tree_id,hand_count or x,y,hand_count); "

@@ -3,7 +3,7 @@
 # tuning and evaluation (issue 16). Resumable: finished data sets and trained runs are skipped,
 # an interrupted training continues from its last.pt.
 #
-#   scripts/build_models.sh [data|shipped|random|colourless|eval|all]   (default: all)
+#   scripts/build_models.sh [data|shipped|random|colourless|verifier|eval|all]   (default: all)
 #
 # Environment:
 #   ROOT   data root (default data/synth-build); RUNS  run folder (default runs/build)
@@ -19,9 +19,11 @@
 #   $ROOT/shifted     synth --random --ranges shifted: test only (the held-out ranges)
 #   $ROOT/nocolor     the TLS and UGV tiles of $ROOT/random/test again, without colour
 #                     (same seeds, same scenes): the colourless test
-# Models: $RUNS/shipped (the 0.1.0 default.pt recipe), $RUNS/random (issue 16 colour model,
+# Models: $RUNS/shipped (the 0.1.0 default.pt recipe), $RUNS/random150 (issue 16 colour model,
 # configs/train/random_cpu.yaml), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
-# geometry + intensity; skipped on an older checkout without `model.input_features`).
+# geometry + intensity; skipped on an older checkout without `model.input_features`),
+# $RUNS/verifier/fruit_verifier.json (the count stage's fruit verifier, orchard_yield/models/fruit_verifier.json:
+# a logistic regression on default.pt's apple instances of $ROOT/verifier; docs/model-card.md "Fruit verifier").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -86,6 +88,13 @@ data_random() {
   done
 }
 
+data_verifier() {  # the fruit verifier's data: default scenes (the 0.1.0 synth), docs/model-card.md "Fruit verifier"
+  for s in $SENSORS; do
+    gen "$ROOT/verifier" train "$s" "$(scale 3)" 21 "$(pts 300000)"
+    gen "$ROOT/verifier" val "$s" "$(scale 2)" 11 "$(pts 300000)"
+  done
+}
+
 trained() { [[ -f $1/best.pt && -f $1/.done ]]; }
 
 train_run() {  # train_run DATA CONFIG OUT
@@ -107,8 +116,8 @@ model_shipped() {  # stage 1, stage 2 (init: runs/default/best.pt, relative), tu
 }
 
 model_random() {
-  train_run "$ROOT/random" configs/train/random_cpu.yaml "$RUNS/random"
-  [[ -f $RUNS/random/tuned.pt ]] || $OY tune --data "$ROOT/random" --model "$RUNS/random/best.pt" --out "$RUNS/random/tuned.pt" --bn-tiles 40
+  train_run "$ROOT/random" configs/train/random_cpu.yaml "$RUNS/random150"
+  [[ -f $RUNS/random150/tuned.pt ]] || $OY tune --data "$ROOT/random" --model "$RUNS/random150/best.pt" --out "$RUNS/random150/tuned.pt" --bn-tiles 40
 }
 
 SKIPPED=0
@@ -137,8 +146,16 @@ save_model(sys.argv[2], m, cfg.model, extra={'epoch': ck['epoch'], 'class_weight
     --out "$RUNS/colourless_ft/tuned.pt" --sensor TLS --sensor UAV --sensor UGV --bn-tiles 24
 }
 
+model_verifier() {  # tile -> segment with the shipped default.pt on every tile (resumable), the fit, Platt on val
+  local out=$RUNS/verifier/fruit_verifier.json
+  [[ -f $out ]] && { echo "up to date: $out"; return; }
+  mkdir -p "$RUNS/verifier"
+  $PY -m orchard_yield.training.fruit_verifier train --data "$ROOT/verifier" --work "$RUNS/verifier/work" \
+    --out "$out" --platt-on val
+}
+
 evaluate_all() {  # in-distribution, shifted and colourless test sets, per model present
-  for m in "$RUNS/shipped/default.pt" "$RUNS/random/tuned.pt" "$RUNS/colourless_ft/tuned.pt"; do
+  for m in "$RUNS/shipped/default.pt" "$RUNS/random150/tuned.pt" "$RUNS/colourless_ft/tuned.pt"; do
     [[ -f $m ]] || continue
     local name
     name=$(basename "$(dirname "$m")")
@@ -151,12 +168,13 @@ evaluate_all() {  # in-distribution, shifted and colourless test sets, per model
 }
 
 case $WHAT in
-  data) data_shipped; data_random ;;
+  data) data_shipped; data_random; data_verifier ;;
   shipped) data_shipped; model_shipped ;;
   random) data_random; model_random ;;
   colourless) data_random; model_colourless ;;
+  verifier) data_verifier; model_verifier ;;
   eval) evaluate_all ;;
-  all) data_shipped; data_random; model_shipped; model_random; model_colourless; evaluate_all ;;
-  *) echo "usage: $0 [data|shipped|random|colourless|eval|all]" >&2; exit 2 ;;
+  all) data_shipped; data_random; data_verifier; model_shipped; model_random; model_colourless; model_verifier; evaluate_all ;;
+  *) echo "usage: $0 [data|shipped|random|colourless|verifier|eval|all]" >&2; exit 2 ;;
 esac
 if [[ $SKIPPED == 1 ]]; then exit 3; fi

@@ -135,6 +135,19 @@ def test_las_intensity_round_trip(tmp_path) -> None:
     assert not z.any() and normalised_intensity(z, len(z)) is None
 
 
+def test_cloudcompare_scalar_intensity_reads_as_intensity(tmp_path) -> None:
+    from orchard_yield.io import read_cloud, write_cloud
+
+    xyz, _, inten = _cloud(800)
+    write_cloud(tmp_path / "cc.ply", PointCloud(xyz, np.zeros(3), None, {"scalar_Intensity": inten}))
+    d = read_cloud(tmp_path / "cc.ply")
+    assert "scalar_Intensity" not in d.fields and np.array_equal(d.fields["intensity"], inten)
+    # a file with both keeps its own `intensity` and the alias as it is
+    write_cloud(tmp_path / "both.ply", PointCloud(xyz, np.zeros(3), None, {"intensity": inten, "scalar_Intensity": 2 * inten}))
+    d = read_cloud(tmp_path / "both.ply")
+    assert np.array_equal(d.fields["intensity"], inten) and "scalar_Intensity" in d.fields
+
+
 def _colourless_model(path: Path) -> Path:
     """A small randomly initialised geometry+intensity model, saved with the nn package's save_model."""
     import torch
@@ -233,3 +246,15 @@ def test_the_shipped_colourless_model_is_chosen_by_default(synth_tiles, tmp_path
                 tile_options=TileOptions(tile_size=20.0, overlap=0.5))  # fmt: skip
     choice = json.loads((tmp_path / "ws" / "segment" / "manifest.json").read_text())["extra"]["model_choice"]
     assert Path(choice["model"]).resolve() == p.resolve() and "no colour" in choice["chosen"]
+
+
+def test_cli_colourless_model_option(synth_tiles, tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from orchard_yield.cli import app
+
+    _, grey = synth_tiles
+    missing = tmp_path / "nowhere.pt"
+    r = CliRunner().invoke(app, ["segment", "-w", str(tmp_path / "ws"), str(grey), "--colourless-model", str(missing)])
+    assert r.exit_code == 2 and str(missing) in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "ws" / "segment" / "manifest.json").exists()

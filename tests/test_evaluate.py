@@ -225,3 +225,19 @@ def test_through_stages_bad_input_is_one_line(root, tmp_path):
     assert res.exit_code == 2 and "is a file" in res.output and "Traceback" not in res.output
     res = CliRunner().invoke(app, ["evaluate", "--data", str(tmp_path / "none"), "--through-stages"])
     assert res.exit_code == 2 and "does not exist" in res.output
+
+
+def test_cloud_truth_of_a_fruitless_tile(tmp_path) -> None:
+    """A tile without a single apple (synth --random's fruitless scenes) has no true fruit, not one empty one."""
+    from orchard_yield.training.evaluate import cloud_truth
+
+    c = _tile(5)
+    sem = np.asarray(c.fields["semantic"]).copy()
+    inst = np.asarray(c.fields["instance"]).copy()
+    inst[sem == APPLE] = 0
+    sem[sem == APPLE] = CANOPY
+    p = tmp_path / "fruitless.ply"
+    write_tile(p, PointCloud(c.xyz, c.offset, c.rgb, {**c.fields, "semantic": sem, "instance": inst}))
+    t = cloud_truth(p)
+    assert len(t.fruit_ids) == 0 and t.fruit_centres.shape == (0, 3) and int(t.trees_observable.sum()) == 0
+    assert len(t.trees_xy) == 2  # the two trunks are still trees

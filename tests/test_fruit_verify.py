@@ -12,7 +12,7 @@ from test_count import make_scene, write_segment
 from orchard_yield.config import DEFAULT_MIN_P
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE
 from orchard_yield.orchard.fruit_verify import FEATURES, Verifier, candidates_from_arrays
-from orchard_yield.training.fruit_verifier import reliability, verifier_scores
+from orchard_yield.training.fruit_verifier import f1_by_threshold, reliability, verifier_scores
 
 
 def _scene(seed=0):
@@ -81,6 +81,24 @@ def test_reliability_and_scores_hand_computed():
     assert (s["kept"], s["rejected_false"], s["rejected_real"]) == (4, 2, 0)
     assert s["precision"] == pytest.approx(0.75) and s["recall"] == 1.0 and s["precision_before"] == 0.5
     assert s["expected_count"] == pytest.approx(3.3)
+    # keep p >= 0.6: 3 kept, 2 of them real, 3 real in all -> F1 = 2*2 / (3 + 3); p >= 0.1: 5 kept, 3 real
+    f1 = f1_by_threshold(p, y, thresholds=(0.1, 0.6))
+    assert f1 == {"0.1": pytest.approx(2 * 3 / (5 + 3), abs=1e-4), "0.6": pytest.approx(4 / 6, abs=1e-4)}
+
+
+def test_out_of_fold_logits_never_see_their_own_tile():
+    """A tile whose labels contradict every other tile's gets logits from the others only."""
+    from orchard_yield.training.fruit_verifier import _out_of_fold_logits
+
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(600, 2))
+    y = z[:, 0] > 0
+    groups = np.repeat(np.arange(6), 100)
+    y[groups == 5] = ~y[groups == 5]  # tile 5 says the opposite
+    oof = _out_of_fold_logits(z, y, groups, seed=0, w=np.ones(len(y)))
+    t5 = groups == 5
+    assert np.mean((oof[t5] > 0) == y[t5]) < 0.1  # predicted from tiles 0-4: wrong on tile 5, as it must be
+    assert np.mean((oof[~t5] > 0) == y[~t5]) > 0.8
 
 
 def test_count_outputs_p_fruit_and_expected_counts(tmp_path):
@@ -117,3 +135,29 @@ def test_bad_min_p_fruit_and_verifier_file(tmp_path):
         Verifier.load(tmp_path / "v.json")
     with pytest.raises(InputError, match="missing"):
         Verifier.load(tmp_path / "none.json")
+
+
+def test_the_verifier_file_is_an_input_of_count(tmp_path):
+    """--fruit-verifier picks another file; a changed verifier reruns count, an unchanged one does not."""
+    from orchard_yield.errors import InputError
+    from orchard_yield.orchard.fruit_verify import VERIFIER_PATH
+    from orchard_yield.stages.count import CountOptions, run_count
+
+    xyz, fields, _, _ = make_scene(0)
+    ws = write_segment(tmp_path / "ws", xyz, fields)
+    run_count(ws)
+    s0 = json.loads((ws / "count" / "summary.json").read_text())
+    mine = tmp_path / "mine.json"
+    d = json.loads(VERIFIER_PATH.read_text())
+    mine.write_text(json.dumps(d))
+    assert run_count(ws, CountOptions(fruit_verifier=str(mine))).run is True  # another input file
+    assert run_count(ws, CountOptions(fruit_verifier=str(mine))).run is False
+    s1 = json.loads((ws / "count" / "summary.json").read_text())
+    assert s1["fruits"] == s0["fruits"] and s1["fruit_verifier"]["file"] == "mine.json"
+    d["intercept"] = float(d["intercept"]) - 50.0  # a verifier that rejects every candidate
+    mine.write_text(json.dumps(d))
+    assert run_count(ws, CountOptions(fruit_verifier=str(mine))).run is True
+    assert json.loads((ws / "count" / "summary.json").read_text())["fruits"] == 0
+    with pytest.raises(InputError, match="fruit verifier"):
+        run_count(ws, CountOptions(fruit_verifier=str(tmp_path / "none.json")))
+    assert json.loads((ws / "count" / "summary.json").read_text())["fruits"] == 0  # outputs untouched

@@ -379,6 +379,22 @@ def test_network_end_to_end(tmp_path) -> None:
     assert set(df["kind"]) <= {"apple", "trunk"}
 
 
+@pytest.mark.skipif(not HAS_NN, reason="orchard_yield.nn.inference not built yet")
+def test_bfloat16_precision_is_an_option_with_its_own_key(tmp_path) -> None:
+    _, model, ws, small = _network_run(tmp_path)
+    m32 = json.loads((ws / "segment" / "manifest.json").read_text())
+    assert "precision" not in json.dumps(m32["options"])  # float32 keeps the keys of older workspaces
+    res = CliRunner().invoke(app, ["segment", "-w", str(ws), "--model", str(model), "--device", "cpu",
+                                   "--precision", "bfloat16"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    m16 = json.loads((ws / "segment" / "manifest.json").read_text())
+    assert m16["options"]["precision"] == "bfloat16" and m16["key"] != m32["key"]  # reran, not "up to date"
+    out = read_cloud(ws / "segment" / "labeled.ply")
+    assert len(out) == len(small) and set(np.unique(out.fields["semantic"]).tolist()) <= {1, 2, 3, 4, 5}
+    bad = CliRunner().invoke(app, ["segment", "-w", str(ws), "--precision", "half"])
+    assert bad.exit_code == 2 and "precision" in bad.output and "Traceback" not in bad.output
+
+
 @pytest.mark.slow  # two spawned workers each import torch and JIT-compile the clustering (~30 s here)
 @pytest.mark.skipif(not HAS_NN, reason="orchard_yield.nn.inference not built yet")
 def test_network_workers_give_identical_bytes(tmp_path) -> None:

@@ -5,14 +5,16 @@
 # (`init: default`, itself rebuilt by `scripts/build_models.sh shipped`) with the fine-tuning
 # learning rate, so that the CPU budget goes into adapting to the wider orchards rather than
 # relearning the classes. Run by scripts/build_models.sh, which also generates the data.
-# Sized for the session that built it (2 CPU cores shared with the colourless model's training): a
-# 150 k-point step took 15-25 s there (< 1 epoch of 160 tiles in the time), so tiles are subsampled to
-# 40 k points and every epoch is validated (all 12 val tiles) so that each finished epoch can become
-# best.pt; stopped by hand after the epochs that fitted (docs/model-card.md).
-#   orchard-yield train --data $ROOT/random --config configs/train/random_cpu.yaml --out $RUNS/random
+# Whole 150 k-point tiles (no subsampling): a first run at 40 k-point subsamples stayed flat at val
+# mIoU ~50 for 3 epochs on the full-density val tiles (docs/model-card.md), as the colourless model's
+# stage 1 did. A 150 k-point step takes ~4 s on 2 cores (an epoch of 160 tiles ~11 min); every epoch
+# is validated (all 12 val tiles) so that each finished epoch can become best.pt. Run 2026-12-16: stopped
+# after 6 epochs (val mIoU flat at 50-56); tuned, better than default.pt on random/test (63.6 vs 59.6 mIoU)
+# but worse on the shifted split (37.1 vs 47.6): not shipped (docs/model-card.md, "Generalisation gap").
+#   orchard-yield train --data $ROOT/random --config configs/train/random_cpu.yaml --out $RUNS/random150
 seed: 0
 init: default
-epochs: 12
+epochs: 8
 threads: 2
 device: auto
 validate_every: 1
@@ -26,13 +28,13 @@ model:
   var_inst: 0.0002
   var_trunk: 0.01
 optimizer:
-  lr: 0.002
+  lr: 0.001
   weight_decay: 0.01
 scheduler:
-  gamma: 0.95
+  gamma: 0.9
 loss:
   class_weights: auto
 data:
-  max_points: 40000
+  max_points: 150000
   max_val_tiles: 12
   cache_tiles: true

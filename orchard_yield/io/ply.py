@@ -29,6 +29,9 @@ _NP_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": 
 
 COLOR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
 _SKIP_FIELDS = {"x", "y", "z", "nx", "ny", "nz", "alpha", "normal_x", "normal_y", "normal_z"}
+# other tools' names of a scanner's return intensity, read as ``intensity`` (CloudCompare writes scalar
+# fields as ``scalar_<name>``; PDAL, Open3D and most scanners' own exports use ``intensity``)
+INTENSITY_ALIASES = ("scalar_Intensity", "scalar_intensity", "Intensity", "reflectance", "scalar_Reflectance")
 
 
 @dataclass
@@ -209,6 +212,10 @@ def _records_to_cloud(rec: np.ndarray, offset: np.ndarray | None) -> PointCloud:
         if n in _SKIP_FIELDS or n in color_names:
             continue
         fields[n] = rec[n]
+    if "intensity" not in fields:
+        alias = next((a for a in INTENSITY_ALIASES if a in fields), None)
+        if alias is not None:
+            fields = {("intensity" if k == alias else k): v for k, v in fields.items()}
     if offset is None:
         finite = xyz[np.all(np.isfinite(xyz), axis=1)]
         offset = choose_offset(finite)

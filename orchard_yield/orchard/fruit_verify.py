@@ -296,6 +296,7 @@ class Verification:
     tree: np.ndarray
     rejected: np.ndarray  # bool per candidate
     min_p: float
+    file: str = VERIFIER_PATH.name
 
     def annotate(self, per_tree, fruits, summary: dict) -> None:
         """Add ``p_fruit`` to the fruits table, ``n_fruits_expected`` (sum of p over the tree's counted
@@ -309,11 +310,11 @@ class Verification:
             per_tree["n_fruits_expected"] = [float(exp.get(int(t), 0.0)) for t in per_tree["tree_id"]]
         summary["fruits_expected"] = round(float(fruits["p_fruit"].sum() + self.p[self.rejected].sum()), 3)
         summary["fruits_rejected"] = int(self.rejected.sum())
-        summary["fruit_verifier"] = {"min_p_fruit": self.min_p, "file": VERIFIER_PATH.name}
+        summary["fruit_verifier"] = {"min_p_fruit": self.min_p, "file": self.file}
 
 
 def verify_labeled(path: str | os.PathLike, pts, min_p: float = DEFAULT_MIN_P, chunk_points: int = 2_000_000,
-                   verifier: Verifier | None = None) -> Verification:  # fmt: skip
+                   verifier: Verifier | None = None, file: str = VERIFIER_PATH.name) -> Verification:  # fmt: skip
     """p_fruit of every apple instance of the labeled cloud at ``path``; the instances below ``min_p``
     are taken out of ``pts`` (the count stage's points: their instance id set to 0, so they are not
     counted)."""
@@ -324,4 +325,4 @@ def verify_labeled(path: str | os.PathLike, pts, min_p: float = DEFAULT_MIN_P, c
     if rejected.any():
         drop = np.isin(pts.instance, cand.ids[rejected]) & (pts.semantic == APPLE)
         pts.instance[drop] = 0
-    return Verification(cand.ids, p, cand.tree, rejected, min_p)
+    return Verification(cand.ids, p, cand.tree, rejected, min_p, file)

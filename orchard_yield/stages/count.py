@@ -540,6 +540,10 @@ def run_count(
         from orchard_yield.orchard.calibration import read_hand_counts
 
         hand = read_hand_counts(cal_path)  # read (and checked) before any work
+    from orchard_yield.orchard.fruit_verify import VERIFIER_PATH, Verifier
+
+    ver_path = Path(opts.fruit_verifier).absolute() if opts.fruit_verifier else VERIFIER_PATH
+    verifier = Verifier.load(ver_path)  # a missing or foreign file is one line before any work
 
     def body(run: StageRun) -> dict[str, Path]:
         with run.timed("read"):
@@ -548,7 +552,7 @@ def run_count(
         with run.timed("verify"):  # p_fruit per apple instance; those below min_p_fruit leave pts
             from orchard_yield.orchard.fruit_verify import verify_labeled
 
-            verified = verify_labeled(labeled, pts, opts.min_p_fruit, opts.chunk_points)
+            verified = verify_labeled(labeled, pts, opts.min_p_fruit, opts.chunk_points, verifier, ver_path.name)
         with run.timed("count"):
             per_tree, fruits, summary, size_classes = count_trees(pts, opts, seg, hand, str(cal_path) if cal_path else None)
             verified.annotate(per_tree, fruits, summary)
@@ -593,12 +597,13 @@ def run_count(
             info(summary["calibration_statement"])
         return outs
 
-    inputs: dict[str, Any] = dict(seg_files)
+    inputs: dict[str, Any] = {**seg_files, "fruit_verifier": ver_path}  # a retrained verifier reruns count
     if cal_path is not None:
         inputs["calibration"] = cal_path
     o = opts.model_dump()
     o.pop("chunk_points")
     o.pop("calibration")
+    o.pop("fruit_verifier")
     return run_stage(ws, STAGE, inputs, o, body, CODE_VERSION, force=force, dry_run=dry_run)
 
 

@@ -67,9 +67,10 @@ class NetworkPredictor:
 
     takes_intensity = True
 
-    def __init__(self, model_path: str | os.PathLike, device: str = "cpu") -> None:
+    def __init__(self, model_path: str | os.PathLike, device: str = "cpu", precision: str = "float32") -> None:
         self.model_path = str(Path(model_path).absolute())
         self.device = device
+        self.precision = precision
 
     @property
     def key(self) -> str:
@@ -93,7 +94,7 @@ class NetworkPredictor:
         model, cfg, _ = self.load()
         timings: dict[str, Any] = {}
         out = predict_tile(model, cfg, xyz_local, rgb, self.device, ground_z=ground_z, timings=timings,
-                           intensity=intensity)  # fmt: skip
+                           precision=self.precision, intensity=intensity)  # fmt: skip
         return {**out, "timings": timings}
 
 
@@ -455,7 +456,7 @@ def _choose_predictor(opts: SegmentOptions, predictor, has_rgb: bool, dry_run: b
             **opts.key_options("n/a"), "predictor": str(getattr(predictor, "key", type(predictor).__name__))})
     model_path, why = resolve.choose_model(opts.model, opts.colourless_model, has_rgb)
     device = resolve.device(opts.device)
-    net = NetworkPredictor(model_path, device)
+    net = NetworkPredictor(model_path, device, opts.precision)
     if not dry_run:
         net.load()  # a foreign, truncated or wrong-class model raises InputError here
     return _Choice(net, model_path, why, device, {**opts.key_options(device), "predictor": "network"})

@@ -314,6 +314,7 @@ def cloud_truth(path: str | os.PathLike) -> CloudTruth:
     ids, inv = np.unique(fruit[fruit > 0], return_inverse=True)
     sel = np.flatnonzero(fruit > 0)
     groups = np.split(sel[np.argsort(inv, kind="stable")], np.cumsum(np.bincount(inv, minlength=len(ids)))[:-1])
+    groups = groups if len(ids) else []  # np.split of nothing gives one empty group: a fruitless scene has none
     fruit_tree = np.array([int(np.bincount(tree[g][tree[g] > 0]).argmax()) if np.any(tree[g] > 0) else 0
                            for g in groups], dtype=np.int64)  # fmt: skip
     sizes = np.array([len(g) for g in groups], dtype=np.int64)
@@ -406,9 +407,10 @@ def _summarise(trees, fruits, pan: PanopticEvaluator, n: int) -> dict[str, Any]:
 
 
 def run_stages_on(cloud: str | os.PathLike, workspace: str | os.PathLike, model_path=None, device: str = "auto",
-                  predictor=None, count: bool = True) -> None:  # fmt: skip
+                  predictor=None, count: bool = True, fruit_verifier=None) -> None:  # fmt: skip
     """tile -> segment -> count --per-tree on one cloud, each stage with the CLI's defaults (resumable:
-    a finished stage with unchanged inputs is skipped); ``count=False`` stops after segment."""
+    a finished stage with unchanged inputs is skipped); ``count=False`` stops after segment;
+    ``fruit_verifier`` another verifier file for count."""
     from orchard_yield.stages.count import CountOptions, run_count
     from orchard_yield.stages.segment import SegmentOptions, run_segment
     from orchard_yield.stages.tile import TileOptions, run_tile
@@ -417,7 +419,7 @@ def run_stages_on(cloud: str | os.PathLike, workspace: str | os.PathLike, model_
     opts = SegmentOptions(model=str(model_path) if model_path else None, device=device)
     run_segment(workspace, opts, predictor=predictor)
     if count:
-        run_count(workspace, CountOptions(per_tree=True))
+        run_count(workspace, CountOptions(per_tree=True, fruit_verifier=str(fruit_verifier) if fruit_verifier else None))
 
 
 def evaluate_through_stages(
@@ -429,8 +431,10 @@ def evaluate_through_stages(
     max_tiles: int | None = None,
     device: str = "auto",
     predictor=None,
+    fruit_verifier: str | os.PathLike | None = None,
 ) -> StagedReport:
-    """Run every cloud of a split through the stages into ``work_dir/<SENSOR>/<name>/`` and score it."""
+    """Run every cloud of a split through the stages into ``work_dir/<SENSOR>/<name>/`` and score it
+    (``fruit_verifier``: another verifier file for the count stage)."""
     from orchard_yield.nn.resolve import default_model_path
     from orchard_yield.runtime.progress import bar
     from orchard_yield.training.metrics import FruitCounts, TreeCounts
@@ -450,7 +454,7 @@ def evaluate_through_stages(
         for sensor, path in tiles:
             ws = work / sensor / path.stem
             t1 = time.perf_counter()
-            run_stages_on(path, ws, model_path, device, predictor)
+            run_stages_on(path, ws, model_path, device, predictor, fruit_verifier=fruit_verifier)
             dt = time.perf_counter() - t1
             s = score_workspace(cloud_truth(path), ws)
             a = acc.setdefault(sensor, (TreeCounts(), FruitCounts(), PanopticEvaluator(), []))
@@ -581,6 +585,7 @@ def run_evaluate_stages(
     work_dir: str | os.PathLike | None = None,
     max_tiles: int | None = None,
     device: str = "auto",
+    fruit_verifier: str | os.PathLike | None = None,
 ) -> StagedReport:
     """``evaluate --through-stages``: workspaces under ``work_dir`` (default ``<out>/stages``, else a
     temporary folder removed at the end), Markdown tables on stdout, JSON/CSV/Markdown in ``out_dir``."""
@@ -596,7 +601,8 @@ def run_evaluate_stages(
         else:
             work_dir = tmp = tempfile.mkdtemp(prefix="orchard-yield-eval-")
     try:
-        report = evaluate_through_stages(data_root, work_dir, split, sensors, model_path, max_tiles, device)
+        report = evaluate_through_stages(data_root, work_dir, split, sensors, model_path, max_tiles, device,
+                                         fruit_verifier=fruit_verifier)
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -1,8 +1,11 @@
 """Training and scoring the fruit verifier (orchard_yield.orchard.fruit_verify) on synthetic tiles run
 through tile → segment: features of each apple instance, labelled real when it matches an observable true
-apple (IoU > 0.5); logistic regression, Platt-calibrated on val. Writes ``models/fruit_verifier.json``.
+apple (IoU > 0.5); logistic regression, Platt-calibrated on val (or with ``--platt-on out-of-fold`` on the
+training tiles' out-of-fold logits). Writes ``models/fruit_verifier.json``; the shipped file's recipe is
+``scripts/build_models.sh verifier``.
 
-    python -m orchard_yield.training.fruit_verifier train --data ROOT --work DIR [--out FILE]
+    python -m orchard_yield.training.fruit_verifier train --data ROOT [--data ROOT2 ...] --work DIR [--out FILE]
+        [--platt-on val|out-of-fold] [--ignore FEATURE ...]
     python -m orchard_yield.training.fruit_verifier score --data ROOT --work DIR [--split test]
 """
 
@@ -16,7 +19,13 @@ import numpy as np
 
 from orchard_yield.config import DEFAULT_MIN_P
 from orchard_yield.labels import APPLE
-from orchard_yield.orchard.fruit_verify import VERIFIER_PATH, Candidates, Verifier, candidates_from_labeled
+from orchard_yield.orchard.fruit_verify import (
+    FEATURES,
+    VERIFIER_PATH,
+    Candidates,
+    Verifier,
+    candidates_from_labeled,
+)
 
 
 def labelled_candidates(workspace: str | os.PathLike, truth) -> tuple[Candidates, np.ndarray]:
@@ -36,12 +45,15 @@ def labelled_candidates(workspace: str | os.PathLike, truth) -> tuple[Candidates
     return cand, np.array([ok.get(int(i), False) for i in cand.ids], dtype=bool)
 
 
-def _collect(data_root, split: str, work: Path, min_points: int, model=None) -> tuple[np.ndarray, np.ndarray, list]:
+def _collect(data_root, split: str, work: Path, min_points: int, model=None,
+             tiles: list | None = None) -> tuple[np.ndarray, np.ndarray, list]:  # fmt: skip
+    """Features and labels of every candidate of ``split`` run through tile -> segment; ``names`` the sensor
+    of each; ``tiles`` (when given, a list) receives the index of each candidate's tile."""
     from orchard_yield.io.hops import list_tiles
     from orchard_yield.training.evaluate import cloud_truth, run_stages_on
 
     xs, ys, names = [], [], []
-    for sensor, path in list_tiles(data_root, split):
+    for k, (sensor, path) in enumerate(list_tiles(data_root, split)):
         ws = work / split / sensor / path.stem
         run_stages_on(path, ws, model, count=False)  # the verifier learns from segment's instances
         cand, y = labelled_candidates(ws, cloud_truth(path))
@@ -49,7 +61,24 @@ def _collect(data_root, split: str, work: Path, min_points: int, model=None) -> 
         xs.append(cand.features[keep])
         ys.append(y[keep])
         names += [sensor] * int(keep.sum())
+        if tiles is not None:
+            tiles += [k] * int(keep.sum())
     return np.concatenate(xs), np.concatenate(ys), names
+
+
+def _out_of_fold_logits(z: np.ndarray, y: np.ndarray, groups: np.ndarray, seed: int, w: np.ndarray,
+                        folds: int = 5) -> np.ndarray:  # fmt: skip
+    """Logits of each training candidate from a regression fitted without its tile (GroupKFold by tile):
+    what the Platt step calibrates, so that the calibration sees the orchards of the training set
+    without having been fitted on them."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.model_selection import GroupKFold
+
+    out = np.zeros(len(y))
+    for tr, te in GroupKFold(n_splits=min(folds, len(np.unique(groups)))).split(z, y, groups):
+        m = LogisticRegression(C=1.0, max_iter=2000, random_state=seed).fit(z[tr], y[tr], sample_weight=w[tr])
+        out[te] = m.decision_function(z[te])
+    return out
 
 
 def reliability(p: np.ndarray, y: np.ndarray, bins: int = 10) -> list[dict]:
@@ -61,6 +90,16 @@ def reliability(p: np.ndarray, y: np.ndarray, bins: int = 10) -> list[dict]:
         if m.any():
             out.append({"bin": f"{lo:.1f}-{hi:.1f}", "n": int(m.sum()), "mean_p": round(float(p[m].mean()), 3),
                         "real": round(float(y[m].mean()), 3)})  # fmt: skip
+    return out
+
+
+def f1_by_threshold(p: np.ndarray, y: np.ndarray, thresholds=(0.1, 0.2, 0.3, 0.4, 0.5, 0.6)) -> dict[str, float]:
+    """F1 of keeping the candidates with p >= t (positives: real fruits), per threshold t."""
+    out = {}
+    for t in thresholds:
+        keep = p >= t
+        tp = int((keep & y).sum())
+        out[f"{t:.1f}"] = round(2 * tp / (int(keep.sum()) + int(y.sum())), 4) if (keep.any() or y.any()) else float("nan")
     return out
 
 
@@ -76,31 +115,65 @@ def verifier_scores(p: np.ndarray, y: np.ndarray, min_p: float = DEFAULT_MIN_P) 
             "expected_count": float(p.sum()), "brier": float(np.mean((p - y) ** 2)) if len(y) else float("nan")}  # fmt: skip
 
 
-def train(data_root: str | os.PathLike, work: str | os.PathLike, out: str | os.PathLike = VERIFIER_PATH,
-          train_split: str = "train", calib_split: str = "val", model=None, seed: int = 0) -> dict:  # fmt: skip
-    """Fit the verifier on ``train_split`` (run through the stages into ``work``), Platt-calibrate on
-    ``calib_split``, write ``out`` and return its info (scores and reliability on the calibration split)."""
+def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str | os.PathLike = VERIFIER_PATH,
+          train_split: str = "train", calib_split: str = "val", model=None, seed: int = 0,
+          ignore: tuple[str, ...] = (), platt_on: str = "val") -> dict:  # fmt: skip
+    """Fit the verifier on ``train_split`` of one or more data roots (run through the stages into ``work``),
+    Platt-calibrate it, write ``out`` and return its info (scores and reliability on ``calib_split``).
+
+    ``platt_on="val"`` (the shipped file's recipe) fits the calibration on ``calib_split``;
+    ``"out-of-fold"`` on the training candidates' out-of-fold logits (5 folds of whole tiles), ``calib_split``
+    then only scored: with few val tiles p follows their share of real candidates (5 % on the randomised
+    val tiles against 23 % in training). Several roots pool their candidates, each root weighing the same.
+    ``ignore``: features left out (held at their mean, coefficient 0)."""
     from sklearn.linear_model import LogisticRegression
 
     from orchard_yield.config import CountOptions
     from orchard_yield.runtime.files import atomic_write_json
 
+    if platt_on not in ("val", "out-of-fold"):
+        raise ValueError(f"platt_on must be val or out-of-fold (got {platt_on!r})")
     work = Path(work)
     mp = CountOptions().min_points
-    x, y, _ = _collect(data_root, train_split, work, mp, model)
-    xv, yv, names_v = _collect(data_root, calib_split, work, mp, model)
+    roots = [data_root] if isinstance(data_root, (str, os.PathLike)) else list(data_root)
+    parts, val_parts, groups = [], [], []
+    for i, root in enumerate(roots):  # each root's workspaces apart
+        wr = work / f"root{i}" if len(roots) > 1 else work
+        g: list[int] = []
+        parts.append(_collect(root, train_split, wr, mp, model, tiles=g))
+        groups += [1000 * i + k for k in g]
+        val_parts.append(_collect(root, calib_split, wr, mp, model))
+    x, y = np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts])
+    w = None  # one root: unweighted (the shipped recipe)
+    if len(roots) > 1:  # each root weighs the same in total (randomised orchards give 10x the candidates)
+        w = np.concatenate([np.full(len(q[1]), len(y) / (len(roots) * max(len(q[1]), 1))) for q in parts])
+    xv, yv = np.concatenate([q[0] for q in val_parts]), np.concatenate([q[1] for q in val_parts])
+    names_v = [n for q in val_parts for n in q[2]]
     mean, scale = x.mean(axis=0), x.std(axis=0)
     scale[scale < 1e-9] = 1.0
-    lr = LogisticRegression(C=1.0, max_iter=2000, random_state=seed).fit((x - mean) / scale, y)
+    for f in ignore:
+        j = FEATURES.index(f)
+        x[:, j] = mean[j]
+    z = (x - mean) / scale
+    lr = LogisticRegression(C=1.0, max_iter=2000, random_state=seed).fit(z, y, sample_weight=w)
     ver = Verifier(mean, scale, lr.coef_[0].copy(), float(lr.intercept_[0]))
-    platt = LogisticRegression(C=1e6, max_iter=2000).fit(ver.logit(xv)[:, None], yv)
+    tr_info: dict = {"split": train_split, "candidates": int(len(y)), "real": int(y.sum()), "ignored": list(ignore),
+                     "platt_on": platt_on}  # fmt: skip
+    if platt_on == "val":
+        platt = LogisticRegression(C=1e6, max_iter=2000).fit(ver.logit(xv)[:, None], yv)
+    else:
+        oof = _out_of_fold_logits(z, y, np.asarray(groups), seed, np.ones(len(y)) if w is None else w)
+        platt = LogisticRegression(C=1e6, max_iter=2000).fit(oof[:, None], y, sample_weight=w)
     ver.platt_a, ver.platt_b = float(platt.coef_[0, 0]), float(platt.intercept_[0])
+    if platt_on == "out-of-fold":
+        p_oof = 1.0 / (1.0 + np.exp(-(ver.platt_a * oof + ver.platt_b)))
+        tr_info.update(out_of_fold=verifier_scores(p_oof, y), f1_by_min_p=f1_by_threshold(p_oof, y))
     pv = ver.predict(xv)
     per = {s: verifier_scores(pv[np.array(names_v) == s], yv[np.array(names_v) == s]) for s in sorted(set(names_v))}
-    ver.info = {"train": {"split": train_split, "candidates": int(len(y)), "real": int(y.sum())},
+    ver.info = {"train": tr_info,
                 "calibration": {"split": calib_split, **verifier_scores(pv, yv), "per_sensor": per,
-                                "reliability": reliability(pv, yv)},
-                "data_root": str(data_root)}  # fmt: skip
+                                "reliability": reliability(pv, yv), "f1_by_min_p": f1_by_threshold(pv, yv)},
+                "data_root": [str(r) for r in roots]}  # fmt: skip
     atomic_write_json(Path(out), ver.to_dict())
     return ver.info
 
@@ -126,15 +199,20 @@ def main(argv: list[str] | None = None) -> None:
     sub = ap.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train", help="fit on ROOT/train, calibrate on ROOT/val (both run through the stages)")
     s = sub.add_parser("score", help="the verifier's precision/recall on a split run through the stages")
+    t.add_argument("--data", required=True, action="append", help="data root (repeatable: pooled)")
+    s.add_argument("--data", required=True)
     for q in (t, s):
-        q.add_argument("--data", required=True)
         q.add_argument("--work", required=True)
         q.add_argument("--model", default=None)
     t.add_argument("--out", default=str(VERIFIER_PATH))
+    t.add_argument("--platt-on", choices=("val", "out-of-fold"), default="val",
+                   help="fit the calibration on the val split (the shipped recipe) or on out-of-fold training logits")
+    t.add_argument("--ignore", action="append", default=[], choices=FEATURES, help="leave a feature out (repeatable)")
     s.add_argument("--split", default="test")
     a = ap.parse_args(argv)
     if a.cmd == "train":
-        print(json.dumps(train(a.data, a.work, a.out, model=a.model)["calibration"], indent=1))
+        info = train(a.data, a.work, a.out, model=a.model, ignore=tuple(a.ignore), platt_on=a.platt_on)
+        print(json.dumps(info, indent=1))
     else:
         print(json.dumps(score(a.data, a.work, a.split, a.model), indent=1))
 
