@@ -10,6 +10,8 @@ stages:
     mapper: incremental
     max_image_size: 1600
     dense: true
+    threads: 1             # the same photos give the same cloud, byte for byte; null (all cores) is faster
+                           # but pycolmap's parallel extraction/matching/mapping differ run to run
   tile:
     tile_size: 16.0         # metres, the core of a tile
     overlap: 4.0            # metres, half on each side: a whole crown around every core point

@@ -121,6 +121,15 @@ def test_exif_gps_and_sidecar(tmp_path, uav):
     assert ps.left_out == []  # the sidecar is not reported as a non-image
 
 
+def test_one_thread_gives_the_same_cloud_bytes(uav, tmp_path):
+    """threads: 1 (pipelines/uav_flight.yaml, the demo): the same photos give the same cloud, byte for byte."""
+    root, ws, opts = uav
+    run_reconstruct(root / "images" / "uav", tmp_path / "ws", opts)
+    for name in ("cloud.ply", "report.json"):
+        a, b = (ws / "reconstruct" / name).read_bytes(), (tmp_path / "ws" / "reconstruct" / name).read_bytes()
+        assert a == b or name == "report.json" and json.loads(a)["sparse"] == json.loads(b)["sparse"], name
+
+
 def test_resume_reuses_features_camera_and_rehashes(uav, tmp_path):
     root, ws, opts = uav
     images = tmp_path / "images"
