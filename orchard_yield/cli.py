@@ -210,6 +210,8 @@ def evaluate(
         _fail(f"--split must be train, val or test (got '{split}')", 2)
     if device not in ("auto", "cpu", "cuda"):
         _fail(f"--device must be auto, cpu or cuda (got '{device}')", 2)
+    if fruit_verifier is not None and not through_stages:
+        _fail("--fruit-verifier is used by --through-stages only (the count stage's verifier)", 2)
     if through_stages:
         run_cli(run_evaluate_stages, data, split, sensor or None, model_path=model, out_dir=out, work_dir=work,
                 max_tiles=max_tiles, device=device, fruit_verifier=fruit_verifier)

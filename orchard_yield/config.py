@@ -240,8 +240,9 @@ class CountOptions(Options):
     min_p_fruit: float = Field(DEFAULT_MIN_P, description="apple instances the fruit verifier gives a lower "
                                "p_fruit are not counted (0 counts all)")
     fruit_verifier: str | None = Field(None, description="fruit verifier file (.json, training.fruit_verifier); "
-                                       "default: the shipped orchard_yield/models/fruit_verifier.json; hashed "
-                                       "as an input, not an option")
+                                       "default: the shipped orchard_yield/models/fruit_verifier.json; a relative "
+                                       "path is from the current folder (as model and calibration); hashed as "
+                                       "an input, not an option")
     calibration_radius: float = 1.0  # m, hand-count position → nearest trunk
     seed: int = Field(0, description="random seed (sphere fits, bootstrap)")
     calibration: str | None = Field(None, description="hand counts CSV (tree_id,hand_count or x,y,hand_count); "

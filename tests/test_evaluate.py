@@ -129,6 +129,13 @@ def test_missing_model_is_a_clear_cli_error(root, tmp_path):
     res = CliRunner().invoke(app, ["evaluate", "--data", str(data), "--model", str(tmp_path / "none.pt")])
     assert res.exit_code == 2
     assert "none.pt" in res.output and "Traceback" not in res.output
+    # --fruit-verifier: only with --through-stages; a bad file is one line before any tile runs
+    res = CliRunner().invoke(app, ["evaluate", "--data", str(data), "--fruit-verifier", str(tmp_path / "v.json")])
+    assert res.exit_code == 2 and "--through-stages" in res.output
+    res = CliRunner().invoke(app, ["evaluate", "--data", str(data), "--through-stages", "--work", str(tmp_path / "w"),
+                                   "--fruit-verifier", str(tmp_path / "v.json")])  # fmt: skip
+    assert res.exit_code == 2 and "v.json" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "w").exists()
 
 
 def test_cli_evaluates_a_saved_model_end_to_end(root, tmp_path):

@@ -135,6 +135,15 @@ def test_bad_min_p_fruit_and_verifier_file(tmp_path):
         Verifier.load(tmp_path / "v.json")
     with pytest.raises(InputError, match="missing"):
         Verifier.load(tmp_path / "none.json")
+    with pytest.raises(InputError, match="a folder"):
+        Verifier.load(tmp_path)
+    from orchard_yield.orchard.fruit_verify import VERIFIER_PATH
+
+    d = json.loads(VERIFIER_PATH.read_text())
+    d["mean"] = d["mean"][:-1]  # one number short: refused on load, not mid-run
+    (tmp_path / "short.json").write_text(json.dumps(d))
+    with pytest.raises(InputError, match="finite numbers"):
+        Verifier.load(tmp_path / "short.json")
 
 
 def test_the_verifier_file_is_an_input_of_count(tmp_path):

@@ -389,6 +389,7 @@ def test_bfloat16_precision_is_an_option_with_its_own_key(tmp_path) -> None:
     assert res.exit_code == 0, res.output
     m16 = json.loads((ws / "segment" / "manifest.json").read_text())
     assert m16["options"]["precision"] == "bfloat16" and m16["key"] != m32["key"]  # reran, not "up to date"
+    assert m16["extra"]["precision"] == "bfloat16" and m32["extra"]["precision"] == "float32"  # what the network ran
     out = read_cloud(ws / "segment" / "labeled.ply")
     assert len(out) == len(small) and set(np.unique(out.fields["semantic"]).tolist()) <= {1, 2, 3, 4, 5}
     bad = CliRunner().invoke(app, ["segment", "-w", str(ws), "--precision", "half"])

@@ -31,7 +31,8 @@ COLOR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffu
 _SKIP_FIELDS = {"x", "y", "z", "nx", "ny", "nz", "alpha", "normal_x", "normal_y", "normal_z"}
 # other tools' names of a scanner's return intensity, read as ``intensity`` (CloudCompare writes scalar
 # fields as ``scalar_<name>``; PDAL, Open3D and most scanners' own exports use ``intensity``)
-INTENSITY_ALIASES = ("scalar_Intensity", "scalar_intensity", "Intensity", "reflectance", "scalar_Reflectance")
+# (not `reflectance`: often in dB and negative, which the network's intensity scaling would garble)
+INTENSITY_ALIASES = ("scalar_Intensity", "scalar_intensity", "Intensity")
 
 
 @dataclass

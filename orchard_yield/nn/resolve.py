@@ -61,3 +61,15 @@ def device(name: str) -> str:
     if not torch.cuda.is_available():
         raise InputError("--device cuda was asked for but this machine has no usable CUDA GPU", "use --device cpu")
     return name
+
+
+def precision(given: str, device: str) -> str:
+    """The network precision a segment run uses: float32 or bfloat16; ``auto`` is bfloat16 where a quick
+    probe finds it faster on this device (nn.inference), decided once per run."""
+    if given != "auto":
+        return given
+    import torch
+
+    from orchard_yield.nn.inference import _compute_dtype
+
+    return "bfloat16" if _compute_dtype("auto", device) == torch.bfloat16 else "float32"

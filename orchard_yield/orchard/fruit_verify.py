@@ -274,14 +274,19 @@ class Verifier:
     @classmethod
     def load(cls, path: str | os.PathLike = VERIFIER_PATH) -> Verifier:
         p = Path(path)
+        if p.is_dir():
+            raise InputError(f"fruit verifier {p} is a folder; expected a .json verifier file")
         if not p.is_file():
-            raise InputError(f"fruit verifier {p} is missing", "reinstall orchard-yield or train one")
+            fix = "reinstall orchard-yield or train one" if p == VERIFIER_PATH else "check the --fruit-verifier path"
+            raise InputError(f"fruit verifier {p} is missing", fix)
         try:
             d = json.loads(p.read_text())
             if list(d["features"]) != list(FEATURES):
                 raise InputError(f"fruit verifier {p} was trained on other features", "retrain it")
-            return cls(np.array(d["mean"]), np.array(d["scale"]), np.array(d["coef"]), float(d["intercept"]),
-                       float(d["platt_a"]), float(d["platt_b"]), d.get("info"))  # fmt: skip
+            arrays = [np.asarray(d[k], dtype=np.float64) for k in ("mean", "scale", "coef")]
+            if any(a.shape != (len(FEATURES),) or not np.all(np.isfinite(a)) for a in arrays):
+                raise ValueError(f"mean, scale and coef must be {len(FEATURES)} finite numbers each")
+            return cls(*arrays, float(d["intercept"]), float(d["platt_a"]), float(d["platt_b"]), d.get("info"))
         except (ValueError, KeyError, TypeError) as e:
             raise InputError(f"fruit verifier {p} is not a valid verifier file ({e})") from None
 

@@ -429,6 +429,7 @@ def run_segment(
         if model_info:  # clouds without colour only: which model and why
             run.extra.update(model_choice=model_info)
         run.extra.update(device=choice.device, workers=opts.workers, points_per_s=round(pts_s, 1),
+                         precision=getattr(choice.predictor, "precision", None),
                          phases={k: round(v, 4) for k, v in phase.items()})  # fmt: skip
         info(f"segment: {n_points:,} points, {len(tiles)} tiles in {elapsed:.1f} s — {pts_s:,.0f} points/s; "
              f"{run.counts['trees']} trees, {run.counts['apples']} apples, {run.counts['trunks']} trunks")  # fmt: skip
@@ -456,10 +457,15 @@ def _choose_predictor(opts: SegmentOptions, predictor, has_rgb: bool, dry_run: b
             **opts.key_options("n/a"), "predictor": str(getattr(predictor, "key", type(predictor).__name__))})
     model_path, why = resolve.choose_model(opts.model, opts.colourless_model, has_rgb)
     device = resolve.device(opts.device)
-    net = NetworkPredictor(model_path, device, opts.precision)
+    precision = resolve.precision(opts.precision, device)  # "auto" decided once, here, not per worker
+    net = NetworkPredictor(model_path, device, precision)
     if not dry_run:
         net.load()  # a foreign, truncated or wrong-class model raises InputError here
-    return _Choice(net, model_path, why, device, {**opts.key_options(device), "predictor": "network"})
+    key = {**opts.key_options(device), "predictor": "network"}
+    key.pop("precision", None)
+    if precision != "float32":  # the precision used, not "auto", decides the bytes
+        key["precision"] = precision
+    return _Choice(net, model_path, why, device, key)
 
 
 def _say_model_choice(choice: _Choice, opts: SegmentOptions) -> dict[str, Any]:

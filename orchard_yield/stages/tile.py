@@ -22,8 +22,9 @@ from orchard_yield.runtime.files import atomic_write_json, load_npz, save_npz
 from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "tile"
-CODE_VERSION = "4"  # 2: cloud.json records the input CRS and scale; 3: centred grid, one tile when the cloud fits,
-# 2 m buffers; 4: no voxels (the network voxelizes at its own voxel size), no `voxels` index column
+CODE_VERSION = "5"  # 2: cloud.json records the input CRS and scale; 3: centred grid, one tile when the cloud fits,
+# 2 m buffers; 4: no voxels (the network voxelizes at its own voxel size), no `voxels` index column; 5: a PLY's
+# CloudCompare `scalar_Intensity` is the tiles' intensity (tiles made before kept it under its own name)
 Options = TileOptions
 SOURCE = "cloud"  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False

@@ -594,6 +594,10 @@ def run_evaluate_stages(
 
     from orchard_yield.runtime.progress import info
 
+    if fruit_verifier is not None:
+        from orchard_yield.orchard.fruit_verify import Verifier
+
+        Verifier.load(fruit_verifier)  # a bad file is one line before any tile is run
     tmp = None
     if work_dir is None:
         if out_dir is not None:

@@ -74,6 +74,8 @@ def _out_of_fold_logits(z: np.ndarray, y: np.ndarray, groups: np.ndarray, seed: 
     from sklearn.linear_model import LogisticRegression
     from sklearn.model_selection import GroupKFold
 
+    if len(np.unique(groups)) < 2:
+        raise ValueError("out-of-fold calibration needs at least 2 training tiles")
     out = np.zeros(len(y))
     for tr, te in GroupKFold(n_splits=min(folds, len(np.unique(groups)))).split(z, y, groups):
         m = LogisticRegression(C=1.0, max_iter=2000, random_state=seed).fit(z[tr], y[tr], sample_weight=w[tr])
