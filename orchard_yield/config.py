@@ -199,14 +199,15 @@ class SegmentOptions(Options):
     tree_vote: bool = Field(True, description="the network's tree clusters vote for fruit near a tree border")
     chunk_points: int = Field(2_000_000, ge=1000, description="rows per chunk when writing outputs")
 
-    def key_options(self, device: str) -> dict[str, Any]:
-        """The options that decide the output bytes (the model file is an input, hashed)."""
+    def key_options(self, device: str, precision: str) -> dict[str, Any]:
+        """The options that decide the output bytes (the model file is an input, hashed); ``device`` and
+        ``precision`` as resolved for the run (not "auto")."""
         return {"device": device, "threads": self.threads, "min_overlap": self.min_overlap,
                 "min_shared_points": self.min_shared_points, "preview_points": self.preview_points,
                 "tree_spacing": self.tree_spacing, "row_spacing": self.row_spacing,
                 "tree_vote": self.tree_vote,
                 # float32 (the default) stays out of the key: workspaces made before the option stay valid
-                **({"precision": self.precision} if self.precision != "float32" else {})}  # fmt: skip
+                **({"precision": precision} if precision != "float32" else {})}  # fmt: skip
 
 
 # ============================================================================ count

@@ -77,12 +77,17 @@ def test_whole_flow_resume_and_rerun_from(setup):
     assert _bytes(ws) == first  # deterministic: the rerun gives the same bytes
 
 
+def _run_to_tile(d: Path, ws: Path, env: dict) -> None:
+    """`run block1.ply -w WS --end-with tile` with the fixture's pipeline."""
+    r = run_cli("run", d / "block1.ply", "-w", ws, "--pipeline", d / "p.yaml", "--end-with", "tile", env=env)
+    assert r.returncode == 0, r.stderr
+
+
 def test_end_with_and_option_change_dry_run(setup, tmp_path):
     d = setup
     ws = tmp_path / "ws"
     env = {"ORCHARD_YIELD_QUIET": "0"}
-    r = run_cli("run", d / "block1.ply", "-w", ws, "--pipeline", d / "p.yaml", "--end-with", "tile", env=env)
-    assert r.returncode == 0, r.stderr
+    _run_to_tile(d, ws, env)
     assert (ws / "tile" / "manifest.json").exists() and not (ws / "segment").exists()
     p2 = tmp_path / "p2.yaml"
     p2.write_text((d / "p.yaml").read_text().replace("overlap: 1.0", "overlap: 1.5"))
@@ -170,8 +175,7 @@ def test_run_without_input_continues_a_tiled_workspace(setup, tmp_path):
     d = setup
     ws = tmp_path / "ws"
     env = {"ORCHARD_YIELD_QUIET": "0"}
-    r = run_cli("run", d / "block1.ply", "-w", ws, "--pipeline", d / "p.yaml", "--end-with", "tile", env=env)
-    assert r.returncode == 0, r.stderr
+    _run_to_tile(d, ws, env)
     r = run_cli("run", "-w", ws, "--pipeline", d / "p.yaml", "--dry-run", env=env)
     assert r.returncode == 0, r.stderr
     got = _outcomes(r.stderr)

@@ -250,6 +250,7 @@ class Verifier:
     platt_a: float = 1.0
     platt_b: float = 0.0
     info: dict | None = None
+    file: str = VERIFIER_PATH.name  # the file it was loaded from (named in the count summary)
 
     def logit(self, x: np.ndarray) -> np.ndarray:
         # standardised features clipped to +-Z_CLIP: a linear model must not extrapolate without bound
@@ -286,7 +287,7 @@ class Verifier:
             arrays = [np.asarray(d[k], dtype=np.float64) for k in ("mean", "scale", "coef")]
             if any(a.shape != (len(FEATURES),) or not np.all(np.isfinite(a)) for a in arrays):
                 raise ValueError(f"mean, scale and coef must be {len(FEATURES)} finite numbers each")
-            return cls(*arrays, float(d["intercept"]), float(d["platt_a"]), float(d["platt_b"]), d.get("info"))
+            return cls(*arrays, float(d["intercept"]), float(d["platt_a"]), float(d["platt_b"]), d.get("info"), p.name)
         except (ValueError, KeyError, TypeError) as e:
             raise InputError(f"fruit verifier {p} is not a valid verifier file ({e})") from None
 
@@ -319,7 +320,7 @@ class Verification:
 
 
 def verify_labeled(path: str | os.PathLike, pts, min_p: float = DEFAULT_MIN_P, chunk_points: int = 2_000_000,
-                   verifier: Verifier | None = None, file: str = VERIFIER_PATH.name) -> Verification:  # fmt: skip
+                   verifier: Verifier | None = None) -> Verification:  # fmt: skip
     """p_fruit of every apple instance of the labeled cloud at ``path``; the instances below ``min_p``
     are taken out of ``pts`` (the count stage's points: their instance id set to 0, so they are not
     counted)."""
@@ -330,4 +331,4 @@ def verify_labeled(path: str | os.PathLike, pts, min_p: float = DEFAULT_MIN_P, c
     if rejected.any():
         drop = np.isin(pts.instance, cand.ids[rejected]) & (pts.semantic == APPLE)
         pts.instance[drop] = 0
-    return Verification(cand.ids, p, cand.tree, rejected, min_p, file)
+    return Verification(cand.ids, p, cand.tree, rejected, min_p, ver.file)

@@ -552,7 +552,7 @@ def run_count(
         with run.timed("verify"):  # p_fruit per apple instance; those below min_p_fruit leave pts
             from orchard_yield.orchard.fruit_verify import verify_labeled
 
-            verified = verify_labeled(labeled, pts, opts.min_p_fruit, opts.chunk_points, verifier, ver_path.name)
+            verified = verify_labeled(labeled, pts, opts.min_p_fruit, opts.chunk_points, verifier)
         with run.timed("count"):
             per_tree, fruits, summary, size_classes = count_trees(pts, opts, seg, hand, str(cal_path) if cal_path else None)
             verified.annotate(per_tree, fruits, summary)

@@ -454,18 +454,14 @@ def _choose_predictor(opts: SegmentOptions, predictor, has_rgb: bool, dry_run: b
     is checked before any work, so a bad file is one line, exit 2."""
     if predictor is not None:
         return _Choice(predictor, None, None, "n/a", {
-            **opts.key_options("n/a"), "predictor": str(getattr(predictor, "key", type(predictor).__name__))})
+            **opts.key_options("n/a", opts.precision), "predictor": str(getattr(predictor, "key", type(predictor).__name__))})
     model_path, why = resolve.choose_model(opts.model, opts.colourless_model, has_rgb)
     device = resolve.device(opts.device)
     precision = resolve.precision(opts.precision, device)  # "auto" decided once, here, not per worker
     net = NetworkPredictor(model_path, device, precision)
     if not dry_run:
         net.load()  # a foreign, truncated or wrong-class model raises InputError here
-    key = {**opts.key_options(device), "predictor": "network"}
-    key.pop("precision", None)
-    if precision != "float32":  # the precision used, not "auto", decides the bytes
-        key["precision"] = precision
-    return _Choice(net, model_path, why, device, key)
+    return _Choice(net, model_path, why, device, {**opts.key_options(device, precision), "predictor": "network"})
 
 
 def _say_model_choice(choice: _Choice, opts: SegmentOptions) -> dict[str, Any]:

@@ -166,10 +166,9 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
     else:
         oof = _out_of_fold_logits(z, y, np.asarray(groups), seed, np.ones(len(y)) if w is None else w)
         platt = LogisticRegression(C=1e6, max_iter=2000).fit(oof[:, None], y, sample_weight=w)
-    ver.platt_a, ver.platt_b = float(platt.coef_[0, 0]), float(platt.intercept_[0])
-    if platt_on == "out-of-fold":
-        p_oof = 1.0 / (1.0 + np.exp(-(ver.platt_a * oof + ver.platt_b)))
+        p_oof = platt.predict_proba(oof[:, None])[:, 1]
         tr_info.update(out_of_fold=verifier_scores(p_oof, y), f1_by_min_p=f1_by_threshold(p_oof, y))
+    ver.platt_a, ver.platt_b = float(platt.coef_[0, 0]), float(platt.intercept_[0])
     pv = ver.predict(xv)
     per = {s: verifier_scores(pv[np.array(names_v) == s], yv[np.array(names_v) == s]) for s in sorted(set(names_v))}
     ver.info = {"train": tr_info,
