@@ -114,6 +114,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--keep", type=Path, help="keep blocks and workspaces in this folder")
     ap.add_argument("--fruit-verifier", type=Path, help="count with this verifier file (default the shipped one)")
+    ap.add_argument("--model", type=Path, help="segment with this model file (default the shipped one)")
     a = ap.parse_args()
     res, rows_md = [], []
     with tempfile.TemporaryDirectory() as scratch:
@@ -125,13 +126,15 @@ def main() -> None:
                 ws = tmp / f"ws_{sensor}_{seed}"
                 t0 = time.perf_counter()
                 extra = ["--tree-spacing", f"{truth['spacing'].median():.3f}"] if a.given_spacing else []
-                cli("segment", "-w", str(ws), str(path), *extra)
+                model = ["--model", str(a.model)] if a.model else []
+                cli("segment", "-w", str(ws), str(path), *extra, *model)
                 ver = ["--fruit-verifier", str(a.fruit_verifier)] if a.fruit_verifier else []
                 cli("count", "-w", str(ws), "--per-tree", *ver)
                 wall = time.perf_counter() - t0
                 s = score(pd.read_parquet(ws / "count" / "per_tree.parquet"), truth)
                 s.update(sensor=sensor, seed=seed, mode="stages" + (", spacing given" if extra else "")
-                         + (f", {a.fruit_verifier.name}" if a.fruit_verifier else ""),
+                         + (f", {a.fruit_verifier.name}" if a.fruit_verifier else "")
+                         + (f", {a.model.name}" if a.model else ""),
                          seconds=round(wall, 1))
                 res.append(s)
                 if a.oracle:

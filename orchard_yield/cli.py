@@ -242,6 +242,11 @@ def tune(
     bn_tiles: Annotated[
         int, typer.Option("--bn-tiles", min=0, help="First recompute BatchNorm statistics over N train tiles.")
     ] = 0,
+    batchnorm: Annotated[
+        str | None, typer.Option("--batchnorm", help="BatchNorm statistics of the tuned model at inference: running "
+                                 "(from training), tile (each tile's own) or tile-encoder (the tile's in the "
+                                 "encoder only); default: the model's.")
+    ] = None,
 ) -> None:
     """Calibrate a trained model on labelled tiles: class prior correction and offset scales (no retraining)."""
     from orchard_yield.training.tune import SCALES, TAUS, tune_model
@@ -249,7 +254,8 @@ def tune(
     if split not in ("train", "val", "test"):
         _fail(f"--split must be train, val or test (got '{split}')", 2)
     run_cli(tune_model, model, data, out, split=split, sensors=sensor or None, max_tiles=max_tiles,
-            taus=tuple(tau) if tau else TAUS, scales=tuple(scale) if scale else SCALES, bn_tiles=bn_tiles)
+            taus=tuple(tau) if tau else TAUS, scales=tuple(scale) if scale else SCALES, bn_tiles=bn_tiles,
+            batchnorm=batchnorm)
 
 
 # ----------------------------------------------------------------------------- segment

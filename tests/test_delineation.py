@@ -131,6 +131,22 @@ def test_spacing_from_gaps_ignores_missing_and_split():
     assert spacing_from_gaps(np.array([1.0, 1.02, 2.0, 0.98, 3.01, 1.0])) == pytest.approx(1.0, abs=0.02)
 
 
+def test_comb_spacing_does_not_read_chance_as_a_short_spacing():
+    """Irregular gaps of wide-spaced trees (1-3 m, six of them) used to give a spacing under 0.9 m in 85
+    of 200 draws (a short comb explains almost any gaps within its 10 cm tolerance); the largest comb
+    that fits must now explain more gaps than chance would, and a failing one does not slide down to
+    half of itself. Regular rows keep theirs, hidden trunks included."""
+    from orchard_yield.orchard.delineation import comb_spacing
+
+    rng = np.random.default_rng(3)
+    short = sum(1 for _ in range(200) if (s := comb_spacing(rng.uniform(1.0, 3.0, 6))) is not None and s < 0.9)
+    assert short <= 10, short  # 3 today; 85 before
+    assert comb_spacing(np.array([3.0, 3.0, 3.0, 3.0, 4.2])) is None  # not 1.48 (4.2 = 3 x 1.4)
+    assert comb_spacing(np.full(10, 0.5) + rng.normal(0, 0.03, 10)) == pytest.approx(0.5, abs=0.03)
+    assert comb_spacing(np.r_[np.full(8, 0.76), 1.52, 2.28]) == pytest.approx(0.76, abs=0.01)
+    assert comb_spacing(np.array([1.0, 2.0, 1.0])) is None  # three gaps cannot beat chance at 1 %
+
+
 def test_tree_map_with_and_without_ids(tmp_path):
     tr, tw, can, fr, ft, true = layout(seed=4, rows=2, trees=5)
     off = np.array([361000.0, 5620000.0])

@@ -234,3 +234,39 @@ def test_trunk_offset_scale_applies_to_trunk_voxels_only():
     assert trunk.any() and (~trunk).any()
     assert np.array_equal(res["inst_embed"][trunk], pos[trunk])
     assert np.array_equal(res["inst_embed"][~trunk], base["inst_embed"][~trunk])
+
+
+@pytest.mark.parametrize("mode", ["tile", "tile-encoder"])
+def test_tile_batchnorm_uses_the_tiles_statistics_and_keeps_the_running_ones(tmp_path, mode):
+    """batchnorm tile / tile-encoder normalise with each tile's own voxel statistics (in every layer / in
+    the encoder, whose stem sees the colours): a tile at half the brightness (the stem convolution has no
+    bias) gives the same labels, which the running statistics do not promise; the running statistics are
+    untouched and the setting travels in the model file."""
+    from orchard_yield.nn.sparse import SparseBatchNorm
+
+    xyz, rgb, _ = _tile(n=1500)
+    rgb = (rgb // 2) * 2  # even values: halving is exact in uint8
+    cfg = ModelConfig(**TINY, batchnorm=mode)
+    torch.manual_seed(1)
+    model = HAPT3D(cfg).eval()
+    bns = [(n, m) for n, m in model.named_modules() if isinstance(m, SparseBatchNorm)]
+    assert {m.in_encoder for _, m in bns} == {True, False}
+    assert all(m.in_encoder == n.startswith("encoder.") for n, m in bns)
+    for _, m in bns:  # running statistics far from any tile's, so that the modes differ
+        m.running_mean.fill_(3.0)
+        m.running_var.fill_(0.01)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    full = predict_tile(model, cfg, xyz, rgb)
+    half = predict_tile(model, cfg, xyz, rgb // 2)
+    # equal up to BatchNorm's eps (1e-5 added to a variance that is 4x smaller), which the decoders' tiny
+    # running variance amplifies in tile-encoder mode: a few near-ties flip
+    assert (full["semantic"] == half["semantic"]).mean() > 0.995
+    assert (np.abs(full["inst_embed"] - half["inst_embed"]) < 0.01).mean() > 0.99
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in before.items())
+    for other in {"running", "tile", "tile-encoder"} - {mode}:
+        pr = predict_tile(model, cfg.model_copy(update={"batchnorm": other}), xyz, rgb)
+        assert np.abs(pr["inst_embed"] - full["inst_embed"]).max() > 0.1, other
+    save_model(tmp_path / "t.pt", model, cfg)
+    m2, cfg2, _ = load_model(tmp_path / "t.pt")
+    assert cfg2.batchnorm == mode
+    assert np.array_equal(predict_tile(m2, cfg2, xyz, rgb)["semantic"], full["semantic"])

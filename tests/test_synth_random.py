@@ -317,3 +317,27 @@ def test_every_form_has_consistent_labels(train_ranges, form):
         can = cloud.xyz[sem == CANOPY]
         half = max(prm["draws"]["scene.forms.wall.thickness"]) / 2
         assert np.percentile(np.abs(can[:, 1]), 99) < half + 0.25
+
+
+def test_mixed_ranges_move_one_group_and_keep_the_scene(train_ranges):
+    """mix_ranges (benchmarks/bench_gap.py): only the named group takes the shifted values, and the tile's
+    scene is the training tile's as long as the draws stay in step."""
+    from orchard_yield.errors import InputError
+    from orchard_yield.synth.ranges import GROUPS, mix_ranges
+
+    shifted = load_ranges("shifted")[1]
+    light = mix_ranges("train", "shifted", GROUPS["light"])
+    assert light["name"] == "train"
+    assert light["light"] == shifted["light"]
+    assert light["sensor"] == train_ranges["sensor"] and light["scene"] == train_ranges["scene"]
+    c0, _, p0 = generate_random_tile(1620, train_ranges, "TLS", N, "test", 0)
+    c1, _, p1 = generate_random_tile(1620, light, "TLS", N, "test", 0)
+    np.testing.assert_array_equal(c0.xyz, c1.xyz)  # same scene, same rays: light changes colour only
+    assert not np.array_equal(c0.rgb, c1.rgb)
+    assert p1["draws"]["light.ambient"] != p0["draws"]["light.ambient"]
+    lo, hi = shifted["light"]["ambient"]
+    assert lo <= p1["draws"]["light.ambient"] <= hi
+    _, _, p2 = generate_random_tile(1620, mix_ranges("train", "shifted", ()), "TLS", N, "test", 0)
+    assert p2["draws"] == p0["draws"]
+    with pytest.raises(InputError, match="no 'light.moon'"):
+        mix_ranges("train", "shifted", ("light.moon",))

@@ -82,3 +82,20 @@ def test_bad_use_is_one_clear_error(trained, tmp_path):
     r = run_cli("tune", "--data", tmp_path / "none", "--out", tmp_path / "x.pt")
     assert r.returncode == 2 and "does not exist" in r.stderr
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_tile_batchnorm_through_the_cli(trained, tmp_path):
+    """`tune --batchnorm tile` writes a model that normalises with each tile's statistics, and the file
+    reproduces the tuned numbers with them; a wrong value is one line."""
+    from orchard_yield.nn.inference import load_model
+
+    d = trained
+    r = run_cli("tune", "--data", d / "data", "--model", d / "run" / "best.pt", "--out", tmp_path / "t.pt",
+                "--tau", "0", "--scale", "1", "--batchnorm", "tile")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    _, cfg, meta = load_model(tmp_path / "t.pt")
+    assert cfg.batchnorm == "tile" and meta["extra"]["tuned"]["batchnorm"] == "tile"
+    r = run_cli("tune", "--data", d / "data", "--model", d / "run" / "best.pt", "--out", tmp_path / "u.pt",
+                "--batchnorm", "batch")  # fmt: skip
+    assert r.returncode == 2 and "--batchnorm must be one of running, tile, tile-encoder" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "u.pt").exists()

@@ -46,6 +46,10 @@ class PostprocessConfig(BaseModel):
                                        "number of apple points within the vote radius")
 
 
+BatchNormMode = Literal["running", "tile", "tile-encoder"]
+TILE_SCOPE = {"running": "", "tile": "all", "tile-encoder": "encoder"}  # ModelConfig.batchnorm -> tile_batchnorm
+
+
 class ModelConfig(BaseModel):
     """Architecture and input settings of HAPT3D. ``width`` scales every channel count."""
 
@@ -76,6 +80,10 @@ class ModelConfig(BaseModel):
     semantic_bias: tuple[float, ...] | None = Field(
         None, description="added to the semantic logits at inference (one per class, void first); a "
         "class-weighted loss inflates rare classes by log w_k, and -tau*log(w_k) takes that back")
+    batchnorm: BatchNormMode = Field(
+        "running", description="BatchNorm statistics at inference: 'running' those accumulated in training; "
+        "'tile' each tile's own in every layer, 'tile-encoder' in the encoder only, the decoders keeping the "
+        "running ones (nn.sparse.tile_batchnorm; docs/model-card.md, 'Test-time normalisation')")
     postprocess: PostprocessConfig = PostprocessConfig()
 
     @field_validator("class_names")

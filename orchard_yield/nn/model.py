@@ -140,6 +140,9 @@ class HAPT3D(nn.Module):
         self.tree_head = nn.Linear(c_last, 3)
         self.inst_head = nn.Linear(c_last, 3)
         self._init_weights()
+        for name, mod in self.named_modules():  # for batchnorm "tile-encoder" (nn.sparse.tile_batchnorm)
+            if isinstance(mod, SparseBatchNorm):
+                mod.in_encoder = name.startswith("encoder.")
 
     def _init_weights(self) -> None:
         for mod in self.modules():

@@ -159,11 +159,26 @@ def spacing_from_gaps(gaps: np.ndarray) -> float | None:
     return s0
 
 
+COMB_ALPHA = 0.01  # a comb spacing must explain more gaps than chance would, at this level
+
+
 def comb_spacing(gaps: np.ndarray, weights: np.ndarray | None = None, min_fit: float = 0.8) -> float | None:
     """The largest in-row spacing S (0.4–4 m) of which at least ``min_fit`` of the (weighted) gaps are
     whole multiples (within 0.15 S, at least 10 cm): trunks seen only at every k-th tree give gaps of
     k·S, crown tops give gaps of S, and a larger S would not explain the short ones. None when no S
-    explains enough of them (a plain search: 361 candidates × the gaps)."""
+    explains enough of them (a plain search: 361 candidates × the gaps).
+
+    Any S explains some gaps by chance: a random gap lies within the tolerance of a multiple of S with
+    probability 2·tol/S (0.3, and up to 0.5 at 0.4 m where the 10 cm floor applies), and a short S
+    explains almost anything. So the largest S that fits is taken only when its hits are unlikely by
+    chance: the binomial tail of its (unweighted) hit count at that rate must be below ``COMB_ALPHA``
+    (at 0.3: at least 4 gaps, all explained; at 0.5: 7). Otherwise None: the search does not slide down
+    to a shorter S, which would explain one gap more and pass (half or a third of the true spacing).
+    Without this, a few irregular gaps of wide-spaced trees (trunk fragments, several tops per crown)
+    gave 0.4 m spacings and twice to three times the trees on orchards unlike the training data
+    (docs/trees.md, "Spacing on orchards the model has not seen")."""
+    from scipy.special import bdtrc  # binomial upper tail; scipy.special is loaded already (scipy.signal)
+
     g = np.asarray(gaps, float)
     w = np.ones(len(g)) if weights is None else np.asarray(weights, float)
     ok = (g >= 0.3) & (g <= 12.0)
@@ -177,6 +192,10 @@ def comb_spacing(gaps: np.ndarray, weights: np.ndarray | None = None, min_fit: f
     fit = (hit * w[None]).sum(1) / w.sum()
     good = np.flatnonzero(fit >= min_fit)
     if len(good) == 0:
+        return None
+    i = good[0]
+    chance = min(1.0, 2.0 * float(tol[i, 0]) / float(cand[i]))
+    if bdtrc(int(hit[i].sum()) - 1, len(g), chance) > COMB_ALPHA:  # P(at least this many hits by chance)
         return None
     # refine: the mean of the explained gaps divided by their multiples
     m = hit[good[0]]
@@ -466,7 +485,9 @@ def _reconcile_spacing(gaps, per_row, vs, veg_top, model) -> tuple[float | None,
     gaps are multiples of the spacing), else the trunks."""
     tg = np.concatenate(gaps) if gaps else np.zeros(0)
     s_comb = comb_spacing(tg) if len(tg) else None
-    s_trunk = s_comb or (spacing_from_gaps(tg) if len(tg) else None)
+    # too few gaps for a comb to beat chance (3 trees: 2 gaps): their median, taken as whole multiples;
+    # a single gap may span several trees, the canopy's periodicity decides then
+    s_trunk = s_comb or (spacing_from_gaps(tg) if len(tg) >= 2 else None)
     n_tops, top_g = 0, []
     if veg_top is not None:
         for ri in range(len(model.rows)):

@@ -40,8 +40,8 @@ if TYPE_CHECKING:
     from orchard_yield.stages.tile import TileOptions
 
 STAGE = "segment"
-CODE_VERSION = "4"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
-# 4: fruit instances from sphere votes (postprocess.refine_fruit_instances)
+CODE_VERSION = "5"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
+# 4: fruit instances from sphere votes (postprocess.refine_fruit_instances); 5: a comb spacing must beat chance
 Options = SegmentOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False

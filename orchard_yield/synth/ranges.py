@@ -258,6 +258,48 @@ class Drawer:
         return v
 
 
+# Parameter groups of the ranges files, for attributing a generalisation gap to one kind of change
+# (benchmarks/bench_gap.py): each is a list of dotted paths whose values move together.
+GROUPS: dict[str, tuple[str, ...]] = {
+    "light": ("light",),
+    "colour": ("scene.seasons", "fruit.varieties", "ground.soil_rgb", "ground.mulch_rgb"),
+    "sensor": ("sensor", "intensity"),
+    "geometry": ("scene.tile_length", "scene.row_spacing", "scene.forms", "scene.ages", "fruit.diameter_mm",
+                 "fruit.diameter_spread", "fruit.apples_per_tree", "fruit.cluster", "ground.types",
+                 "ground.slope_deg", "structure"),
+}
+
+
+def mix_ranges(base: str | os.PathLike, other: str | os.PathLike, paths: tuple[str, ...] | list[str],
+               name: str | None = None) -> dict:
+    """The ranges of ``base`` with the values under each dotted path of ``paths`` taken from ``other``
+    (a whole sub-tree when the path names one), validated. ``name`` defaults to the base's name, so that
+    (seeds mixing in the name) a tile of the mixed ranges is the base's tile with only those values
+    changed, as far as the draws stay in step."""
+    import copy
+
+    _, a, _ = load_ranges(base)
+    _, b, _ = load_ranges(other)
+    out = copy.deepcopy(a)
+    for path in paths:
+        keys = path.split(".")
+        src, dst = b, out
+        for k in keys[:-1]:
+            if k not in src or k not in dst:
+                raise InputError(f"mix_ranges: no '{path}' in both ranges files")
+            src, dst = src[k], dst[k]
+        if keys[-1] not in src or keys[-1] not in dst:
+            raise InputError(f"mix_ranges: no '{path}' in both ranges files")
+        dst[keys[-1]] = copy.deepcopy(src[keys[-1]])
+    out["name"] = name or a["name"]
+    try:
+        r = Ranges.model_validate(out)
+        _check(r)
+    except (ValidationError, ValueError) as exc:
+        raise InputError(f"mix_ranges: the mixed ranges are invalid: {exc}") from None
+    return r.model_dump(mode="json")
+
+
 def _flat(d: dict, prefix: str = "") -> dict[str, object]:
     out: dict[str, object] = {}
     for k, v in d.items():

@@ -61,7 +61,9 @@ def _prepare(model, cfg, tiles, device) -> list[_Tile]:
     import torch
 
     from orchard_yield.io.hops import read_tile
+    from orchard_yield.nn.config import TILE_SCOPE
     from orchard_yield.nn.preprocess import prepare_tile
+    from orchard_yield.nn.sparse import tile_batchnorm
     from orchard_yield.runtime.progress import bar
 
     cache = []
@@ -70,7 +72,7 @@ def _prepare(model, cfg, tiles, device) -> list[_Tile]:
             gt = read_tile(path)
             f = gt.fields
             batch = prepare_tile(gt.xyz, gt.colors, cfg, intensity=f.get("intensity"))
-            with torch.inference_mode():
+            with torch.inference_mode(), tile_batchnorm(TILE_SCOPE[cfg.batchnorm]):
                 out = model(batch.to(device))
             pos = batch.positions.numpy()
             cache.append(_Tile(
@@ -150,9 +152,12 @@ def tune_model(
     scales: tuple[float, ...] = SCALES,
     device: str = "cpu",
     bn_tiles: int = 0,
+    batchnorm: str | None = None,
 ) -> TuneResult:
     """Choose tau, the instance and the tree offset scale on ``split`` and write the tuned model to
-    ``out_path`` (the weights are unchanged; the sweep is recorded in the file's ``extra``)."""
+    ``out_path`` (the weights are unchanged; the sweep is recorded in the file's ``extra``).
+    ``batchnorm`` ("running", "tile" or "tile-encoder", ModelConfig.batchnorm) sets the BatchNorm statistics the tuned
+    model uses at inference; the sweep (and its "before") runs with them. None keeps the model's."""
     from orchard_yield.io.hops import list_tiles
     from orchard_yield.nn import resolve
     from orchard_yield.nn.inference import load_model
@@ -165,7 +170,13 @@ def tune_model(
         raise InputError(f"--out {out} is the input model", "write the tuned model to a new file")
     if not taus or not scales or min(taus) < 0 or min(scales) < 0:
         raise InputError("the tau and scale grids must be non-empty and non-negative")
+    from orchard_yield.nn.config import TILE_SCOPE
+
+    if batchnorm is not None and batchnorm not in TILE_SCOPE:
+        raise InputError(f"--batchnorm must be one of {', '.join(TILE_SCOPE)} (got '{batchnorm}')")
     model, cfg, meta = load_model(src, device=device)
+    if batchnorm is not None:
+        cfg = cfg.model_copy(update={"batchnorm": batchnorm})
     logw = _log_class_weights(meta, cfg, taus, src)
     tiles = list_tiles(data_root, split, sensors)
     if max_tiles:
@@ -297,7 +308,7 @@ def _save_tuned(model, cfg, meta, src: Path, out: Path, split: str, n_tiles: int
     extra["tuned"] = {"from": src.name, "split": split, "tiles": n_tiles, "tau": res.tau,
                       "inst_offset_scale": res.inst_offset_scale, "trunk_offset_scale": res.trunk_offset_scale,
                       "tree_offset_scale": res.tree_offset_scale,
-                      "bn_tiles": len(bn_paths), "sweep": res.sweep, "before": res.before,
+                      "bn_tiles": len(bn_paths), "batchnorm": cfg.batchnorm, "sweep": res.sweep, "before": res.before,
                       "recalibrated": res.recalibrated, "after_sweep": res.after_sweep, "after": res.after}  # fmt: skip
     save_model(out, model, new_cfg, extra=extra)
     if bn_paths:
