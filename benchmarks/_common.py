@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import platform
 import resource
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 
@@ -41,3 +43,10 @@ def table(headers: list[str], rows: list[list[object]]) -> str:
     lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in cells]
     return "\n".join(lines)
+
+
+def cli(*args: str) -> None:
+    """Run ``orchard-yield ARGS`` as a user does (a fresh process); a failure ends the benchmark with its stderr."""
+    r = subprocess.run([sys.executable, "-m", "orchard_yield.cli", *args], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"orchard-yield {' '.join(args)} failed: {r.stderr.strip()[-500:]}")

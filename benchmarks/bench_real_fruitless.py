@@ -14,20 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, table  # noqa: E402
+from _common import cli, machine, table  # noqa: E402
 
 HERE = Path(__file__).resolve().parents[1]
-
-
-def cli(*args: str) -> None:
-    r = subprocess.run([sys.executable, "-m", "orchard_yield.cli", *args], capture_output=True, text=True)
-    if r.returncode != 0:
-        raise SystemExit(f"orchard-yield {' '.join(args)} failed:\n{r.stderr[-2000:]}")
 
 
 def main() -> None:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -27,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, table  # noqa: E402
+from _common import cli, machine, table  # noqa: E402
 
 OFFSET = np.array([361000.0, 5621000.0, 100.0])
 
@@ -79,12 +78,6 @@ def score(per_tree: pd.DataFrame, truth: pd.DataFrame) -> dict:
             "mae": float(err.mean()), "mape": float((err[m] / vis[m]).mean() * 100),
             "total_pred": int(per_tree["n_fruits"].sum()), "total_true": int(vis.sum()),
             "total_err": float(per_tree["n_fruits"].sum() / max(1, vis.sum()) - 1) * 100}  # fmt: skip
-
-
-def cli(*args: str) -> None:
-    r = subprocess.run([sys.executable, "-m", "orchard_yield.cli", *args], capture_output=True, text=True)
-    if r.returncode != 0:
-        raise SystemExit(f"orchard-yield {' '.join(args)} failed: {r.stderr.strip()[-500:]}")
 
 
 def oracle_count(cloud_path: Path, ws: Path) -> pd.DataFrame:
