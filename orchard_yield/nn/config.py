@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -47,7 +47,7 @@ class PostprocessConfig(BaseModel):
 
 
 BatchNormMode = Literal["running", "tile", "tile-encoder"]
-TILE_SCOPE = {"running": "", "tile": "all", "tile-encoder": "encoder"}  # ModelConfig.batchnorm -> tile_batchnorm
+BATCHNORM_MODES: tuple[str, ...] = get_args(BatchNormMode)
 
 
 class ModelConfig(BaseModel):

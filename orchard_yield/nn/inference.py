@@ -12,7 +12,7 @@ import torch
 
 from orchard_yield.errors import InputError
 from orchard_yield.labels import APPLE, CLASS_NAMES, TRUNK
-from orchard_yield.nn.config import TILE_SCOPE, ModelConfig
+from orchard_yield.nn.config import ModelConfig
 from orchard_yield.nn.model import HAPT3D
 from orchard_yield.nn.postprocess import cluster_instances, refine_fruit_instances
 from orchard_yield.nn.preprocess import prepare_tile
@@ -166,7 +166,7 @@ def predict_tile(
     t1 = time.perf_counter()
     model.eval()
     dt = _compute_dtype(precision, device)
-    with torch.inference_mode(), compute_dtype(dt), tile_batchnorm(TILE_SCOPE[cfg.batchnorm]):
+    with torch.inference_mode(), compute_dtype(dt), tile_batchnorm(cfg.batchnorm):
         out = model(batch.to(device))
         logits = out["semantic_logits"].float()
         if cfg.semantic_bias is not None:

@@ -375,20 +375,22 @@ def compute_dtype(dtype: torch.dtype | None) -> Iterator[None]:
         _COMPUTE.reset(token)
 
 
-_TILE_BN = contextvars.ContextVar("sparse_tile_batchnorm", default="")
+_TILE_BN = contextvars.ContextVar("sparse_tile_batchnorm", default="running")
 TILE_BN_MIN_VOXELS = 16  # below this many voxels at a level, the running statistics are used
 
 
 @contextlib.contextmanager
-def tile_batchnorm(scope: str = "all") -> Iterator[None]:
+def tile_batchnorm(mode: str = "tile") -> Iterator[None]:
     """In eval mode, normalise BatchNorm layers with the statistics of the tile's own voxels instead of
-    the running ones from training (test-time normalisation, as AdaBN / "prediction-time BN"): every
-    layer (``scope`` "all"), only those marked ``in_encoder`` ("encoder"), or none (""). The running
-    statistics are not changed. Levels with fewer than ``TILE_BN_MIN_VOXELS`` voxels keep the running
-    ones."""
-    if scope not in ("", "all", "encoder"):
-        raise ValueError(f"tile_batchnorm scope must be '', 'all' or 'encoder', got {scope!r}")
-    token = _TILE_BN.set(scope)
+    the running ones from training (test-time normalisation, as AdaBN / "prediction-time BN"): ``mode``
+    is a ModelConfig.batchnorm value: every layer ("tile"), only those marked ``in_encoder``
+    ("tile-encoder"), or none ("running"). The running statistics are not changed. Levels with fewer
+    than ``TILE_BN_MIN_VOXELS`` voxels keep the running ones."""
+    from orchard_yield.nn.config import BATCHNORM_MODES
+
+    if mode not in BATCHNORM_MODES:
+        raise ValueError(f"tile_batchnorm mode must be one of {', '.join(BATCHNORM_MODES)}, got {mode!r}")
+    token = _TILE_BN.set(mode)
     try:
         yield
     finally:
@@ -512,9 +514,9 @@ class SparseBatchNorm(nn.BatchNorm1d):
     """BatchNorm over the voxels of a sparse tensor (features ``(N, C)``)."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
-        scope = _TILE_BN.get()
-        if (scope and not self.training and x.feats.shape[0] >= TILE_BN_MIN_VOXELS
-                and (scope == "all" or getattr(self, "in_encoder", False))):  # fmt: skip
+        mode = _TILE_BN.get()
+        if (mode != "running" and not self.training and x.feats.shape[0] >= TILE_BN_MIN_VOXELS
+                and (mode == "tile" or getattr(self, "in_encoder", False))):  # fmt: skip
             f = x.feats
             return x.replace(
                 torch.nn.functional.batch_norm(f, None, None, self.weight, self.bias, True, 0.0, self.eps)

@@ -198,8 +198,8 @@ def comb_spacing(gaps: np.ndarray, weights: np.ndarray | None = None, min_fit: f
     if bdtrc(int(hit[i].sum()) - 1, len(g), chance) > COMB_ALPHA:  # P(at least this many hits by chance)
         return None
     # refine: the mean of the explained gaps divided by their multiples
-    m = hit[good[0]]
-    return float(np.average(g[m] / k[good[0]][m], weights=w[m]))
+    m = hit[i]
+    return float(np.average(g[m] / k[i][m], weights=w[m]))
 
 
 def spacing_from_profile(prof: np.ndarray, bin_m: float = DENSITY_BIN) -> float | None:

@@ -61,7 +61,6 @@ def _prepare(model, cfg, tiles, device) -> list[_Tile]:
     import torch
 
     from orchard_yield.io.hops import read_tile
-    from orchard_yield.nn.config import TILE_SCOPE
     from orchard_yield.nn.preprocess import prepare_tile
     from orchard_yield.nn.sparse import tile_batchnorm
     from orchard_yield.runtime.progress import bar
@@ -72,7 +71,7 @@ def _prepare(model, cfg, tiles, device) -> list[_Tile]:
             gt = read_tile(path)
             f = gt.fields
             batch = prepare_tile(gt.xyz, gt.colors, cfg, intensity=f.get("intensity"))
-            with torch.inference_mode(), tile_batchnorm(TILE_SCOPE[cfg.batchnorm]):
+            with torch.inference_mode(), tile_batchnorm(cfg.batchnorm):
                 out = model(batch.to(device))
             pos = batch.positions.numpy()
             cache.append(_Tile(
@@ -170,10 +169,10 @@ def tune_model(
         raise InputError(f"--out {out} is the input model", "write the tuned model to a new file")
     if not taus or not scales or min(taus) < 0 or min(scales) < 0:
         raise InputError("the tau and scale grids must be non-empty and non-negative")
-    from orchard_yield.nn.config import TILE_SCOPE
+    from orchard_yield.nn.config import BATCHNORM_MODES
 
-    if batchnorm is not None and batchnorm not in TILE_SCOPE:
-        raise InputError(f"--batchnorm must be one of {', '.join(TILE_SCOPE)} (got '{batchnorm}')")
+    if batchnorm is not None and batchnorm not in BATCHNORM_MODES:
+        raise InputError(f"--batchnorm must be one of {', '.join(BATCHNORM_MODES)} (got '{batchnorm}')")
     model, cfg, meta = load_model(src, device=device)
     if batchnorm is not None:
         cfg = cfg.model_copy(update={"batchnorm": batchnorm})
