@@ -196,7 +196,12 @@ def load_ranges(spec: str | os.PathLike | None = None) -> tuple[Ranges, dict, st
     from orchard_yield.runtime.yamlfiles import read_yaml
 
     text = path.read_bytes()
-    raw = read_yaml(path, "ranges file", "start from orchard_yield/synth/ranges.yaml")
+    r = _validated(read_yaml(path, "ranges file", "start from orchard_yield/synth/ranges.yaml"), str(path))
+    return r, r.model_dump(mode="json"), hashlib.sha256(text).hexdigest()
+
+
+def _validated(raw: dict, where: str) -> Ranges:
+    """``raw`` as Ranges (pydantic and the cross-field checks); one InputError line naming ``where``."""
     try:
         r = Ranges.model_validate(raw)
         _check(r)
@@ -204,10 +209,10 @@ def load_ranges(spec: str | os.PathLike | None = None) -> tuple[Ranges, dict, st
         e = exc.errors()[0]
         loc = ".".join(str(p) for p in e["loc"])
         more = f" (+{len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
-        raise InputError(f"{path}: {loc}: {e['msg']}{more}", "fix the ranges file (see docs/synth.md)") from None
+        raise InputError(f"{where}: {loc}: {e['msg']}{more}", "fix the ranges file (see docs/synth.md)") from None
     except ValueError as exc:
-        raise InputError(f"{path}: {exc}", "fix the ranges file (see docs/synth.md)") from None
-    return r, r.model_dump(mode="json"), hashlib.sha256(text).hexdigest()
+        raise InputError(f"{where}: {exc}", "fix the ranges file (see docs/synth.md)") from None
+    return r
 
 
 class Drawer:
@@ -292,12 +297,7 @@ def mix_ranges(base: str | os.PathLike, other: str | os.PathLike, paths: tuple[s
             raise InputError(f"mix_ranges: no '{path}' in both ranges files")
         dst[keys[-1]] = copy.deepcopy(src[keys[-1]])
     out["name"] = name or a["name"]
-    try:
-        r = Ranges.model_validate(out)
-        _check(r)
-    except (ValidationError, ValueError) as exc:
-        raise InputError(f"mix_ranges: the mixed ranges are invalid: {exc}") from None
-    return r.model_dump(mode="json")
+    return _validated(out, f"ranges {base} mixed with {other}").model_dump(mode="json")
 
 
 def _flat(d: dict, prefix: str = "") -> dict[str, object]:
