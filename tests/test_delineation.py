@@ -119,12 +119,106 @@ def test_double_rows_are_found():
     assert rec >= 0.95 and prec >= 0.95 and right >= -0.05
 
 
+def v_rows(seed=7, arms=1.2, near=0.6, trees=9, sp=0.8, row_spacing=4.0, rows=2, trunks_on_arms=False):
+    """Rows whose canopy makes two lines ``arms`` apart: V-trellis leaders leaning to alternate sides (the
+    trunks on the row line, ``near`` from one arm), or with ``trunks_on_arms`` a double row (two planted
+    lines, trees staggered, the trunks on the lines). Trunks, weights, canopy, true trees."""
+    rng = np.random.default_rng(seed)
+    true, trunks, canopy = [], [], []
+    for y0 in np.arange(rows) * row_spacing:
+        for i in range(trees):
+            x = i * sp + rng.normal(0, 0.02)
+            side = y0 + (arms - near if i % 2 else -near)
+            t = (x, side if trunks_on_arms else y0)
+            true.append(t)
+            trunks.append(np.array(t) + rng.normal(0, 0.02, 2))
+            canopy.append(rng.normal(0, 1, (500, 2)) * [0.3, 0.15] + (x, side))
+    return np.array(trunks), rng.integers(80, 300, len(trunks)), np.concatenate(canopy), np.array(true)
+
+
+@pytest.mark.parametrize("arms, near", [(1.2, 0.6), (1.2, 0.3), (2.0, 0.4)])
+def test_a_v_trellis_row_is_one_row(arms, near):
+    """Leaders leaning across the row to alternate sides: two canopy lines, the trunks on one line between
+    them (in the middle, or nearer one arm as a side view sees it); one row through the trunks, every
+    tree found."""
+    trunks, tw, canopy, true = v_rows(arms=arms, near=near)
+    d = delineate(trunks, tw, canopy)
+    assert len(d.rows.rows) == 2 and d.rows.extra.get("split_rows_joined") == 2
+    dist = np.linalg.norm(true[:, None] - d.xy[None], axis=2)
+    assert d.n == len(true) and (dist.min(axis=1) < 0.8 / 3).all()
+
+
+def test_double_rows_and_stray_trunks_are_not_joined():
+    """A double row (trunks on both lines, heavier on the near one as a side view sees them) stays two
+    lines; two rows 2.4 m apart seen from above (no trunks) with two stray trunk candidates in the alley
+    stay two rows."""
+    from orchard_yield.orchard.rows import merge_split_rows
+
+    trunks, tw, canopy, true = v_rows(arms=1.4, near=0.0, trunks_on_arms=True, sp=1.0)
+    tw = np.where(np.arange(len(tw)) % 2, 60, 300)
+    d = delineate(trunks, tw, canopy)
+    assert len(d.rows.rows) == 4 and not d.rows.extra.get("split_rows_joined")
+    _, _, canopy, _ = v_rows(arms=2.4, near=0.0, trees=10, rows=1)
+    m = find_rows(canopy)
+    assert len(m.rows) == 2
+    assert len(merge_split_rows(m, np.array([[2.0, 1.2], [5.0, 1.2]])).rows) == 2
+    rng = np.random.default_rng(0)  # four stray candidates anywhere in the alley: rarely on one line
+    joined = sum(len(merge_split_rows(m, np.c_[rng.uniform(0, 7, 4), rng.uniform(0.3, 2.1, 4)]).rows) == 1
+                 for _ in range(100))  # fmt: skip
+    assert joined <= 25, joined
+
+
+def test_a_joined_row_follows_the_longer_arm_beyond_the_shorter_one():
+    """A long curved row whose second canopy line was found only along part of it: beyond the short
+    line, the joined row follows the long one (shifted to the trunks), not the short line's polynomial."""
+    from orchard_yield.orchard.rows import RowLine, RowModel, merge_split_rows
+
+    u = np.array([1.0, 0.0])
+    long = RowLine(1, u, np.array([0.0, 0.0, 2e-4]), 0.0, 150.0)  # bends 4.5 m over 150 m
+    short = RowLine(2, u, np.array([1.2, 0.0, 2e-4, 1e-6]), 0.0, 45.0)  # its cubic runs off beyond 45 m
+    s = np.arange(1.0, 45.0, 0.8)
+    trunks = np.c_[s, 0.5 + 2e-4 * s**2]
+    m = merge_split_rows(RowModel([long, short], u, 1.2), trunks)
+    assert len(m.rows) == 1
+    far = np.array([60.0, 90.0, 120.0, 150.0])
+    assert np.abs(m.rows[0].offset_at(far) - (0.5 + 2e-4 * far**2)).max() < 0.2
+
+
 def test_one_row_is_one_row():
     tr, tw, can, fr, ft, true = layout(seed=1, rows=1, trees=4)
     m = find_rows(np.r_[can, tr])
     assert len(m.rows) == 1 and m.row_spacing is None
     d = delineate(tr, tw, can)
     assert d.n == 4
+
+
+def forest(seed=0, trees=120, side=25.0):
+    """Trunks (xy, points) and canopy xy of trees standing anywhere in a square (no rows)."""
+    rng = np.random.default_rng(seed)
+    trunks = rng.uniform(0, side, (trees, 2))
+    canopy = np.concatenate([t + rng.normal(0, 1, (300, 2)) * rng.uniform(0.5, 1.5) for t in trunks])
+    return trunks, rng.integers(80, 400, trees), canopy
+
+
+@pytest.mark.parametrize("crown", [None, 1.2])
+def test_row_structure_tells_an_orchard_from_a_forest(crown):
+    """Orchard rows (narrow or wide crowns) keep most of their matter in the row bands and their alleys
+    open; a forest is read as rows too, but its matter fills the bands evenly (in_rows about 0.5) and
+    leaves no alley."""
+    from orchard_yield.orchard.rows import stands_in_rows
+
+    tr, tw, can, _, _, _ = layout(seed=4, rows=4, trees=8, spacing=1.5, crown=crown)
+    d = delineate(tr, tw, can)
+    assert d.extra["in_rows"] > 0.9 and d.extra["open_alleys"] > 0.5 and stands_in_rows(d.extra)
+    for seed in range(3):
+        tr, tw, can = forest(seed)
+        d = delineate(tr, tw, can)
+        assert len(d.rows.rows) >= 3 and d.extra["in_rows"] < 0.65 and d.extra["open_alleys"] < 0.15, d.extra
+        assert stands_in_rows(d.extra) is False
+    tr, tw, can, _, _, _ = layout(seed=1, rows=1, trees=4)
+    d = delineate(tr, tw, can)
+    assert d.extra["in_rows"] is None and stands_in_rows(d.extra) is None  # one row says nothing
+    assert stands_in_rows({"in_rows": 0.7, "open_alleys": 0.07}) and stands_in_rows({"in_rows": 0.5, "open_alleys": 0.3})
 
 
 def test_spacing_from_gaps_ignores_missing_and_split():

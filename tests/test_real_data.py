@@ -64,7 +64,11 @@ def test_las14_real_clouds_run_subsampled(name, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ALL)
 def test_every_real_cloud_runs_whole(name, tmp_path):
-    _check_run(shared_path("data", "clouds", *name.split("/")), tmp_path / "ws", crs_name=CRS_NAME.get(name, "?"))
+    res = _check_run(shared_path("data", "clouds", *name.split("/")), tmp_path / "ws", crs_name=CRS_NAME.get(name, "?"))
+    # every one is a forest: never taken for orchard rows (dbh.laz, one tree, is too small to tell)
+    s = res["summary"]
+    assert s["stands_in_rows"] is (None if name == "lidR/dbh.laz" else False), (s["in_rows"], s["open_alleys"])
+    assert ("trees not in rows" in (tmp_path / "ws" / "report" / "report.html").read_text()) is (s["stands_in_rows"] is False)
 
 
 @pytest.mark.slow

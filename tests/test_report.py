@@ -149,6 +149,34 @@ def test_report_single_workspace_is_a_stage(blocks):
     assert Workspace(ws).manifest("report")["key"] == key
 
 
+def test_a_block_without_rows_is_flagged_in_count_and_report(blocks, tmp_path):
+    """A forest-like cloud (trunks and crowns anywhere, no alleys): count's summary says the trees do not
+    stand in rows, with the one line, and the report shows it; an orchard block says nothing."""
+    from orchard_yield.labels import CANOPY, GROUND, TRUNK
+    from orchard_yield.stages.count import run_count
+    from orchard_yield.stages.report import run_report
+
+    rng = np.random.default_rng(0)
+    parts, sem, inst = [], [], []
+    for k, (x, y) in enumerate(rng.uniform(0, 30, (120, 2))):
+        a, z = rng.uniform(0, 2 * np.pi, 300), rng.uniform(0, 1.5, 300)
+        parts += [np.c_[x + 0.1 * np.cos(a), y + 0.1 * np.sin(a), z], [x, y, 4.0] + rng.normal(0, 1, (600, 3)) * [1.2, 1.2, 1.0]]
+        sem += [np.full(300, TRUNK), np.full(600, CANOPY)]
+        inst += [np.full(300, 10 + k), np.zeros(600, int)]
+    parts.append(np.c_[rng.uniform(0, 30, (4000, 2)), rng.normal(0, 0.02, 4000)])
+    sem.append(np.full(4000, GROUND))
+    inst.append(np.zeros(4000, int))
+    fields = {"semantic": np.concatenate(sem).astype(np.int32), "instance": np.concatenate(inst).astype(np.int32)}
+    ws = write_segment(tmp_path / "forest", np.concatenate(parts), fields)
+    run_count(ws)
+    s = json.loads((ws / "count" / "summary.json").read_text())
+    assert s["stands_in_rows"] is False and s["in_rows"] < 0.65 and s["open_alleys"] < 0.2, s
+    assert "do not stand in rows" in s["layout_note"]
+    assert "trees not in rows" in run_report(ws).read_text()
+    s = json.loads((blocks["a1"] / "count" / "summary.json").read_text())
+    assert s["stands_in_rows"] is None and s["layout_note"] is None  # two rows: too few to tell
+
+
 def test_report_bad_input_one_line(blocks, tmp_path):
     from conftest import run_cli
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orchard_yield.errors import InputError
-from orchard_yield.orchard.rows import RowLine, RowModel, find_rows
+from orchard_yield.orchard.rows import RowLine, RowModel, find_rows, merge_split_rows, row_structure
 
 SOURCES = ("trunk", "trunks_merged", "spacing", "canopy", "map")
 MERGE_FRACTION = 0.6  # trunk candidates closer than this × spacing are one tree
@@ -402,7 +402,8 @@ def delineate(
     veg_w = np.ones(len(veg_xy)) if veg_w is None else np.asarray(veg_w, dtype=np.float64)
     # trunks weigh in the row search as much as a metre of canopy: rows are where the trunks stand
     tw = np.full(len(trunk_xy), max(1.0, float(veg_w.sum()) / max(1, len(veg_xy))) * 50.0)
-    model = find_rows(np.r_[veg_xy, trunk_xy], np.r_[veg_w, tw], row_spacing)
+    found = find_rows(np.r_[veg_xy, trunk_xy], np.r_[veg_w, tw], row_spacing)
+    model = merge_split_rows(found, trunk_xy)  # the two canopy arms of a V-trellis row are one row
     across = max_across or _max_across(model, veg_xy)
     # block-wide spacing: trunk gaps pooled over the rows, else the canopy's periodicity
     per_row = []
@@ -468,7 +469,8 @@ def delineate(
     model.rows = [_with_trees(line, int((row == line.row).sum())) for line in model.rows]
     d = Delineation(model, np.arange(1, len(row) + 1, dtype=np.int64), row, xy, s, src, tp.astype(np.int64),
                     float(spacing), tree_spacing is not None, float(across),
-                    {"tree_spacing_from": how, "row_tree_spacing": row_spacing_of})  # fmt: skip
+                    {"tree_spacing_from": how, "row_tree_spacing": row_spacing_of,
+                     **row_structure(found, np.r_[veg_xy, trunk_xy], np.r_[veg_w, tw])})  # fmt: skip
     return d
 
 

@@ -13,12 +13,21 @@ over the row's length. Rows are numbered 1.. by their offset across the row dire
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 PROFILE_BIN = 0.1  # m, across-row histogram bin
 MAX_SAMPLES = 60_000  # positions used for the direction search (a deterministic stride)
+# A block does not stand in rows when its tree matter fills the row bands evenly and leaves no alley
+# open (row_structure): measured (docs/trees.md, "Clouds that are not orchards") on synthetic orchard
+# blocks of every sensor and form (in_rows 0.70-1.00, open_alleys 0.07-0.78, never both low) and on the
+# real forest clouds of ../shared/data (in_rows 0.50-0.62 and open_alleys 0.00-0.15)
+IN_ROWS_MIN, OPEN_ALLEYS_MIN = 0.66, 0.2
+ALLEY_BIN = 0.2  # m
+SPLIT_ROW_GAP = 2.5  # m: row lines closer than this may be the two arms of one V-trellis row (merge_split_rows)
+SPLIT_ROW_TRUNKS = 3  # trunk candidates between two lines, at least, to join them
 
 
 @dataclass(frozen=True)
@@ -78,6 +87,126 @@ class RowModel:
         k = np.argmin(dist, axis=1)
         s = np.stack([s for s, _ in loc], axis=1)[np.arange(n), k]
         return k.astype(np.int64), s, dist[np.arange(n), k]
+
+
+def merge_split_rows(model: RowModel, trunk_xy: np.ndarray, max_gap: float = SPLIT_ROW_GAP) -> RowModel:
+    """Join neighbouring row lines less than ``max_gap`` apart whose trunks stand on one line between them:
+    the two arms of a V-trellis row (leaders leaning across the row to alternate sides) make two canopy
+    peaks, one each side of the trunks (not always at equal distances: the near arms of a side view weigh
+    more). The joined line runs through the trunks. A double row (two planted lines) has its trunks on both
+    lines and stays two rows. Needs at least ``SPLIT_ROW_TRUNKS`` trunk candidates between the lines, and
+    one per 4 m of their common length (nadir views without trunks keep what the canopy says), standing
+    within 30 cm of each other across the row (quartiles; stray candidates in an alley spread wider);
+    skipped when the row spacing is given. Not handled: arms so far apart that the trunks make a third
+    line between them. Rows are renumbered."""
+    rows = sorted(model.rows, key=lambda r: float(r.point @ r.normal))
+    trunk_xy = np.asarray(trunk_xy, dtype=np.float64).reshape(-1, 2)
+    if len(rows) < 2 or len(trunk_xy) < SPLIT_ROW_TRUNKS or model.row_spacing_given:
+        return model
+    out = [rows[0]]
+    joined = 0
+    for r in rows[1:]:
+        a = out[-1]
+        s_t = trunk_xy @ a.direction
+        off_a = trunk_xy @ a.normal - a.offset_at(s_t)
+        gap_t = off_a - (trunk_xy @ r.normal - r.offset_at(s_t))  # the lines' distance at each trunk (> 0)
+        lo, hi = max(a.s_min, r.s_min), min(a.s_max, r.s_max)
+        both = (s_t >= lo) & (s_t <= hi) & (gap_t > 0) & (gap_t < max_gap)
+        t = np.full(len(s_t), np.nan)
+        t[both] = off_a[both] / gap_t[both]  # 0 on line a, 1 on line b
+        inside = both & (t > -0.5) & (t < 1.5)
+        if inside.sum() >= max(SPLIT_ROW_TRUNKS, (hi - lo) / 4.0):
+            ti = t[inside]
+            # unweighted: a heavy line of near-side trunks must not hide the far line of a double row
+            q25, q50, q75 = np.quantile(ti, [0.25, 0.5, 0.75])
+            gap = float(np.median(gap_t[inside]))
+            far = int((np.abs(ti - q50) > 0.6).sum())  # trunks about one gap away: the other line of a double row
+            spread = q75 - q25
+            if (spread < 0.35 and spread * gap < 0.3 and 0.1 < q50 < 0.9 and min(q50, 1 - q50) * gap >= 0.15
+                    and far < max(2, 0.15 * len(ti))):  # fmt: skip
+                out[-1] = RowLine(a.row, a.direction, _through_trunks(a, r, q50, lo, hi), min(a.s_min, r.s_min),
+                                  max(a.s_max, r.s_max), a.weight + r.weight)  # fmt: skip
+                joined += 1
+                continue
+        out.append(r)
+    if not joined:
+        return model
+    lines = [RowLine(i + 1, r.direction, r.coef, r.s_min, r.s_max, r.weight) for i, r in enumerate(out)]
+    mids = [float(r.point @ r.normal) for r in lines]
+    est = float(np.median(np.diff(mids))) if len(mids) > 1 else None
+    return RowModel(lines, model.direction, est, False, {**model.extra, "row_spacing_estimated": est,
+                                                          "split_rows_joined": joined})  # fmt: skip
+
+
+def _through_trunks(a: RowLine, b: RowLine, q: float, lo: float, hi: float) -> np.ndarray:
+    """The curve a fraction ``q`` of the way from line ``a`` to line ``b``: exact over their common extent
+    [lo, hi]; beyond it, the line that reaches there shifted by the gap at the common end (a short arm's
+    polynomial is not extrapolated), refitted with the degree ``find_rows`` gives that length."""
+    s0, s1 = min(a.s_min, b.s_min), max(a.s_max, b.s_max)
+    s = np.linspace(s0, s1, max(8, int((s1 - s0) / 0.25) + 1))
+    g = b.offset_at(np.clip(s, lo, hi)) - a.offset_at(np.clip(s, lo, hi))
+    on_a = (s >= a.s_min) & (s <= a.s_max)
+    y = np.where(on_a, a.offset_at(s) + q * g, b.offset_at(s) - (1 - q) * g)
+    degree = int(min(3, (s1 - s0) // 15.0))
+    return np.polynomial.Polynomial.fit(s, y, degree).convert().coef if degree else np.array([float(np.mean(y))])
+
+
+def row_structure(model: RowModel, xy: np.ndarray, weights: np.ndarray | None = None) -> dict:
+    """How much the tree matter at ``xy`` looks like an orchard's rows, two ways, on the row lines as
+    found (``model`` before :func:`merge_split_rows`: the arms of a V-trellis are where its matter is).
+    Both None with fewer than 3 lines (one or two rows, or one V-trellis row, say nothing about a layout):
+
+    - ``in_rows``: the share of its weight within a quarter of the row spacing of its row's curve (the
+      inner half of each row's band): about 0.5 for matter spread evenly, as in a forest; near 1 in an
+      orchard, lower where wide crowns or the arms of V-trellises spread across the band;
+    - ``open_alleys``: the share of the across-row profile between the outermost rows (0.2 m bins,
+      offsets taken from the middle row's curve) holding less than a tenth of the profile's 90th
+      percentile: about (row spacing - crown width) / row spacing in an orchard, near 0 in a forest
+      whose crowns fill the space between its "rows"."""
+    out: dict = {"in_rows": None, "open_alleys": None}
+    if len(model.rows) < 3 or not model.row_spacing:
+        return out
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    w = np.ones(len(xy)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    xy, w = _subsample(xy, w, MAX_SAMPLES)
+    if not len(xy) or w.sum() <= 0:
+        return out
+    _, _, dist = model.nearest(xy)
+    out["in_rows"] = float(w[dist <= 0.25 * model.row_spacing].sum() / w.sum())
+    mid = model.rows[len(model.rows) // 2]
+    s = xy @ model.direction
+    bend = mid.offset_at(s) - mid.offset_at(np.array([(mid.s_min + mid.s_max) / 2]))[0]
+    off = xy @ mid.normal - bend
+    centres = np.sort([float(r.point @ r.normal) for r in model.rows])
+    lo, hi = centres[0], centres[-1]
+    m = (off >= lo) & (off <= hi)
+    nbin = int((hi - lo) / ALLEY_BIN) + 1
+    prof = np.bincount(np.minimum(((off[m] - lo) / ALLEY_BIN).astype(np.int64), nbin - 1), weights=w[m], minlength=nbin)
+    ref = float(np.percentile(prof, 90))
+    out["open_alleys"] = float(np.mean(prof < 0.1 * ref)) if ref > 0 else None
+    return out
+
+
+def stands_in_rows(structure: dict) -> bool | None:
+    """Whether a :func:`row_structure` looks like an orchard's rows (None: too few rows to tell). Not rows
+    only when both measures say so: wide crowns lower one or the other, a forest both."""
+    v, o = structure.get("in_rows"), structure.get("open_alleys")
+    if v is None or o is None:
+        return None
+    return not (v < IN_ROWS_MIN and o < OPEN_ALLEYS_MIN)
+
+
+def layout_note(structure: dict) -> str | None:
+    """The one line for a block whose tree matter does not stand in rows (a :func:`row_structure` dict;
+    segment prints it, count's summary and the report carry it), or None. Shares are rounded down, so
+    that a value just under its threshold never reads as the threshold."""
+    if stands_in_rows(structure) is not False:
+        return None
+    v, o = math.floor(100 * structure["in_rows"]), math.floor(100 * structure["open_alleys"])
+    return (f"the trees do not stand in rows: {v} % of the tree matter lies within a quarter row spacing of a "
+            f"row line and {o} % of the block's width is open alley (an orchard has at least "
+            f"{100 * IN_ROWS_MIN:.0f} % or {100 * OPEN_ALLEYS_MIN:.0f} %); this does not look like an orchard "
+            f"and its per-tree numbers assume one. If it is an orchard, give its trees with --tree-map")  # fmt: skip
 
 
 def _subsample(xy: np.ndarray, w: np.ndarray, limit: int) -> tuple[np.ndarray, np.ndarray]:

@@ -31,9 +31,9 @@ from orchard_yield.labels import APPLE, CANOPY, TRUNK
 from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "5"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
+CODE_VERSION = "6"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
 # delineation, count intervals; 4: noise-aware sizing, merged fruit, shrinkage, kg intervals, size classes;
-# 5: fruit verifier (p_fruit, n_fruits_expected, min_p_fruit)
+# 5: fruit verifier (p_fruit, n_fruits_expected, min_p_fruit); 6: summary in_rows, open_alleys, stands_in_rows, layout_note
 Options = CountOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False
@@ -124,6 +124,19 @@ def _mode_nonzero(values: np.ndarray) -> int:
 
 
 # ============================================================================ counting
+def _layout(rows_df) -> dict[str, Any]:
+    """``in_rows``, ``open_alleys``, ``stands_in_rows`` and ``layout_note`` from segment/rows.parquet (None
+    before segment code version 6, with fewer than 3 rows, or with --tree-map)."""
+    from orchard_yield.orchard.rows import layout_note, stands_in_rows
+
+    def block_value(col: str) -> float | None:
+        v = float(rows_df[col].iloc[0]) if col in rows_df and len(rows_df) else float("nan")
+        return round(v, 4) if np.isfinite(v) else None
+
+    st = {"in_rows": block_value("in_rows"), "open_alleys": block_value("open_alleys")}
+    return {**st, "stands_in_rows": stands_in_rows(st), "layout_note": layout_note(st)}
+
+
 @dataclass
 class SegmentTables:
     """The segment stage's delineation and instance tables that count reads."""
@@ -459,6 +472,7 @@ def _summary(per_tree, fruits, pts: _Points, opts: CountOptions, cal, rows_df) -
         "fruits_uncertain_tree": int(fk[fruits["tree_p"] < opts.uncertain_p].sum()),
         "tree_sources": {str(k): int(v) for k, v in per_tree["tree_source"].value_counts().sort_index().items()},
         "tree_spacing_m": _num(float(rows_df["block_tree_spacing_m"].iloc[0])) if len(rows_df) else None,
+        **_layout(rows_df),
         "orphans": int(fk[fruits["tree_id"] == 0].sum()),
         "yield_kg": _num(per_tree["yield_kg"].sum()),
         "orphan_kg": _num(fruits.loc[fruits["tree_id"] == 0, "mass_g"].sum() / 1000.0),
@@ -570,6 +584,10 @@ def run_count(
             from orchard_yield.runtime.progress import warn
 
             warn(f"count: the cloud is NOT metric ({scale.get('note') or 'unscaled'}): diameters and kg are wrong")
+        if summary["layout_note"]:
+            from orchard_yield.runtime.progress import warn
+
+            warn(f"count: {summary['layout_note']}")
         with run.timed("write"):
             if opts.per_tree:
                 gis.write_parquet(per_tree, d / "per_tree.parquet", crs)

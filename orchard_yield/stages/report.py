@@ -36,7 +36,7 @@ from orchard_yield.errors import InputError
 from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "report"
-CODE_VERSION = "1"
+CODE_VERSION = "2"  # 2: a note for blocks whose trees do not stand in rows (count summary layout_note)
 Options = ReportOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False
@@ -432,6 +432,9 @@ def _html_yield_table(es: list[Entry], plots: dict[str, str]) -> list[str]:
             note = e.data["summary"].get("metric_note") or "the scale is not known"
             parts.append(f'<p class="note"><b>{html.escape(e.block)}, {e.date}: not metric</b> — '
                          f"{html.escape(note)}; diameters and kilograms are wrong (reconstruct --scale-from).</p>")  # fmt: skip
+        if e.data["summary"].get("layout_note"):  # the trees do not stand in rows (a forest, a garden)
+            parts.append(f'<p class="note"><b>{html.escape(e.block)}, {e.date}: trees not in rows</b> — '
+                         f'{html.escape(e.data["summary"]["layout_note"])}.</p>')  # fmt: skip
     return parts
 
 

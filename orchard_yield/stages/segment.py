@@ -40,8 +40,9 @@ if TYPE_CHECKING:
     from orchard_yield.stages.tile import TileOptions
 
 STAGE = "segment"
-CODE_VERSION = "5"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
-# 4: fruit instances from sphere votes (postprocess.refine_fruit_instances); 5: a comb spacing must beat chance
+CODE_VERSION = "6"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
+# 4: fruit instances from sphere votes (postprocess.refine_fruit_instances); 5: a comb spacing must beat chance;
+# 6: rows.parquet in_rows, open_alleys (does the block stand in rows); the two arms of a V-trellis row are one row
 Options = SegmentOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False
@@ -426,6 +427,13 @@ def run_segment(
         elapsed = time.perf_counter() - t_start
         pts_s = n_points / elapsed if elapsed > 0 else float("inf")
         run.extra.update(delineation=_delineation_summary(trees.delineation))
+        from orchard_yield.orchard.rows import layout_note
+
+        note = layout_note(run.extra["delineation"])
+        if note and not opts.tree_map:
+            from orchard_yield.runtime.progress import warn
+
+            warn(f"segment: {note}")
         if model_info:  # clouds without colour only: which model and why
             run.extra.update(model_choice=model_info)
         run.extra.update(device=choice.device, workers=opts.workers, points_per_s=round(pts_s, 1),
@@ -569,6 +577,9 @@ def write_delineation(d: Path, semantic, instance, tree_out, xyz, n: int, opts: 
     trees_df.insert(4, "z", ct.base_z)
     rows_df["block_tree_spacing_m"] = ct.delineation.tree_spacing
     rows_df["max_across_m"] = ct.delineation.max_across
+    for k in ("in_rows", "open_alleys"):  # block-wide: how much the tree matter stands in rows (orchard/rows.py)
+        v = ct.delineation.extra.get(k)
+        rows_df[k] = np.nan if v is None else float(v)
     for name, df in (("trees.parquet", trees_df), ("rows.parquet", rows_df)):
         with atomic_path(d / name) as tmp:
             df.to_parquet(tmp, index=False)
@@ -576,6 +587,8 @@ def write_delineation(d: Path, semantic, instance, tree_out, xyz, n: int, opts: 
 
 
 def _delineation_summary(d) -> dict[str, Any]:
+    from orchard_yield.orchard.rows import stands_in_rows
+
     def r(v):
         return None if v is None or not math.isfinite(v) else round(float(v), 4)
 
@@ -583,7 +596,9 @@ def _delineation_summary(d) -> dict[str, Any]:
             "tree_spacing_from": d.extra.get("tree_spacing_from"), "row_spacing_m": r(d.rows.row_spacing),
             "row_spacing_given": d.rows.row_spacing_given,
             "row_direction": [r(v) for v in d.rows.direction],
-            "sources": {k: int((d.source == k).sum()) for k in sorted(set(d.source.tolist()))}}  # fmt: skip
+            "sources": {k: int((d.source == k).sum()) for k in sorted(set(d.source.tolist()))},
+            "in_rows": r(d.extra.get("in_rows")), "open_alleys": r(d.extra.get("open_alleys")),
+            "stands_in_rows": stands_in_rows({k: r(d.extra.get(k)) for k in ("in_rows", "open_alleys")})}  # fmt: skip
 
 
 def _reserve(path: Path) -> None:
