@@ -4,7 +4,6 @@ default generator's bytes unchanged."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 
 import numpy as np
@@ -82,19 +81,28 @@ def test_random_same_seed_same_bytes(tmp_path):
     assert c.read_bytes() != a.read_bytes()
 
 
-# the default (non-random) generator's bytes for seed 7, val, 3000 points, before issue 16's changes
-DEFAULT_SHA256 = {
-    "TLS": "fa3aac7199884cceb8b0aa390e090cab4c5a97663388c0b855b606ea4853485d",
-    "UAV": "83bd182df24c95f7fa6037155af5ecfb17f421504ce4cc0f945d766851687ea8",
-    "UGV": "346670c49ba639faeeda93dc94c5ebadc84a7b44b90fdeb96e8280e85c07ed27",
-    "SFM": "19795e11a95672506e9d20498e802e021ddc8622940a9702497389a543bcaeac",
+# The default (non-random) generator's tile for seed 7, val, 3000 points, as issue 16 found it: points per
+# class (unknown, ground, canopy, apple, trunk, pole), instances, xyz mean and spread (m), mean colour.
+# Not the bytes: Open3D's ray casting and NumPy's floating point differ in the last bits between library
+# versions (the bytes recorded on 2026-12-16 no longer come out on 2026-12-18's packages, same code), and
+# a test that fails on a library update says nothing about the generator. A change of the scenes moves
+# these by far more than the tolerances.
+DEFAULT_TILE = {
+    "TLS": ([0, 1514, 1386, 63, 22, 15], 63, [1.9737, 0.1107, 0.892], [1.2191, 0.6332, 0.944], [58.01, 80.2, 34.28]),
+    "UGV": ([0, 609, 2079, 137, 109, 66], 69, [2.0863, 0.1094, 0.8672], [1.2051, 0.4439, 0.4732], [44.41, 75.89, 28.85]),
 }
 
 
 @pytest.mark.parametrize("sensor", ["TLS", "UGV"])
 def test_default_generation_unchanged(tmp_path, sensor):
     p = generate(tmp_path, sensor, tiles=1, seed=7, split="val", n_points=3000)[0]
-    assert hashlib.sha256(p.read_bytes()).hexdigest() == DEFAULT_SHA256[sensor]
+    c = read_tile(p)
+    per_class, instances, mean, spread, rgb = DEFAULT_TILE[sensor]
+    assert len(c.xyz) == 3000
+    assert np.abs(np.bincount(c.fields["semantic"].astype(int), minlength=6) - per_class).max() <= 15
+    assert abs(len(np.unique(c.fields["instance"])) - instances) <= 1
+    assert np.allclose(c.xyz.mean(axis=0), mean, atol=0.01) and np.allclose(c.xyz.std(axis=0), spread, atol=0.01)
+    assert np.allclose(c.colors.astype(float).mean(axis=0), rgb, atol=1.0)
     assert not p.with_suffix(".params.json").exists()
 
 
