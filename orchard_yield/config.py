@@ -100,8 +100,8 @@ class ReconstructOptions(Options):
     min_images: int = Field(3, ge=2)
     min_registered_fraction: float = Field(0.5, ge=0, le=1)
     seed: int = 0
-    threads: int | None = Field(None, description="CPU threads; None: all cores. Only 1 gives byte-identical "
-                                "clouds run to run (pycolmap's parallel steps are not deterministic)")
+    threads: int | None = Field(None, description="CPU threads; None: all cores. 1 gives the closest clouds run "
+                                "to run (pycolmap's parallel steps are not deterministic; docs/benchmarks.md)")
     step_timeout_s: float | None = None
 
     @field_validator("camera_model")

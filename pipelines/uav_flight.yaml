@@ -10,7 +10,7 @@ stages:
     mapper: incremental
     max_image_size: 1600
     dense: true
-    threads: 1             # the same photos give the same cloud, byte for byte; null (all cores) is faster
+    threads: 1             # reruns as alike as pycolmap allows (docs/benchmarks.md); null (all cores) is faster
                            # but pycolmap's parallel extraction/matching/mapping differ run to run
   tile:
     tile_size: 16.0         # metres, the core of a tile

@@ -121,13 +121,25 @@ def test_exif_gps_and_sidecar(tmp_path, uav):
     assert ps.left_out == []  # the sidecar is not reported as a non-image
 
 
-def test_one_thread_gives_the_same_cloud_bytes(uav, tmp_path):
-    """threads: 1 (pipelines/uav_flight.yaml, the demo): the same photos give the same cloud, byte for byte."""
+def test_one_thread_gives_the_same_sparse_model(uav, tmp_path):
+    """threads: 1 (pipelines/uav_flight.yaml, the demo): the same photos register the same images with the
+    same number of tracks, camera centres within 1e-3 of the scene and the dense cloud within 1 %. Not the
+    bytes: on the packages of 2026-12-18 two runs sometimes differ (camera centres by up to 2.5e-4 of the
+    scene, 14 points of ~45,000), which a byte test turned into a flaky failure (docs/reliability.md,
+    "Gaps")."""
+    import pycolmap
+
     root, ws, opts = uav
     run_reconstruct(root / "images" / "uav", tmp_path / "ws", opts)
-    for name in ("cloud.ply", "report.json"):
-        a, b = (ws / "reconstruct" / name).read_bytes(), (tmp_path / "ws" / "reconstruct" / name).read_bytes()
-        assert a == b or name == "report.json" and json.loads(a)["sparse"] == json.loads(b)["sparse"], name
+    ma, mb = (pycolmap.Reconstruction(str(w / "reconstruct" / "sparse")) for w in (ws, tmp_path / "ws"))
+    ca, cb = ({m.images[i].name: m.images[i].projection_center() for i in m.reg_image_ids()} for m in (ma, mb))
+    assert sorted(ca) == sorted(cb) and ma.num_points3D() == mb.num_points3D()
+    extent = float(np.ptp(np.array(list(ca.values())), axis=0).max())
+    assert max(float(np.abs(ca[n] - cb[n]).max()) for n in ca) <= 1e-3 * extent
+    ra, rb = (json.loads((w / "reconstruct" / "report.json").read_text()) for w in (ws, tmp_path / "ws"))
+    assert ra["sparse"]["registered_images"] == rb["sparse"]["registered_images"]
+    assert ra["georef"]["scale"] == pytest.approx(rb["georef"]["scale"], rel=1e-3)
+    assert abs(ra["cloud_points"] - rb["cloud_points"]) <= 0.01 * ra["cloud_points"]
 
 
 def test_resume_reuses_features_camera_and_rehashes(uav, tmp_path):

@@ -19,15 +19,9 @@ def _centres(rec) -> dict[str, np.ndarray]:
 
 
 def _sim(rec, scale: float, R: np.ndarray, t: np.ndarray) -> None:
-    """Apply a similarity, rounded to 12 significant digits first: LAPACK and BLAS (ground plane, SVD) may
-    differ in the last bit between runs, and the dense step's thresholds would carry that into a
-    different cloud; rounded, the same photos give the same bytes."""
     import pycolmap
 
-    def r12(v):
-        return np.asarray([float(f"{x:.12g}") for x in np.ravel(v)]).reshape(np.shape(v))
-
-    rec.transform(pycolmap.Sim3d(float(r12(scale)), pycolmap.Rotation3d(r12(R)), r12(t)))
+    rec.transform(pycolmap.Sim3d(float(scale), pycolmap.Rotation3d(np.asarray(R, float)), np.asarray(t, float)))
 
 
 def up_hint(rec, sensor: str, nadir: set[str] | None = None) -> np.ndarray:
