@@ -28,6 +28,7 @@ IN_ROWS_MIN, OPEN_ALLEYS_MIN = 0.66, 0.2
 ALLEY_BIN = 0.2  # m
 SPLIT_ROW_GAP = 2.5  # m: row lines closer than this may be the two arms of one V-trellis row (merge_split_rows)
 SPLIT_ROW_TRUNKS = 3  # trunk candidates between two lines, at least, to join them
+DEGREE_LENGTH = 15.0  # m of row per polynomial degree of a row's curve (a straight line below 15 m)
 
 
 @dataclass(frozen=True)
@@ -147,7 +148,7 @@ def _through_trunks(a: RowLine, b: RowLine, q: float, lo: float, hi: float) -> n
     g = b.offset_at(np.clip(s, lo, hi)) - a.offset_at(np.clip(s, lo, hi))
     on_a = (s >= a.s_min) & (s <= a.s_max)
     y = np.where(on_a, a.offset_at(s) + q * g, b.offset_at(s) - (1 - q) * g)
-    degree = int(min(3, (s1 - s0) // 15.0))
+    degree = _degree(s1 - s0)
     return np.polynomial.Polynomial.fit(s, y, degree).convert().coef if degree else np.array([float(np.mean(y))])
 
 
@@ -207,6 +208,11 @@ def layout_note(structure: dict) -> str | None:
             f"row line and {o} % of the block's width is open alley (an orchard has at least "
             f"{100 * IN_ROWS_MIN:.0f} % or {100 * OPEN_ALLEYS_MIN:.0f} %); this does not look like an orchard "
             f"and its per-tree numbers assume one. If it is an orchard, give its trees with --tree-map")  # fmt: skip
+
+
+def _degree(length: float, max_degree: int = 3) -> int:
+    """The polynomial degree of a row's curve over ``length`` m of row."""
+    return int(min(max_degree, length // DEGREE_LENGTH))
 
 
 def _subsample(xy: np.ndarray, w: np.ndarray, limit: int) -> tuple[np.ndarray, np.ndarray]:
@@ -316,7 +322,7 @@ def find_rows(
                 new.append(coefs[r])
                 continue
             length = float(np.ptp(s[m]))
-            degree = int(min(max_degree, length // 15.0))  # a straight line below 15 m of row
+            degree = _degree(length, max_degree)
             new.append(_fit_offset(s[m], off[m], ws[m], degree))
         coefs = new
     k, near = nearest_curve(coefs)

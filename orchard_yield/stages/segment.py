@@ -429,8 +429,8 @@ def run_segment(
         run.extra.update(delineation=_delineation_summary(trees.delineation))
         from orchard_yield.orchard.rows import layout_note
 
-        note = layout_note(run.extra["delineation"])
-        if note and not opts.tree_map:
+        note = layout_note(run.extra["delineation"])  # None with --tree-map: no rows were searched
+        if note:
             from orchard_yield.runtime.progress import warn
 
             warn(f"segment: {note}")
