@@ -241,6 +241,82 @@ def test_comb_spacing_does_not_read_chance_as_a_short_spacing():
     assert comb_spacing(np.array([1.0, 2.0, 1.0])) is None  # three gaps cannot beat chance at 1 %
 
 
+def test_a_trunk_fragment_between_two_trees_costs_one_gap_not_two():
+    """A piece of a leaning leader labelled trunk half-way between two trees breaks two gaps (0.72 and
+    0.53 for 1.25). Counted as two misses the true comb fell under 80 % and the search took half the
+    spacing (0.55: 15 trees for 7, shifted2 TLS 0000); as one miss (a run of gaps that sums to a
+    whole multiple) the spacing is right. A comb at twice the spacing cannot pass that way (its half
+    gaps pair up at one miss each), and chance is still not read as a spacing."""
+    from orchard_yield.orchard.delineation import TRUNK_RUN, comb_spacing
+
+    g = np.array([1.15, 1.16, 1.08, 0.72, 0.53, 1.08, 1.06])
+    assert comb_spacing(g) == pytest.approx(0.55, abs=0.02)  # gaps one by one (crown tops still do so)
+    assert comb_spacing(g, max_run=TRUNK_RUN) == pytest.approx(1.12, abs=0.03)
+    assert comb_spacing(np.full(8, 1.0), max_run=TRUNK_RUN) == pytest.approx(1.0)  # not 2.0
+    assert comb_spacing([np.full(3, 1.0), np.full(3, 1.0)], max_run=TRUNK_RUN) == pytest.approx(1.0)  # per row
+    rng = np.random.default_rng(11)
+    right = {1: 0, TRUNK_RUN: 0}
+    for _ in range(200):  # rows of 10 trees, 0.6-3 m, with 2 fragments anywhere between them
+        sp = rng.uniform(0.6, 3.0)
+        pos = np.sort(np.r_[np.arange(10) * sp + rng.normal(0, 0.03 * sp, 10), rng.uniform(0.2 * sp, 8.8 * sp, 2)])
+        gaps = np.diff(pos)
+        for run in right:
+            s = comb_spacing(gaps[gaps >= 0.3], max_run=run)
+            right[run] += s is not None and abs(s / sp - 1) < 0.1
+    assert right[TRUNK_RUN] >= 190 and right[1] <= 150, right  # 199 and 108 today
+    short = sum(1 for _ in range(200) if (s := comb_spacing(rng.uniform(1.0, 3.0, 6), max_run=TRUNK_RUN))
+                is not None and s < 0.9)  # fmt: skip
+    assert short <= 10, short
+
+
+def labeled_row(seed=0, trees=7, sp=1.2, leaders=(), ground=True):
+    """Per-point semantic, instance and xyz of one row seen from the side: ground, a trunk per tree
+    (0-0.8 m), canopy (1-2.5 m), and at the tree indices in ``leaders`` a leader piece labelled trunk
+    half-way to the next tree, starting 1.5 m up (as the network finds leaning leaders)."""
+    from orchard_yield.labels import CANOPY, GROUND, TRUNK
+
+    rng = np.random.default_rng(seed)
+    sem, inst, xyz = [], [], []
+    iid = 1
+    if ground:
+        g = np.c_[rng.uniform(-1, trees * sp + 1, 6000), rng.uniform(-1.5, 1.5, 6000), rng.normal(0, 0.01, 6000)]
+        xyz.append(g), sem.append(np.full(len(g), GROUND)), inst.append(np.zeros(len(g), int))
+    for i in range(trees):
+        x = i * sp
+        t = np.c_[x + rng.normal(0, 0.03, 150), rng.normal(0, 0.03, 150), rng.uniform(0.0, 0.8, 150)]
+        xyz.append(t), sem.append(np.full(150, TRUNK)), inst.append(np.full(150, iid))
+        iid += 1
+        c = np.c_[x + rng.normal(0, 0.35, 1500), rng.normal(0, 0.3, 1500), rng.uniform(1.0, 2.5, 1500)]
+        xyz.append(c), sem.append(np.full(1500, CANOPY)), inst.append(np.zeros(1500, int))
+        if i in leaders:  # heavier than the trunks: a long, well seen piece
+            f = np.c_[x + sp / 2 + rng.normal(0, 0.03, 200), rng.normal(0, 0.03, 200), rng.uniform(1.5, 2.4, 200)]
+            xyz.append(f), sem.append(np.full(200, TRUNK)), inst.append(np.full(200, iid))
+            iid += 1
+    return (np.concatenate(sem).astype(np.int32), np.concatenate(inst).astype(np.int32),
+            np.concatenate(xyz) + [500.0, 200.0, 30.0])  # fmt: skip
+
+
+def test_trunk_pieces_that_start_high_above_the_ground_are_no_trees():
+    """Leader pieces labelled trunk that start 1.5 m above the ground, half-way between trees, are not
+    tree positions (they made a comb at half the spacing pass: twice the trees); trunks standing on the
+    ground are. Without ground points every piece counts as before."""
+    from orchard_yield.orchard import delineation as D
+
+    sem, inst, xyz = labeled_row(leaders=(0, 2, 4))
+    d = D.delineate_cloud(sem, inst, xyz, len(xyz)).delineation
+    assert d.n == 7 and d.tree_spacing == pytest.approx(1.2, rel=0.05)
+    x_true = 500.0 + 1.2 * np.arange(7)
+    assert np.abs(np.sort(d.xy[:, 0] + d.frame[0]) - x_true).max() < 0.2
+    keep = D.TRUNK_BASE_MAX
+    try:  # the same cloud, every piece taken as a trunk (before segment CODE_VERSION 7)
+        D.TRUNK_BASE_MAX = np.inf
+        assert D.delineate_cloud(sem, inst, xyz, len(xyz)).delineation.n > 7
+    finally:
+        D.TRUNK_BASE_MAX = keep
+    sem, inst, xyz = labeled_row(leaders=(), ground=False)
+    assert D.delineate_cloud(sem, inst, xyz, len(xyz)).delineation.n == 7
+
+
 def test_tree_map_with_and_without_ids(tmp_path):
     tr, tw, can, fr, ft, true = layout(seed=4, rows=2, trees=5)
     off = np.array([361000.0, 5620000.0])
