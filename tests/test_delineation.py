@@ -241,34 +241,6 @@ def test_comb_spacing_does_not_read_chance_as_a_short_spacing():
     assert comb_spacing(np.array([1.0, 2.0, 1.0])) is None  # three gaps cannot beat chance at 1 %
 
 
-def test_a_trunk_fragment_between_two_trees_costs_one_gap_not_two():
-    """A piece of a leaning leader labelled trunk half-way between two trees breaks two gaps (0.72 and
-    0.53 for 1.25). Counted as two misses the true comb fell under 80 % and the search took half the
-    spacing (0.55: 15 trees for 7, shifted2 TLS 0000); as one miss (a run of gaps that sums to a
-    whole multiple) the spacing is right. A comb at twice the spacing cannot pass that way (its half
-    gaps pair up at one miss each), and chance is still not read as a spacing."""
-    from orchard_yield.orchard.delineation import TRUNK_RUN, comb_spacing
-
-    g = np.array([1.15, 1.16, 1.08, 0.72, 0.53, 1.08, 1.06])
-    assert comb_spacing(g) == pytest.approx(0.55, abs=0.02)  # gaps one by one (crown tops still do so)
-    assert comb_spacing(g, max_run=TRUNK_RUN) == pytest.approx(1.12, abs=0.03)
-    assert comb_spacing(np.full(8, 1.0), max_run=TRUNK_RUN) == pytest.approx(1.0)  # not 2.0
-    assert comb_spacing([np.full(3, 1.0), np.full(3, 1.0)], max_run=TRUNK_RUN) == pytest.approx(1.0)  # per row
-    rng = np.random.default_rng(11)
-    right = {1: 0, TRUNK_RUN: 0}
-    for _ in range(200):  # rows of 10 trees, 0.6-3 m, with 2 fragments anywhere between them
-        sp = rng.uniform(0.6, 3.0)
-        pos = np.sort(np.r_[np.arange(10) * sp + rng.normal(0, 0.03 * sp, 10), rng.uniform(0.2 * sp, 8.8 * sp, 2)])
-        gaps = np.diff(pos)
-        for run in right:
-            s = comb_spacing(gaps[gaps >= 0.3], max_run=run)
-            right[run] += s is not None and abs(s / sp - 1) < 0.1
-    assert right[TRUNK_RUN] >= 190 and right[1] <= 150, right  # 199 and 108 today
-    short = sum(1 for _ in range(200) if (s := comb_spacing(rng.uniform(1.0, 3.0, 6), max_run=TRUNK_RUN))
-                is not None and s < 0.9)  # fmt: skip
-    assert short <= 10, short
-
-
 def labeled_row(seed=0, trees=7, sp=1.2, leaders=(), ground=True):
     """Per-point semantic, instance and xyz of one row seen from the side: ground, a trunk per tree
     (0-0.8 m), canopy (1-2.5 m), and at the tree indices in ``leaders`` a leader piece labelled trunk
@@ -303,18 +275,21 @@ def test_trunk_pieces_that_start_high_above_the_ground_are_no_trees():
     from orchard_yield.orchard import delineation as D
 
     sem, inst, xyz = labeled_row(leaders=(0, 2, 4))
-    d = D.delineate_cloud(sem, inst, xyz, len(xyz)).delineation
+    ct = D.delineate_cloud(sem, inst, xyz, len(xyz))
+    d = ct.delineation
     assert d.n == 7 and d.tree_spacing == pytest.approx(1.2, rel=0.05)
     x_true = 500.0 + 1.2 * np.arange(7)
     assert np.abs(np.sort(d.xy[:, 0] + d.frame[0]) - x_true).max() < 0.2
+    # the base height comes from the trunk on the ground, not from the heavier leader piece of the tree
+    assert np.abs(ct.base_z - 30.0).max() < 0.1  # the leader pieces start at 31.5
     keep = D.TRUNK_BASE_MAX
     try:  # the same cloud, every piece taken as a trunk (before segment CODE_VERSION 7)
         D.TRUNK_BASE_MAX = np.inf
         assert D.delineate_cloud(sem, inst, xyz, len(xyz)).delineation.n > 7
     finally:
         D.TRUNK_BASE_MAX = keep
-    sem, inst, xyz = labeled_row(leaders=(), ground=False)
-    assert D.delineate_cloud(sem, inst, xyz, len(xyz)).delineation.n == 7
+    sem, inst, xyz = labeled_row(leaders=(0, 2, 4), ground=False)  # no ground: nothing to measure from
+    assert D.delineate_cloud(sem, inst, xyz, len(xyz)).delineation.n > 7
 
 
 def test_tree_map_with_and_without_ids(tmp_path):

@@ -4,7 +4,9 @@ The network's learnt tree embedding alone merges neighbouring trees and splits b
 CPU-trained model reaches PQ_T 14–49). An orchard is regular, and growers rely on it:
 
 1. **Rows** (:mod:`orchard_yield.orchard.rows`) from all tree matter (canopy, fruit, trunk positions).
-2. **Tree positions** along each row from the trunk instances, checked against the in-row spacing
+2. **Tree positions** along each row from the trunk instances that stand on the ground (a trunk-labelled
+   piece whose base is more than ``TRUNK_BASE_MAX`` above the ground points around it is a leader or
+   branch piece, no tree: :func:`delineate_cloud`), checked against the in-row spacing
    (block-wide unless ``tree_spacing`` is given: a comb search over the trunk gaps and the crown tops'
    gaps, the largest spacing of which they are whole multiples, reconciled between the two —
    :func:`comb_spacing`, :func:`_reconcile_spacing`): trunk fragments closer than 0.6 spacing are one
@@ -162,44 +164,16 @@ def spacing_from_gaps(gaps: np.ndarray) -> float | None:
 COMB_ALPHA = 0.01  # a comb spacing must explain more gaps than chance would, at this level
 
 
-def _gap_misses(g: np.ndarray, cand: np.ndarray, tol: np.ndarray, max_run: int) -> tuple[np.ndarray, np.ndarray]:
-    """Misses of one row's gap sequence ``g`` against every comb spacing ``cand`` (tolerances ``tol``):
-    the least cost of covering the gaps, where a gap that is a whole multiple costs 0, one that is not
-    costs 1, and a run of r neighbouring gaps whose sum is a whole multiple costs r − 1 (r − 1 trunk
-    fragments between two trees: a fragment half-way costs one miss, not the two gaps it breaks).
-    A comb at twice the spacing cannot pass this way: pairs of its half gaps cost 1 each, a fit of 0.5.
-    Returns the misses per candidate and, per candidate, the explained (sum, multiple) pairs."""
-    m, nc = len(g), len(cand)
-    best = np.zeros((m + 1, nc))
-    how = np.zeros((m + 1, nc), np.int64)  # 0: gap i-1 missed, r >= 1: a run of r gaps ends at i-1
-    for i in range(1, m + 1):
-        best[i], how[i] = best[i - 1] + 1.0, 0
-        for r in range(1, min(max_run, i) + 1):
-            tot = g[i - r : i].sum()
-            k = np.maximum(1, np.round(tot / cand))
-            ok = np.abs(tot - k * cand) <= tol
-            c = np.where(ok, best[i - r] + (r - 1), np.inf)
-            better = c < best[i]
-            best[i], how[i] = np.where(better, c, best[i]), np.where(better, r, how[i])
-    return best[m], how
-
-
-TRUNK_RUN = 3  # trunk gaps: at most two fragments between two trees
-COMB_ALPHA = 0.01  # a comb spacing must explain more gaps than chance would, at this level
-
-
-def comb_spacing(gaps: np.ndarray | list[np.ndarray], min_fit: float = 0.8, max_run: int = 1) -> float | None:
-    """The largest in-row spacing S (0.4–4 m) of which at least ``min_fit`` of the gaps are whole
-    multiples (within 0.15 S, at least 10 cm): trunks seen only at every k-th tree give gaps of
-    k·S, crown tops give gaps of S, and a larger S would not explain the short ones. ``gaps``: one
-    array of neighbouring gaps per row (or one array: one row). A trunk fragment between two trees
-    breaks two gaps whose sum is a multiple: it counts as one miss (:func:`_gap_misses`). None when no S
+def comb_spacing(gaps: np.ndarray, weights: np.ndarray | None = None, min_fit: float = 0.8) -> float | None:
+    """The largest in-row spacing S (0.4–4 m) of which at least ``min_fit`` of the (weighted) gaps are
+    whole multiples (within 0.15 S, at least 10 cm): trunks seen only at every k-th tree give gaps of
+    k·S, crown tops give gaps of S, and a larger S would not explain the short ones. None when no S
     explains enough of them (a plain search: 361 candidates × the gaps).
 
     Any S explains some gaps by chance: a random gap lies within the tolerance of a multiple of S with
     probability 2·tol/S (0.3, and up to 0.5 at 0.4 m where the 10 cm floor applies), and a short S
     explains almost anything. So the largest S that fits is taken only when its hits are unlikely by
-    chance: the binomial tail of its explained-gap count at that rate must be below ``COMB_ALPHA``
+    chance: the binomial tail of its (unweighted) hit count at that rate must be below ``COMB_ALPHA``
     (at 0.3: at least 4 gaps, all explained; at 0.5: 7). Otherwise None: the search does not slide down
     to a shorter S, which would explain one gap more and pass (half or a third of the true spacing).
     Without this, a few irregular gaps of wide-spaced trees (trunk fragments, several tops per crown)
@@ -207,43 +181,27 @@ def comb_spacing(gaps: np.ndarray | list[np.ndarray], min_fit: float = 0.8, max_
     (docs/trees.md, "Spacing on orchards the model has not seen")."""
     from scipy.special import bdtrc  # binomial upper tail; scipy.special is loaded already (scipy.signal)
 
-    seqs = [np.asarray(gaps, float)] if isinstance(gaps, np.ndarray) else [np.asarray(x, float) for x in gaps]
-    # a gap outside 0.3-12 m is no tree gap: it ends the row's sequence (no run spans it)
-    parts = [q for x in seqs for q in np.split(x, np.flatnonzero((x < 0.3) | (x > 12.0))) if len(q)]
-    parts = [q[(q >= 0.3) & (q <= 12.0)] for q in parts]
-    parts = [q for q in parts if len(q)]
-    n = sum(len(q) for q in parts)
-    if n < 2:
+    g = np.asarray(gaps, float)
+    w = np.ones(len(g)) if weights is None else np.asarray(weights, float)
+    ok = (g >= 0.3) & (g <= 12.0)
+    g, w = g[ok], w[ok]
+    if len(g) < 2:
         return None
     cand = np.round(np.arange(4.0, 0.399, -0.01), 2)
-    tol = np.maximum(0.15 * cand, 0.1)
-    miss = np.zeros(len(cand))
-    runs = []
-    for q in parts:
-        m, how = _gap_misses(q, cand, tol, max_run)
-        miss += m
-        runs.append((q, how))
-    fit = 1.0 - miss / n
-    good = np.flatnonzero(fit >= min_fit - 1e-9)
+    k = np.maximum(1, np.round(g[None] / cand[:, None]))
+    tol = np.maximum(0.15 * cand[:, None], 0.1)
+    hit = np.abs(g[None] - k * cand[:, None]) <= tol
+    fit = (hit * w[None]).sum(1) / w.sum()
+    good = np.flatnonzero(fit >= min_fit)
     if len(good) == 0:
         return None
     i = good[0]
-    chance = min(1.0, 2.0 * float(tol[i]) / float(cand[i]))
-    if bdtrc(int(round(n - miss[i])) - 1, n, chance) > COMB_ALPHA:  # P(at least this many hits by chance)
+    chance = min(1.0, 2.0 * float(tol[i, 0]) / float(cand[i]))
+    if bdtrc(int(hit[i].sum()) - 1, len(g), chance) > COMB_ALPHA:  # P(at least this many hits by chance)
         return None
-    # refine: the mean of the explained gaps (and runs of gaps) divided by their multiples
-    est = []
-    for q, how in runs:
-        j = len(q)
-        while j > 0:
-            r = int(how[j, i])
-            if r == 0:
-                j -= 1
-                continue
-            tot = float(q[j - r : j].sum())
-            est.append(tot / max(1.0, round(tot / cand[i])))
-            j -= r
-    return float(np.mean(est))
+    # refine: the mean of the explained gaps divided by their multiples
+    m = hit[i]
+    return float(np.average(g[m] / k[i][m], weights=w[m]))
 
 
 def spacing_from_profile(prof: np.ndarray, bin_m: float = DENSITY_BIN) -> float | None:
@@ -530,7 +488,7 @@ def _reconcile_spacing(gaps, per_row, vs, veg_top, model) -> tuple[float | None,
     the trunks are few (fewer than 0.6 strong trunks per crown top: nadir views hide trunks, so their
     gaps are multiples of the spacing), else the trunks."""
     tg = np.concatenate(gaps) if gaps else np.zeros(0)
-    s_comb = comb_spacing(gaps, max_run=TRUNK_RUN) if len(tg) else None
+    s_comb = comb_spacing(tg) if len(tg) else None
     # too few gaps for a comb to beat chance (3 trees: 2 gaps): their median, taken as whole multiples;
     # a single gap may span several trees, the canopy's periodicity decides then
     s_trunk = s_comb or (spacing_from_gaps(tg) if len(tg) >= 2 else None)
@@ -542,12 +500,12 @@ def _reconcile_spacing(gaps, per_row, vs, veg_top, model) -> tuple[float | None,
             n_tops += len(t)
             top_g.append(np.diff(t))
     cg = np.concatenate(top_g) if top_g else np.zeros(0)
-    s_top = comb_spacing(top_g) if len(cg) else None
+    s_top = comb_spacing(cg) if len(cg) else None
     n_trunks = sum(len(g) + 1 for g in gaps)
     if s_top is not None and (s_trunk is None or n_trunks < 0.6 * n_tops):
         return s_top, "crown tops"
     if s_top is None and s_comb is None and len(cg):  # neither is regular alone: what explains most of both
-        s_both = comb_spacing([*gaps, *top_g], min_fit=0.6)
+        s_both = comb_spacing(np.r_[tg, cg], min_fit=0.6)
         if s_both is not None:
             return s_both, "trunk gaps and crown tops"
     if s_top is not None and s_trunk is not None:
@@ -734,7 +692,8 @@ def _instance_groups(inst: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
 
 def _tree_matter(semantic, instance, xyz, n: int, chunk: int):
     """(frame, rows of fruit and trunk instance points, canopy voxel tops per chunk, ground cells per
-    chunk: (cell XY indices, z sum, count) of the ground points per GROUND_CELL), read in chunks."""
+    chunk: (cell keys, z sum, point count) of the ground points per GROUND_CELL; a key packs the cell's
+    (i, j) into one int64), read in chunks."""
     from orchard_yield.labels import APPLE, CANOPY, GROUND, TRUNK
 
     sel_idx, vox, ground = [], [], []
@@ -762,9 +721,11 @@ def _tree_matter(semantic, instance, xyz, n: int, chunk: int):
     return frame, (np.concatenate(sel_idx) if sel_idx else np.zeros(0, np.int64)), vox, ground
 
 
-def _ground_height(ground: list, xy: np.ndarray) -> np.ndarray:
-    """Ground z under each local ``xy``: the median of the mean ground z of the 4 nearest ground cells
-    (a trunk's own cell often has no ground points under its crown). NaN without ground."""
+def _ground_height(ground: list, xy: np.ndarray, reach: float = 2.0) -> np.ndarray:
+    """Ground z under each local ``xy``: the median of the mean ground z of the (up to) 4 nearest ground
+    cells within ``reach`` metres (a trunk's own cell often has no ground points under its crown). NaN
+    where no ground cell is that near (no ground class, the edge of a scan)."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
     if not ground or not len(xy):
         return np.full(len(xy), np.nan)
     from scipy.spatial import cKDTree
@@ -775,8 +736,12 @@ def _ground_height(ground: list, xy: np.ndarray) -> np.ndarray:
     cnt = np.bincount(inv, weights=np.concatenate([g[2] for g in ground]), minlength=len(u))
     ij = np.stack([u // _CELL_SPAN, u % _CELL_SPAN], axis=1) - _CELL_BIAS
     k = min(4, len(u))
-    _, nn = cKDTree((ij + 0.5) * GROUND_CELL).query(np.asarray(xy, float).reshape(-1, 2), k=k)
-    return np.median((zs / cnt)[np.asarray(nn).reshape(len(xy), k)], axis=1)
+    _, nn = cKDTree((ij + 0.5) * GROUND_CELL).query(xy, k=k, distance_upper_bound=reach)
+    z = np.r_[zs / cnt, np.nan][np.asarray(nn).reshape(len(xy), k)]  # index len(u): none within reach
+    out = np.full(len(xy), np.nan)
+    found = np.isfinite(z).any(axis=1)
+    out[found] = np.nanmedian(z[found], axis=1)
+    return out
 
 
 def _vegetation(vox: list, apple_xy: np.ndarray):
@@ -855,11 +820,13 @@ def delineate_cloud(
     if len(trunk_xy):
         tid, _, _, _ = d.assign(trunk_xy)
         pos = {int(t): i for i, t in enumerate(d.tree_id)}
-        for k, t in enumerate(tid):  # the heaviest trunk of a tree gives its base height
+        best = np.full((d.n, 2), -np.inf)  # per tree: (on the ground, points) of the piece giving base_z
+        for k, t in enumerate(tid):  # the heaviest piece on the ground gives the base (else the heaviest)
             if t > 0:
                 i = pos[int(t)]
-                if np.isnan(base_z[i]) or trunk_n[k] > d.trunk_points[i]:
-                    base_z[i] = trunk_z[k]
+                key = (float(rooted[k]), float(trunk_n[k]))
+                if key > tuple(best[i]):
+                    best[i], base_z[i] = key, trunk_z[k]
         counts = np.bincount([pos[int(t)] for t in tid if t > 0], weights=[trunk_n[k] for k, t in enumerate(tid)
                              if t > 0], minlength=d.n) if (tid > 0).any() else np.zeros(d.n)  # fmt: skip
         d.trunk_points = counts.astype(np.int64)

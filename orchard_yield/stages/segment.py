@@ -43,8 +43,8 @@ STAGE = "segment"
 CODE_VERSION = "7"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
 # 4: fruit instances from sphere votes (postprocess.refine_fruit_instances); 5: a comb spacing must beat chance;
 # 6: rows.parquet in_rows, open_alleys (does the block stand in rows); the two arms of a V-trellis row are one row;
-# 7: a trunk fragment between two trees costs the spacing comb one gap, not two; trunk pieces starting > 1 m
-# above the ground are no tree positions
+# 7: trunk pieces whose base is > 1 m above the ground (leader pieces) are no tree positions; a tree's base
+# height comes from its heaviest piece on the ground
 Options = SegmentOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False
