@@ -346,6 +346,10 @@ def test_count_cli_end_to_end(tmp_path, scene):
         "count", "-w", ws, "--per-tree", "--density", "0.85", "--dry-run", env={"ORCHARD_YIELD_QUIET": "0"}
     )
     assert r.returncode == 0 and "would skip" in r.stderr
+    r = run_cli(
+        "count", "-w", ws, "--per-tree", "--density", "0.9", "--dry-run", env={"ORCHARD_YIELD_QUIET": "0"}
+    )  # the reason names the option that changed, and no other (size_classes is a tuple, a list on file)
+    assert r.returncode == 0 and "density 0.85 → 0.9" in r.stderr and "size_classes" not in r.stderr, r.stderr
 
 
 # ============================================================================ synthetic benchmark

@@ -297,6 +297,7 @@ def stage_key(stage: str, code_version: str, input_hashes: dict[str, Any], optio
 
 
 def _diff_options(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    new = json.loads(json.dumps(new, default=_json_default))  # as the manifest holds it: a tuple is a list there
     diffs = []
     for k in sorted(set(old) | set(new)):
         if old.get(k) != new.get(k):
