@@ -1,6 +1,6 @@
 """Trees from finished segment workspaces, delineated again with today's code (no network run).
 
-    python benchmarks/bench_redelineate.py stages W/stages --data ROOT [--split test] [--markdown]
+    python benchmarks/bench_redelineate.py stages W/stages --data ROOT [--split test]
     python benchmarks/bench_redelineate.py blocks K
 
 ``stages``: the workspaces of ``orchard-yield evaluate --through-stages --out W`` (``W/stages/<SENSOR>/<tile>``),
@@ -10,7 +10,8 @@ tile's ``params.json`` ``tree_spacing``. ``blocks``: the folder kept by ``benchm
 trunk points of each true tree, the true spacing their median nearest-neighbour distance.
 
 Each cloud's ``segment/labeled.ply`` (the network's labels, stitched) goes through ``delineate_cloud`` as the
-segment stage calls it. A found tree matches a true trunk within half the true spacing, one to one (Hungarian).
+segment stage calls it. A found tree matches a true trunk within half the true spacing, one to one
+(``training.metrics.match_by_distance``, as ``evaluate`` scores trees).
 Reported per cloud: the true and the found spacing (and where it came from), trees found / true / matched, rows;
 then the totals and the clouds whose spacing is more than 15 % off. A delineation change is measured in
 seconds this way (docs/trees.md); the per-tree fruit numbers need the stages (``evaluate --through-stages``)."""
@@ -24,8 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table  # noqa: E402
@@ -34,6 +33,7 @@ from orchard_yield.io import read_cloud
 from orchard_yield.io.ply import read_ply
 from orchard_yield.labels import TRUNK
 from orchard_yield.orchard.delineation import delineate_cloud
+from orchard_yield.training.metrics import match_by_distance, tree_spacing
 
 
 def found_trees(ws: Path):
@@ -41,14 +41,6 @@ def found_trees(ws: Path):
     c = read_ply(ws / "segment" / "labeled.ply")
     d = delineate_cloud(c.fields["semantic"], c.fields["instance"], c.xyz, len(c.xyz)).delineation
     return d.xy + d.frame + c.offset[:2], d
-
-
-def matched(true_xy: np.ndarray, found_xy: np.ndarray, radius: float) -> int:
-    if not len(true_xy) or not len(found_xy):
-        return 0
-    dist = np.linalg.norm(true_xy[:, None] - found_xy[None], axis=2)
-    ti, pi = linear_sum_assignment(dist)
-    return int((dist[ti, pi] <= radius).sum())
 
 
 def stage_clouds(stages: Path, data: Path, split: str):
@@ -71,8 +63,7 @@ def block_clouds(keep: Path):
             q = xyz[(tree == t) & (sem == TRUNK)]
             bases.append(q[q[:, 2] <= q[:, 2].min() + 0.1, :2].mean(axis=0))
         tx = np.array(bases).reshape(-1, 2)
-        sp = float(np.median(cKDTree(tx).query(tx, k=2)[0][:, 1])) if len(tx) > 1 else float("nan")
-        yield f"{sensor} {seed}", "block", ws, tx, sp
+        yield f"{sensor} {seed}", "block", ws, tx, tree_spacing(tx)
 
 
 def main() -> None:
@@ -88,14 +79,14 @@ def main() -> None:
     rows, tot, off = [], np.zeros(3, np.int64), 0
     for name, what, ws, true_xy, sp in clouds:
         xy, d = found_trees(ws)
-        tp = matched(true_xy, xy, sp / 2)
+        tp = len(match_by_distance(xy, true_xy, sp / 2)[0])  # as evaluate scores trees
         bad = abs(d.tree_spacing / sp - 1) > 0.15
         off += bad
         tot += [d.n, len(true_xy), tp]
         rows.append([name, what, f"{sp:.2f}", f"{d.tree_spacing:.2f}{' (off)' if bad else ''}",
                      d.extra["tree_spacing_from"], f"{d.n} / {len(true_xy)} / {tp}", len(d.rows.rows)])  # fmt: skip
-    print(table(["cloud", "form", "true spacing", "found spacing", "from", "trees found / true / matched",
-                         "rows"], rows))  # fmt: skip
+    print(table(["cloud", "form", "true spacing", "found spacing", "from", "trees found / true / matched", "rows"],
+                rows))  # fmt: skip
     p, r = tot[2] / max(1, tot[0]), tot[2] / max(1, tot[1])
     print(f"\n{len(rows)} clouds, {off} with the spacing > 15 % off; trees found {tot[0]} / true {tot[1]}, "
           f"matched {tot[2]}: precision {p:.0%}, recall {r:.0%}")  # fmt: skip
