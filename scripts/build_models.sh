@@ -3,7 +3,7 @@
 # tuning and evaluation (issue 16). Resumable: finished data sets and trained runs are skipped,
 # an interrupted training continues from its last.pt.
 #
-#   scripts/build_models.sh [data|shipped|random|colourless|verifier|eval|all]   (default: all)
+#   scripts/build_models.sh [data|shipped|random|wide|colourless|verifier|eval|all]   (default: all)
 #
 # Environment:
 #   ROOT   data root (default data/synth-build); RUNS  run folder (default runs/build)
@@ -20,7 +20,8 @@
 #   $ROOT/nocolor     the TLS and UGV tiles of $ROOT/random/test again, without colour
 #                     (same seeds, same scenes): the colourless test
 # Models: $RUNS/shipped (the 0.1.0 default.pt recipe), $RUNS/random150 (issue 16 colour model,
-# configs/train/random_cpu.yaml), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
+# configs/train/random_cpu.yaml), $RUNS/wide (issue 16 colour model on both train sets with wider
+# augmentations, configs/train/wide_cpu.yaml), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
 # geometry + intensity; skipped on an older checkout without `model.input_features`),
 # $RUNS/verifier/fruit_verifier.json (the count stage's fruit verifier, orchard_yield/models/fruit_verifier.json:
 # a logistic regression on default.pt's apple instances of $ROOT/verifier; docs/model-card.md "Fruit verifier").
@@ -95,6 +96,19 @@ data_verifier() {  # the fruit verifier's data: default scenes (the 0.1.0 synth)
   done
 }
 
+data_wide() {  # $ROOT/wide: links to the shipped and randomised train tiles, random/val (no copies)
+  local w=$ROOT/wide s f
+  for s in $SENSORS; do
+    mkdir -p "$w/train/$s" "$w/val/$s"
+    for f in "$ROOT/shipped/train/$s"/*.ply "$ROOT/random/train/$s"/*.ply; do
+      [[ -e $f ]] && ln -sfn "$f" "$w/train/$s/$(basename "$f")"
+    done
+    for f in "$ROOT/random/val/$s"/*.ply; do
+      [[ -e $f ]] && ln -sfn "$f" "$w/val/$s/$(basename "$f")"
+    done
+  done
+}
+
 trained() { [[ -f $1/best.pt && -f $1/.done ]]; }
 
 train_run() {  # train_run DATA CONFIG OUT
@@ -118,6 +132,12 @@ model_shipped() {  # stage 1, stage 2 (init: runs/default/best.pt, relative), tu
 model_random() {
   train_run "$ROOT/random" configs/train/random_cpu.yaml "$RUNS/random150"
   [[ -f $RUNS/random150/tuned.pt ]] || $OY tune --data "$ROOT/random" --model "$RUNS/random150/best.pt" --out "$RUNS/random150/tuned.pt" --bn-tiles 40
+}
+
+model_wide() {  # configs/train/wide_cpu.yaml, tuned with its test-time normalisation (tile-encoder)
+  train_run "$ROOT/wide" configs/train/wide_cpu.yaml "$RUNS/wide"
+  [[ -f $RUNS/wide/tuned.pt ]] || $OY tune --data "$ROOT/wide" --model "$RUNS/wide/best.pt" --out "$RUNS/wide/tuned.pt" \
+    --bn-tiles 40 --batchnorm tile-encoder
 }
 
 SKIPPED=0
@@ -155,7 +175,7 @@ model_verifier() {  # tile -> segment with the shipped default.pt on every tile 
 }
 
 evaluate_all() {  # in-distribution, shifted and colourless test sets, per model present
-  for m in "$RUNS/shipped/default.pt" "$RUNS/random150/tuned.pt" "$RUNS/colourless_ft/tuned.pt"; do
+  for m in "$RUNS/shipped/default.pt" "$RUNS/random150/tuned.pt" "$RUNS/wide/tuned.pt" "$RUNS/colourless_ft/tuned.pt"; do
     [[ -f $m ]] || continue
     local name
     name=$(basename "$(dirname "$m")")
@@ -171,10 +191,11 @@ case $WHAT in
   data) data_shipped; data_random; data_verifier ;;
   shipped) data_shipped; model_shipped ;;
   random) data_random; model_random ;;
+  wide) data_shipped; data_random; data_wide; model_wide ;;
   colourless) data_random; model_colourless ;;
   verifier) data_verifier; model_verifier ;;
   eval) evaluate_all ;;
-  all) data_shipped; data_random; data_verifier; model_shipped; model_random; model_colourless; model_verifier; evaluate_all ;;
-  *) echo "usage: $0 [data|shipped|random|colourless|verifier|eval|all]" >&2; exit 2 ;;
+  all) data_shipped; data_random; data_verifier; data_wide; model_shipped; model_random; model_wide; model_colourless; model_verifier; evaluate_all ;;
+  *) echo "usage: $0 [data|shipped|random|wide|colourless|verifier|eval|all]" >&2; exit 2 ;;
 esac
 if [[ $SKIPPED == 1 ]]; then exit 3; fi

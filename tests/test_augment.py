@@ -109,3 +109,28 @@ def test_elastic_grid_is_capped():
 def test_bad_config_key_is_rejected():
     with pytest.raises(Exception, match="extra"):
         AugmentConfig(rotation=3)
+
+
+def test_wider_orchard_options_come_after_the_reference_steps_and_do_what_they_say():
+    c = _cloud()
+    base = augment_tile(c, np.random.default_rng(3), AugmentConfig(**IDENTITY))
+    # gain only: the same points (drawn after every reference step), each channel scaled within bounds
+    g = augment_tile(c, np.random.default_rng(3), AugmentConfig(**IDENTITY, channel_gain=0.3))
+    assert np.array_equal(g.xyz, base.xyz)
+    keep = base.rgb.astype(float) > 40
+    ratio = np.where(keep, g.rgb / np.maximum(base.rgb.astype(float), 1), np.nan)
+    per_channel = np.nanmedian(ratio, axis=0)
+    assert np.all((per_channel > 0.69) & (per_channel < 1.31)) and np.ptp(per_channel) > 0.01
+    # grey: every channel equal to the luminance
+    grey = augment_tile(c, np.random.default_rng(3), AugmentConfig(**IDENTITY, grayscale_p=1.0))
+    assert np.array_equal(grey.rgb[:, 0], grey.rgb[:, 1]) and np.array_equal(grey.rgb[:, 1], grey.rgb[:, 2])
+    luma = base.rgb.astype(float) @ [0.299, 0.587, 0.114]
+    assert np.abs(grey.rgb[:, 0] - luma).max() <= 0.5 + 1e-9
+    # point noise: small displacements, labels and colours unchanged
+    n = augment_tile(c, np.random.default_rng(3), AugmentConfig(**IDENTITY, point_noise_m=0.02))
+    d = np.linalg.norm(n.xyz - base.xyz, axis=1)
+    assert 0 < np.std(n.xyz - base.xyz) <= 0.02 and d.max() < 0.2
+    assert np.array_equal(n.rgb, base.rgb) and np.array_equal(n.fields["semantic"], base.fields["semantic"])
+    # with every reference step on, the gain changes no point: a reference recipe's draws stay the same
+    assert np.array_equal(augment_tile(c, np.random.default_rng(9)).xyz,
+                          augment_tile(c, np.random.default_rng(9), AugmentConfig(channel_gain=0.3)).xyz)

@@ -91,6 +91,10 @@ def test_shipped_recipes_validate():
         assert cfg.optimizer.lr == 5e-3 and cfg.device == "cpu"
     abl = load_train_config(REPO / "configs/train/ablation.yaml", **{"model.skip_scheme": "B", "epochs": 3})
     assert abl.model.skip_scheme == "B" and abl.epochs == 3
+    for f in sorted((REPO / "configs/train").glob("*.yaml")):  # every recipe parses (unknown keys fail)
+        load_train_config(f)
+    wide = load_train_config(REPO / "configs/train/wide_cpu.yaml")
+    assert wide.model.batchnorm == "tile-encoder" and wide.augment.channel_gain > 0 and wide.init == "default"
 
 
 def test_bad_config_names_the_key(tmp_path):

@@ -10,6 +10,11 @@
 6. LiDAR ``intensity`` (when the tile has it; not in the reference): a per-point log-normal factor
    ``exp(N(0, 0.1))``. A global gain needs none: nn.preprocess divides by the tile's 99th percentile.
    Drawn last, so the points and colours of a tile are the same with or without an intensity field.
+7. wider-orchard options (not in the reference; all off by default, so the recipes that predate them
+   draw exactly the same numbers): a per-channel colour gain U(1 - g, 1 + g) (white balance, tinted
+   light), grey colours with probability ``grayscale_p`` (luminance in every channel), and Gaussian
+   point noise of a per-tile sigma U(0, ``point_noise_m``) (range noise of sparser, noisier sensors).
+   They are drawn after everything above.
 
 Normalisation (z-range scaling) and voxelization follow in :func:`orchard_yield.nn.preprocess.prepare_tile`.
 Every random draw comes from the ``numpy.random.Generator`` passed in, so a seed fixes the result."""
@@ -44,6 +49,9 @@ class AugmentConfig(BaseModel):
         4_000_000, ge=1000, description="noise-grid cap; a coarser granularity is used above it"
     )
     intensity_noise: float = Field(0.1, ge=0, le=1, description="sigma of the per-point log-normal intensity factor")
+    channel_gain: float = Field(0.0, ge=0, le=0.5, description="per-channel colour gain U(1 - g, 1 + g); 0: off")
+    grayscale_p: float = Field(0.0, ge=0, le=1, description="probability of replacing the colours by their luminance")
+    point_noise_m: float = Field(0.0, ge=0, le=0.05, description="Gaussian point noise, sigma U(0, this) per tile")
 
 
 def ground_center(xyz: np.ndarray, semantic: np.ndarray | None) -> np.ndarray:
@@ -144,4 +152,22 @@ def augment_tile(cloud: PointCloud, rng: np.random.Generator, cfg: AugmentConfig
         inten = np.asarray(fields["intensity"])
         factor = np.exp(rng.normal(0.0, cfg.intensity_noise, size=len(inten)))
         fields["intensity"] = (inten * factor).astype(inten.dtype if inten.dtype.kind == "f" else np.float32)
+    xyz, rgb = _widen(xyz, rgb, rng, cfg)
     return PointCloud(xyz, np.zeros(3), rgb, fields)
+
+
+def _widen(
+    xyz: np.ndarray, rgb: np.ndarray | None, rng: np.random.Generator, cfg: AugmentConfig
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Step 7 of the module docstring; draws nothing when its options are all 0."""
+    if cfg.channel_gain > 0:
+        gain = rng.uniform(1.0 - cfg.channel_gain, 1.0 + cfg.channel_gain, size=3)
+        if rgb is not None:
+            rgb = np.clip(np.rint(rgb * gain), 0, 255).astype(np.uint8)
+    if cfg.grayscale_p > 0 and rng.random() < cfg.grayscale_p and rgb is not None:
+        luma = np.rint(rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114]))
+        rgb = np.repeat(np.clip(luma, 0, 255).astype(np.uint8)[:, None], 3, axis=1)
+    if cfg.point_noise_m > 0:
+        sigma = rng.uniform(0.0, cfg.point_noise_m)
+        xyz = xyz + rng.normal(0.0, sigma, size=xyz.shape)
+    return xyz, rgb
