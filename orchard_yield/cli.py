@@ -189,7 +189,7 @@ def evaluate(
         list[str] | None, typer.Option("--sensor", help="Sensor folder(s) to score (repeatable); default all.")
     ] = None,
     model: Annotated[
-        Path | None, typer.Option("--model", help="Model weights (.pt); default the shipped model.")
+        Path | None, typer.Option("--model", help="Model file (.pt) or a shipped model by name (default, wide, colourless); default: default.")
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Folder for evaluation.json and .csv.")] = None,
     max_tiles: Annotated[
@@ -226,7 +226,7 @@ def tune(
     data: Annotated[Path, typer.Option("--data", help="HOPS-layout root with labelled tiles.")],
     out: Annotated[Path, typer.Option("--out", help="Where to write the tuned model (.pt).")],
     model: Annotated[
-        Path | None, typer.Option("--model", help="Model to tune (.pt); default the shipped model.")
+        Path | None, typer.Option("--model", help="Model to tune (.pt file or a shipped model by name); default: default.")
     ] = None,
     split: Annotated[str, typer.Option(help="Split to tune on (normally val).")] = "val",
     sensor: Annotated[
@@ -265,7 +265,7 @@ def segment(
     cloud: Annotated[
         Path | None, typer.Argument(help="Cloud to tile first (.ply, .las, .laz); default: the workspace's tiles.")
     ] = None,
-    model: Annotated[Path | None, typer.Option(help="Model file (.pt); default: the shipped model.")] = None,
+    model: Annotated[Path | None, typer.Option(help="Model file (.pt) or a shipped model by name (default, wide, colourless); default: default.")] = None,
     colourless_model: Annotated[Path | None, typer.Option(help=_h("SegmentOptions", "colourless_model"))] = None,
     workers: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "workers"))] = None,
     threads: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "threads"))] = None,

@@ -3,7 +3,7 @@
 # tuning and evaluation (issue 16). Resumable: finished data sets and trained runs are skipped,
 # an interrupted training continues from its last.pt.
 #
-#   scripts/build_models.sh [data|shipped|random|wide|colourless|verifier|eval|all]   (default: all)
+#   scripts/build_models.sh [data|shipped|random|wide|mixed|colourless|verifier|eval|all]   (default: all)
 #
 # Environment:
 #   ROOT   data root (default data/synth-build); RUNS  run folder (default runs/build)
@@ -20,8 +20,9 @@
 #   $ROOT/nocolor     the TLS and UGV tiles of $ROOT/random/test again, without colour
 #                     (same seeds, same scenes): the colourless test
 # Models: $RUNS/shipped (the 0.1.0 default.pt recipe), $RUNS/random150 (issue 16 colour model,
-# configs/train/random_cpu.yaml), $RUNS/wide (issue 16 colour model on both train sets with wider
-# augmentations, configs/train/wide_cpu.yaml), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
+# configs/train/random_cpu.yaml), $RUNS/wide/wide.pt (orchard_yield/models/wide.pt: default.pt fine-tuned
+# with wider augmentations, configs/train/wide_cpu.yaml), $RUNS/mixed (an experiment: the same on both
+# train sets, configs/train/wide_mixed_cpu.yaml), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
 # geometry + intensity; skipped on an older checkout without `model.input_features`),
 # $RUNS/verifier/fruit_verifier.json (the count stage's fruit verifier, orchard_yield/models/fruit_verifier.json:
 # a logistic regression on default.pt's apple instances of $ROOT/verifier; docs/model-card.md "Fruit verifier").
@@ -96,8 +97,8 @@ data_verifier() {  # the fruit verifier's data: default scenes (the 0.1.0 synth)
   done
 }
 
-data_wide() {  # $ROOT/wide: links to the shipped and randomised train tiles, random/val (no copies)
-  local w=$ROOT/wide s f
+data_mixed() {  # $ROOT/mixed: links to the shipped and randomised train tiles, random/val (no copies)
+  local w=$ROOT/mixed s f
   for s in $SENSORS; do
     mkdir -p "$w/train/$s" "$w/val/$s"
     for f in "$ROOT/shipped/train/$s"/*.ply "$ROOT/random/train/$s"/*.ply; do
@@ -134,10 +135,13 @@ model_random() {
   [[ -f $RUNS/random150/tuned.pt ]] || $OY tune --data "$ROOT/random" --model "$RUNS/random150/best.pt" --out "$RUNS/random150/tuned.pt" --bn-tiles 40
 }
 
-model_wide() {  # configs/train/wide_cpu.yaml, tuned with its test-time normalisation (tile-encoder)
-  train_run "$ROOT/wide" configs/train/wide_cpu.yaml "$RUNS/wide"
-  [[ -f $RUNS/wide/tuned.pt ]] || $OY tune --data "$ROOT/wide" --model "$RUNS/wide/best.pt" --out "$RUNS/wide/tuned.pt" \
-    --bn-tiles 40 --batchnorm tile-encoder
+model_wide() {  # models/wide.pt: configs/train/wide_cpu.yaml, then default.pt's tuned settings carried over
+  train_run "$ROOT/shipped" configs/train/wide_cpu.yaml "$RUNS/wide"
+  [[ -f $RUNS/wide/wide.pt ]] || $PY scripts/carry_settings.py "$RUNS/wide/last.pt" orchard_yield/models/default.pt "$RUNS/wide/wide.pt"
+}
+
+model_mixed() {  # the experiment of configs/train/wide_mixed_cpu.yaml (not shipped)
+  train_run "$ROOT/mixed" configs/train/wide_mixed_cpu.yaml "$RUNS/mixed"
 }
 
 SKIPPED=0
@@ -175,7 +179,7 @@ model_verifier() {  # tile -> segment with the shipped default.pt on every tile 
 }
 
 evaluate_all() {  # in-distribution, shifted and colourless test sets, per model present
-  for m in "$RUNS/shipped/default.pt" "$RUNS/random150/tuned.pt" "$RUNS/wide/tuned.pt" "$RUNS/colourless_ft/tuned.pt"; do
+  for m in "$RUNS/shipped/default.pt" "$RUNS/random150/tuned.pt" "$RUNS/wide/wide.pt" "$RUNS/colourless_ft/tuned.pt"; do
     [[ -f $m ]] || continue
     local name
     name=$(basename "$(dirname "$m")")
@@ -191,11 +195,12 @@ case $WHAT in
   data) data_shipped; data_random; data_verifier ;;
   shipped) data_shipped; model_shipped ;;
   random) data_random; model_random ;;
-  wide) data_shipped; data_random; data_wide; model_wide ;;
+  wide) data_shipped; model_wide ;;
+  mixed) data_shipped; data_random; data_mixed; model_mixed ;;
   colourless) data_random; model_colourless ;;
   verifier) data_verifier; model_verifier ;;
   eval) evaluate_all ;;
-  all) data_shipped; data_random; data_verifier; data_wide; model_shipped; model_random; model_wide; model_colourless; model_verifier; evaluate_all ;;
-  *) echo "usage: $0 [data|shipped|random|wide|colourless|verifier|eval|all]" >&2; exit 2 ;;
+  all) data_shipped; data_random; data_verifier; model_shipped; model_random; model_wide; model_colourless; model_verifier; evaluate_all ;;
+  *) echo "usage: $0 [data|shipped|random|wide|mixed|colourless|verifier|eval|all]" >&2; exit 2 ;;
 esac
 if [[ $SKIPPED == 1 ]]; then exit 3; fi

@@ -60,3 +60,35 @@ def test_segments_a_synthetic_tile_well_above_chance(shipped):
     assert accuracy >= MIN_ACCURACY, accuracy
     assert accuracy >= majority + MIN_MARGIN_OVER_MAJORITY, (accuracy, majority)
     assert pred["tree"].shape == gt.shape and pred["instance"].shape == gt.shape
+
+
+def test_wide_model_ships_resolves_by_name_and_segments_well(tmp_path, monkeypatch):
+    """models/wide.pt (docs/model-card.md, "The wide model"): `--model wide` finds it, it has the default's
+    architecture and tile statistics in the encoder, and it segments the same tile as well."""
+    from orchard_yield.errors import InputError
+    from orchard_yield.nn.resolve import MODELS, model_path, shipped_model_names
+    from orchard_yield.synth import generate_tile
+
+    monkeypatch.chdir(tmp_path)  # no file called "wide" here: the name means the shipped model
+    path = model_path("wide")
+    assert path == MODELS / "wide.pt" and {"default", "wide"} <= set(shipped_model_names())
+    assert path.stat().st_size <= MAX_BYTES
+    model, cfg, meta = load_model(path)
+    for key, value in DOCUMENTED.items():
+        assert getattr(cfg, key) == value, key
+    assert cfg.batchnorm == "tile-encoder" and count_parameters(model) == PARAMS
+    _, dcfg, _ = load_model(default_model_path())
+    assert cfg.postprocess == dcfg.postprocess  # the default's tuned clustering settings, carried over
+    (tmp_path / "wide").write_text("not a model")  # a file of that name wins over the shipped model
+    assert model_path("wide").resolve() == tmp_path / "wide"
+    with pytest.raises(InputError, match="wide"):  # the hint lists the shipped names
+        model_path("no-such-model")
+
+    torch.set_num_threads(1)
+    cloud, _ = generate_tile(seed=7, sensor="TLS", n_points=20_000, split="test")
+    pred = predict_tile(model, cfg, cloud.xyz, cloud.colors)
+    gt = cloud.fields["semantic"]
+    keep = gt != VOID
+    accuracy = float(np.mean(pred["semantic"][keep] == gt[keep]))
+    majority = float(np.bincount(gt[keep]).max() / keep.sum())
+    assert accuracy >= MIN_ACCURACY and accuracy >= majority + MIN_MARGIN_OVER_MAJORITY, (accuracy, majority)

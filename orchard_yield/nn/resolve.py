@@ -35,16 +35,26 @@ def choose_model(model: str | None, colourless: str | None, has_rgb: bool) -> tu
     return model_path(None), None
 
 
+def shipped_model_names() -> list[str]:
+    """Names ``--model`` accepts for the model files shipped in ``orchard_yield/models`` (``default``,
+    ``colourless``, ``wide``, ...)."""
+    return sorted(p.stem for p in MODELS.glob("*.pt"))
+
+
 def model_path(given: str | os.PathLike | None = None) -> Path:
-    """``given`` (``--model``), else the shipped model; one clear line when it is not a file."""
+    """``given`` (``--model``: a file, or the name of a shipped model when no such file exists), else the
+    shipped model; one clear line when it is neither."""
     path = Path(given) if given is not None else default_model_path()
+    if given is not None and not path.exists() and path.name == str(given) and (MODELS / f"{given}.pt").is_file():
+        path = MODELS / f"{given}.pt"
     if path.is_dir():
         raise InputError(f"model {path} is a folder; expected a .pt file")
     if not path.is_file():
         if given is None:
             raise InputError(f"the shipped model {path} is missing", "reinstall, or pass --model PATH to a .pt file")
         raise InputError(f"model file {path} does not exist",
-                         "pass --model PATH or train one with `orchard-yield train`")  # fmt: skip
+                         f"pass --model PATH, a shipped model ({', '.join(shipped_model_names())}), "
+                         "or train one with `orchard-yield train`")  # fmt: skip
     return path
 
 
