@@ -179,8 +179,9 @@ class SegmentOptions(Options):
     """Tiles → one labelled cloud, trees and rows (orchard_yield.stages.segment); ``workers`` and
     ``chunk_points`` do not change the results."""
 
-    model: str | None = Field(None, description="model file (.pt); default: the shipped model, or for a cloud "
-                              "without colour the colourless model (colourless_model)")
+    model: str | None = Field(None, description="model file (.pt) or a shipped model by name (default, wide, "
+                              "colourless); default: the shipped model, or for a cloud without colour the "
+                              "colourless model (colourless_model)")
     colourless_model: str | None = Field(
         None, description="model for clouds without colour when `model` is not given; default: the shipped "
         "orchard_yield/models/colourless.pt when it exists (else the colour model on uniform grey)")

@@ -102,10 +102,10 @@ data_mixed() {  # $ROOT/mixed: links to the shipped and randomised train tiles, 
   for s in $SENSORS; do
     mkdir -p "$w/train/$s" "$w/val/$s"
     for f in "$ROOT/shipped/train/$s"/*.ply "$ROOT/random/train/$s"/*.ply; do
-      [[ -e $f ]] && ln -sfn "$f" "$w/train/$s/$(basename "$f")"
+      if [[ -e $f ]]; then ln -sfn "$f" "$w/train/$s/$(basename "$f")"; fi
     done
     for f in "$ROOT/random/val/$s"/*.ply; do
-      [[ -e $f ]] && ln -sfn "$f" "$w/val/$s/$(basename "$f")"
+      if [[ -e $f ]]; then ln -sfn "$f" "$w/val/$s/$(basename "$f")"; fi
     done
   done
 }
@@ -137,7 +137,7 @@ model_random() {
 
 model_wide() {  # models/wide.pt: configs/train/wide_cpu.yaml, then default.pt's tuned settings carried over
   train_run "$ROOT/shipped" configs/train/wide_cpu.yaml "$RUNS/wide"
-  [[ -f $RUNS/wide/wide.pt ]] || $PY scripts/carry_settings.py "$RUNS/wide/last.pt" orchard_yield/models/default.pt "$RUNS/wide/wide.pt"
+  [[ -f $RUNS/wide/wide.pt ]] || PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH} $PY scripts/carry_settings.py "$RUNS/wide/last.pt" orchard_yield/models/default.pt "$RUNS/wide/wide.pt"
 }
 
 model_mixed() {  # the experiment of configs/train/wide_mixed_cpu.yaml (not shipped)

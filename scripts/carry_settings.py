@@ -16,6 +16,7 @@ import argparse
 import numpy as np
 import torch
 
+from orchard_yield.nn.config import ModelConfig
 from orchard_yield.nn.inference import load_model, save_model
 from orchard_yield.nn.model import HAPT3D
 from orchard_yield.training.train import TrainConfig
@@ -37,7 +38,7 @@ def main() -> None:
     update = {"semantic_bias": bias, "postprocess": settings.postprocess}
     if a.batchnorm:
         update["batchnorm"] = a.batchnorm
-    mc = cfg.model.model_copy(update=update)
+    mc = ModelConfig.model_validate({**cfg.model.model_dump(), **update})  # validated: a bad --batchnorm fails here
     model = HAPT3D(mc)
     model.load_state_dict(ck["model"])
     save_model(a.out, model, mc, extra={"epoch": ck["epoch"], "class_weights": ck["class_weights"],

@@ -79,6 +79,14 @@ def test_wide_model_ships_resolves_by_name_and_segments_well(tmp_path, monkeypat
     assert cfg.batchnorm == "tile-encoder" and count_parameters(model) == PARAMS
     _, dcfg, _ = load_model(default_model_path())
     assert cfg.postprocess == dcfg.postprocess  # the default's tuned clustering settings, carried over
+    import hashlib
+    import json
+
+    prov = json.loads(path.with_suffix(".json").read_text())  # its provenance describes this very file
+    assert prov["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest() and prov["training"]["epoch_used"] == 4
+    (tmp_path / "wide").mkdir()  # a folder is no model file: the name still means the shipped one
+    assert model_path("wide") == MODELS / "wide.pt"
+    (tmp_path / "wide").rmdir()
     (tmp_path / "wide").write_text("not a model")  # a file of that name wins over the shipped model
     assert model_path("wide").resolve() == tmp_path / "wide"
     with pytest.raises(InputError, match="wide"):  # the hint lists the shipped names

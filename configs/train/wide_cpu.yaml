@@ -3,7 +3,7 @@
 # the reference's: down to a quarter of the points, stronger brightness / contrast / saturation, a
 # per-channel gain, 10 % grey tiles, point noise. Low learning rate (5e-4); validated, and applied, with
 # batchnorm tile-encoder. ~2 s per step on 2 cores, 76 tiles (2-3 min per epoch).
-# Measured as a 10-epoch run: epoch 4 was best on the shifted test split (seed 1630) and is what ships,
+# Measured as a 10-epoch run (stopped during epoch 10): epoch 4 was best on the shifted test split (seed 1630) and is what ships,
 # so the recipe stops there (ExponentialLR steps per epoch: epoch 4 of a 4-epoch run is the same model).
 # `init: default` is the shipped default.pt; after `scripts/build_models.sh shipped`, point it at
 # $RUNS/shipped/default.pt to rebuild both from scratch. Then scripts/carry_settings.py gives the model

@@ -6,8 +6,8 @@
 # meant to be applied, with `batchnorm: tile-encoder` (docs/model-card.md, "Test-time normalisation").
 # random_cpu.yaml (randomised tiles only, the reference augmentations) narrowed the model to the
 # training ranges (shifted mIoU 47.6 -> 37.1); this recipe keeps the narrow data beside the wide one and
-# widens the augmentations instead. Whole tiles up to 150 k points; ~3.5 s per step on 2 cores, an epoch
-# of 236 tiles ~8-11 min. Run 2026-12-18 for 2 of 4 epochs: worse on the shifted split each epoch, stopped.
+# widens the augmentations instead. Whole tiles up to 150 k points; 2.1-2.8 s per step on 2 cores, an epoch
+# of 236 tiles 8-11 min (subsampling makes most steps shorter than a whole tile). Run 2026-12-18 for 2 of 4 epochs: worse on the shifted split each epoch, stopped.
 #   orchard-yield train --data $ROOT/mixed --config configs/train/wide_mixed_cpu.yaml --out $RUNS/mixed
 seed: 0
 init: default

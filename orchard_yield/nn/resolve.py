@@ -45,7 +45,7 @@ def model_path(given: str | os.PathLike | None = None) -> Path:
     """``given`` (``--model``: a file, or the name of a shipped model when no such file exists), else the
     shipped model; one clear line when it is neither."""
     path = Path(given) if given is not None else default_model_path()
-    if given is not None and not path.exists() and path.name == str(given) and (MODELS / f"{given}.pt").is_file():
+    if given is not None and not path.is_file() and path.name == str(given) and (MODELS / f"{given}.pt").is_file():
         path = MODELS / f"{given}.pt"
     if path.is_dir():
         raise InputError(f"model {path} is a folder; expected a .pt file")

@@ -9,7 +9,8 @@
    smoothed by box filters and interpolated trilinearly);
 6. LiDAR ``intensity`` (when the tile has it; not in the reference): a per-point log-normal factor
    ``exp(N(0, 0.1))``. A global gain needs none: nn.preprocess divides by the tile's 99th percentile.
-   Drawn last, so the points and colours of a tile are the same with or without an intensity field.
+   Drawn last of the reference steps, so the points and colours of a tile are the same with or without an
+   intensity field (step 7 follows it: with step 7 on, they are not).
 7. wider-orchard options (not in the reference; all off by default, so the recipes that predate them
    draw exactly the same numbers): a per-channel colour gain U(1 - g, 1 + g) (white balance, tinted
    light), grey colours with probability ``grayscale_p`` (luminance in every channel), and Gaussian
