@@ -265,7 +265,7 @@ def segment(
     cloud: Annotated[
         Path | None, typer.Argument(help="Cloud to tile first (.ply, .las, .laz); default: the workspace's tiles.")
     ] = None,
-    model: Annotated[Path | None, typer.Option(help="Model file (.pt) or a shipped model by name (default, wide, colourless); default: default.")] = None,
+    model: Annotated[Path | None, typer.Option(help=_h("SegmentOptions", "model"))] = None,
     colourless_model: Annotated[Path | None, typer.Option(help=_h("SegmentOptions", "colourless_model"))] = None,
     workers: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "workers"))] = None,
     threads: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "threads"))] = None,

@@ -14,12 +14,11 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-import torch
 
 from orchard_yield.nn.config import ModelConfig
 from orchard_yield.nn.inference import load_model, save_model
 from orchard_yield.nn.model import HAPT3D
-from orchard_yield.training.train import TrainConfig
+from orchard_yield.training.train import TrainConfig, load_checkpoint
 
 
 def main() -> None:
@@ -30,11 +29,11 @@ def main() -> None:
     ap.add_argument("--tau", type=float, default=0.75, help="prior-correction strength (default.pt's tuned value)")
     ap.add_argument("--batchnorm", default=None, help="override model.batchnorm (default: the training config's)")
     a = ap.parse_args()
-    ck = torch.load(a.checkpoint, map_location="cpu", weights_only=True)
+    ck = load_checkpoint(a.checkpoint)
     cfg = TrainConfig.model_validate(ck["config"])
     _, settings, _ = load_model(a.settings)
-    w = np.asarray(ck["class_weights"], dtype=float)
-    bias = tuple(float(-a.tau * np.log(x)) if x > 0 else 0.0 for x in w)
+    # as `tune` writes it; train.class_weights are >= 1 (void and absent classes 1)
+    bias = tuple(float(b) for b in -a.tau * np.log(np.asarray(ck["class_weights"], dtype=float)))
     update = {"semantic_bias": bias, "postprocess": settings.postprocess}
     if a.batchnorm:
         update["batchnorm"] = a.batchnorm

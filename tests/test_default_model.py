@@ -44,19 +44,25 @@ def test_loads_with_weights_only_and_is_small(shipped):
     assert not model.training
 
 
-def test_segments_a_synthetic_tile_well_above_chance(shipped):
+def _on_the_test_tile(model, cfg):
+    """(prediction, true semantics, point accuracy, majority-class accuracy) on the fixed-seed TLS tile."""
     from orchard_yield.synth import generate_tile
 
     torch.set_num_threads(1)
     cloud, _ = generate_tile(seed=7, sensor="TLS", n_points=20_000, split="test")
-    model, cfg, _ = load_model(shipped)
     pred = predict_tile(model, cfg, cloud.xyz, cloud.colors)
     gt = cloud.fields["semantic"]
     keep = gt != VOID
+    accuracy = float(np.mean(pred["semantic"][keep] == gt[keep]))
+    majority = float(np.bincount(gt[keep]).max() / keep.sum())
+    return pred, gt, accuracy, majority
+
+
+def test_segments_a_synthetic_tile_well_above_chance(shipped):
+    model, cfg, _ = load_model(shipped)
+    pred, gt, accuracy, majority = _on_the_test_tile(model, cfg)
     sem = pred["semantic"]
     assert sem.shape == gt.shape and sem.min() >= 1 and sem.max() < NUM_CLASSES
-    accuracy = float(np.mean(sem[keep] == gt[keep]))
-    majority = float(np.bincount(gt[keep]).max() / keep.sum())
     assert accuracy >= MIN_ACCURACY, accuracy
     assert accuracy >= majority + MIN_MARGIN_OVER_MAJORITY, (accuracy, majority)
     assert pred["tree"].shape == gt.shape and pred["instance"].shape == gt.shape
@@ -67,7 +73,6 @@ def test_wide_model_ships_resolves_by_name_and_segments_well(tmp_path, monkeypat
     architecture and tile statistics in the encoder, and it segments the same tile as well."""
     from orchard_yield.errors import InputError
     from orchard_yield.nn.resolve import MODELS, model_path, shipped_model_names
-    from orchard_yield.synth import generate_tile
 
     monkeypatch.chdir(tmp_path)  # no file called "wide" here: the name means the shipped model
     path = model_path("wide")
@@ -92,11 +97,5 @@ def test_wide_model_ships_resolves_by_name_and_segments_well(tmp_path, monkeypat
     with pytest.raises(InputError, match="wide"):  # the hint lists the shipped names
         model_path("no-such-model")
 
-    torch.set_num_threads(1)
-    cloud, _ = generate_tile(seed=7, sensor="TLS", n_points=20_000, split="test")
-    pred = predict_tile(model, cfg, cloud.xyz, cloud.colors)
-    gt = cloud.fields["semantic"]
-    keep = gt != VOID
-    accuracy = float(np.mean(pred["semantic"][keep] == gt[keep]))
-    majority = float(np.bincount(gt[keep]).max() / keep.sum())
+    _, _, accuracy, majority = _on_the_test_tile(model, cfg)
     assert accuracy >= MIN_ACCURACY and accuracy >= majority + MIN_MARGIN_OVER_MAJORITY, (accuracy, majority)
