@@ -3,7 +3,7 @@
 # tuning and evaluation (issue 16). Resumable: finished data sets and trained runs are skipped,
 # an interrupted training continues from its last.pt.
 #
-#   scripts/build_models.sh [data|shipped|random|wide|mixed|colourless|verifier|eval|all]   (default: all)
+#   scripts/build_models.sh [data|shipped|random|wide|mixed|fruitless|colourless|verifier|eval|all]   (default: all)
 #
 # Environment:
 #   ROOT   data root (default data/synth-build); RUNS  run folder (default runs/build)
@@ -97,6 +97,29 @@ data_verifier() {  # the fruit verifier's data: default scenes (the 0.1.0 synth)
   done
 }
 
+data_fruitless() {  # randomised orchards without fruit (configs/synth/fruitless.yaml): train, val, test
+  for s in $SENSORS; do
+    gen "$ROOT/fruitless" train "$s" "$(scale 8)" 1700 "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
+    gen "$ROOT/fruitless" val "$s" "$(scale 2)" 1710 "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
+    gen "$ROOT/fruitless" test "$s" "$(scale 4)" 1720 "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
+  done
+}
+
+data_fmix() {  # $ROOT/fmix: links to shipped/train, fruitless/train, the first 6 random/train tiles per sensor;
+  # val: fruitless/val and shipped/val (no copies)
+  local w=$ROOT/fmix s f
+  for s in $SENSORS; do
+    mkdir -p "$w/train/$s" "$w/val/$s"
+    for f in "$ROOT/shipped/train/$s"/*.ply "$ROOT/fruitless/train/$s"/*.ply \
+             $(find "$ROOT/random/train/$s" -name '*.ply' 2>/dev/null | sort | head -n 6); do
+      if [[ -e $f ]]; then ln -sfn "$f" "$w/train/$s/$(basename "$f")"; fi
+    done
+    for f in "$ROOT/fruitless/val/$s"/*.ply "$ROOT/shipped/val/$s"/*.ply; do
+      if [[ -e $f ]]; then ln -sfn "$f" "$w/val/$s/$(basename "$f")"; fi
+    done
+  done
+}
+
 data_mixed() {  # $ROOT/mixed: links to the shipped and randomised train tiles, random/val (no copies)
   local w=$ROOT/mixed s f
   for s in $SENSORS; do
@@ -138,6 +161,12 @@ model_random() {
 model_wide() {  # models/wide.pt: configs/train/wide_cpu.yaml, then default.pt's tuned settings carried over
   train_run "$ROOT/shipped" configs/train/wide_cpu.yaml "$RUNS/wide"
   [[ -f $RUNS/wide/wide.pt ]] || PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH} $PY scripts/carry_settings.py "$RUNS/wide/last.pt" orchard_yield/models/default.pt "$RUNS/wide/wide.pt"
+}
+
+model_fruitless() {  # the experiment of configs/train/wide_fruitless_cpu.yaml, then wide.pt's settings carried over
+  train_run "$ROOT/fmix" configs/train/wide_fruitless_cpu.yaml "$RUNS/fruitless"
+  [[ -f $RUNS/fruitless/fruitless.pt ]] || PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH} $PY scripts/carry_settings.py \
+    "$RUNS/fruitless/last.pt" orchard_yield/models/wide.pt "$RUNS/fruitless/fruitless.pt"
 }
 
 model_mixed() {  # the experiment of configs/train/wide_mixed_cpu.yaml (not shipped)
@@ -192,15 +221,16 @@ evaluate_all() {  # in-distribution, shifted and colourless test sets, per model
 }
 
 case $WHAT in
-  data) data_shipped; data_random; data_verifier ;;
+  data) data_shipped; data_random; data_fruitless; data_verifier ;;
   shipped) data_shipped; model_shipped ;;
   random) data_random; model_random ;;
   wide) data_shipped; model_wide ;;
   mixed) data_shipped; data_random; data_mixed; model_mixed ;;
+  fruitless) data_shipped; data_random; data_fruitless; data_fmix; model_fruitless ;;
   colourless) data_random; model_colourless ;;
   verifier) data_verifier; model_verifier ;;
   eval) evaluate_all ;;
   all) data_shipped; data_random; data_verifier; model_shipped; model_random; model_wide; model_colourless; model_verifier; evaluate_all ;;
-  *) echo "usage: $0 [data|shipped|random|wide|mixed|colourless|verifier|eval|all]" >&2; exit 2 ;;
+  *) echo "usage: $0 [data|shipped|random|wide|mixed|fruitless|colourless|verifier|eval|all]" >&2; exit 2 ;;
 esac
 if [[ $SKIPPED == 1 ]]; then exit 3; fi

@@ -227,6 +227,35 @@ def test_cli_random_and_bad_ranges(tmp_path):
     assert r.exit_code == 2 and "--random" in r.output
 
 
+def test_ranges_file_extends_another(tmp_path):
+    """``extends:`` lays a partial file on a shipped one (or a relative path); the shipped fruitless
+    recipe (configs/synth/fruitless.yaml) is the training ranges without fruit; bad bases are one line."""
+    from pathlib import Path
+
+    from orchard_yield.errors import InputError
+
+    _, train, h_train = load_ranges("train")
+    (tmp_path / "a.yaml").write_text("extends: train\nname: a\nscene:\n  row_spacing: [3.0, 3.5]\n")
+    (tmp_path / "b.yaml").write_text("extends: a.yaml\nfruit:\n  p_fruitless_tree: 0.5\n")
+    _, b, h_b = load_ranges(tmp_path / "b.yaml")
+    assert b["name"] == "a" and b["scene"]["row_spacing"] == [3.0, 3.5] and b["fruit"]["p_fruitless_tree"] == 0.5
+    assert b["scene"]["forms"] == train["scene"]["forms"] and b["fruit"]["varieties"] == train["fruit"]["varieties"]
+    assert h_b != load_ranges(tmp_path / "a.yaml")[2] != h_train
+    fl = Path(__file__).resolve().parents[1] / "configs" / "synth" / "fruitless.yaml"
+    _, f, _ = load_ranges(fl)
+    assert f["fruit"]["p_fruitless_scene"] == 1.0 and f["name"] == "fruitless"
+    assert {k: v for k, v in f.items() if k not in ("name", "fruit")} == {k: v for k, v in train.items()
+                                                                         if k not in ("name", "fruit")}
+    cloud, df, prm = generate_random_tile(3, f, "TLS", N)
+    assert prm["fruitless_scene"] and not np.any(cloud.fields["semantic"] == APPLE) and (df.apples_total == 0).all()
+    for text, what in (("extends: nosuch.yaml\n", "nosuch.yaml"), ("extends: [1]\n", "not a name"),
+                       ("extends: c.yaml\n", "4 files deep"),
+                       ("extends: train\nscene:\n  row_spacing: [5, 1]\n", "scene.row_spacing")):  # fmt: skip
+        (tmp_path / "c.yaml").write_text(text)
+        with pytest.raises(InputError, match=what.replace(".", r"\.")):
+            load_ranges(tmp_path / "c.yaml")
+
+
 @pytest.mark.slow
 def test_build_script_data_part(tmp_path):
     """scripts/build_models.sh data at SIZE=tiny for one sensor: every data set, fixed seeds, the
@@ -245,6 +274,7 @@ def test_build_script_data_part(tmp_path):
     assert "random/train/UGV/synth_r-train_ugv_s1600_0000.ply" in names
     assert "shifted/test/UGV/synth_r-shifted_ugv_s1630_0000.ply" in names
     assert "shipped/train/UGV/synth_rand_ugv_s200_0000.ply" in names
+    assert "fruitless/test/UGV/synth_r-fruitless_ugv_s1720_0000.ply" in names
     a = read_tile(tmp_path / "nocolor/test/UGV/synth_r-train_ugv_s1620_0000.ply")
     b = read_tile(tmp_path / "random/test/UGV/synth_r-train_ugv_s1620_0000.ply")
     assert a.rgb is None and b.rgb is not None and np.array_equal(a.xyz, b.xyz)

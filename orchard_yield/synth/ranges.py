@@ -186,8 +186,12 @@ def _check(r: Ranges) -> None:
         raise ValueError(f"intensity.reflectance: missing {', '.join(sorted(missing))}")
 
 
-def load_ranges(spec: str | os.PathLike | None = None) -> tuple[Ranges, dict, str]:
-    """(validated ranges, their plain dict, sha256 of the file) for a shipped name or a YAML path."""
+def load_ranges(spec: str | os.PathLike | None = None, _depth: int = 0) -> tuple[Ranges, dict, str]:
+    """(validated ranges, their plain dict, sha256 of the file) for a shipped name or a YAML path.
+
+    A file may start from another with ``extends: NAME_OR_PATH`` (a shipped name, or a path relative to
+    the file) and give only what differs: mappings merge key by key, any other value replaces the base's.
+    Its sha256 then covers the base's as well."""
 
     spec = "train" if spec is None else spec
     path = SHIPPED.get(str(spec), Path(spec))
@@ -196,8 +200,27 @@ def load_ranges(spec: str | os.PathLike | None = None) -> tuple[Ranges, dict, st
     from orchard_yield.runtime.yamlfiles import read_yaml
 
     text = path.read_bytes()
-    r = _validated(read_yaml(path, "ranges file", "start from orchard_yield/synth/ranges.yaml"), str(path))
-    return r, r.model_dump(mode="json"), hashlib.sha256(text).hexdigest()
+    raw = read_yaml(path, "ranges file", "start from orchard_yield/synth/ranges.yaml")
+    digest = hashlib.sha256(text)
+    if "extends" in raw:
+        base = raw.pop("extends")
+        if _depth >= 4 or not isinstance(base, str):
+            why = "more than 4 files deep" if _depth >= 4 else "not a name or a path"
+            raise InputError(f"{path}: extends: {base!r} is {why}", "extend a shipped ranges file or a YAML path")
+        base_path = base if base in SHIPPED else str(path.parent / base)
+        _, merged, base_sha = load_ranges(base_path, _depth + 1)
+        raw = _merged(merged, raw)
+        digest.update(base_sha.encode())
+    r = _validated(raw, str(path))
+    return r, r.model_dump(mode="json"), digest.hexdigest()
+
+
+def _merged(base: dict, over: dict) -> dict:
+    """``over`` laid on ``base``: nested mappings merged key by key, other values replaced."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def _validated(raw: dict, where: str) -> Ranges:
