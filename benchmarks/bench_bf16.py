@@ -11,6 +11,7 @@ import torch
 
 from orchard_yield.io.hops import list_tiles, read_tile
 from orchard_yield.nn.inference import load_model, predict_tile
+from orchard_yield.nn.resolve import model_path
 from orchard_yield.training.metrics import PanopticEvaluator
 
 
@@ -22,6 +23,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    a.model = str(model_path(a.model))  # a file, or a shipped model by name (wide, colourless, ...)
     model, cfg, _ = load_model(a.model)
     tiles, per = [], {}
     for s, p in list_tiles(a.root, "test"):

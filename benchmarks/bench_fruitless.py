@@ -21,6 +21,7 @@ import torch
 from orchard_yield.io.hops import list_tiles, read_tile
 from orchard_yield.labels import APPLE
 from orchard_yield.nn.inference import load_model, predict_tile
+from orchard_yield.nn.resolve import model_path
 from orchard_yield.stages.count import load_count
 from orchard_yield.training.evaluate import run_stages_on
 
@@ -35,6 +36,7 @@ def main() -> None:
     ap.add_argument("--fruit-verifier", default=None, help="--through-stages: count with this verifier file")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    a.model = str(model_path(a.model))  # a file, or a shipped model by name (wide, colourless, ...)
     model, cfg, _ = load_model(a.model)
     level = "through the stages (count summary)" if a.through_stages else "network level"
     if a.through_stages and a.fruit_verifier:

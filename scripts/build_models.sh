@@ -97,31 +97,30 @@ data_verifier() {  # the fruit verifier's data: default scenes (the 0.1.0 synth)
   done
 }
 
-data_fruitless() {  # randomised orchards without fruit (configs/synth/fruitless.yaml): train (a seed per sensor, so
-  # 8 orchards per sensor and 32 in all: one seed would give every sensor the same 8), val, test
-  local s k=0
+data_fruitless() {  # randomised orchards without fruit (configs/synth/fruitless.yaml): train, val, test. One seed
+  # per split, so every sensor sees the same orchards (8 / 2 / 4); a seed per sensor (32 train orchards) was no
+  # better (docs/model-card.md, "Fruitless orchards")
+  local s
   for s in $SENSORS; do
-    gen "$ROOT/fruitless" train "$s" "$(scale 8)" $((1700 + k)) "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
+    gen "$ROOT/fruitless" train "$s" "$(scale 8)" 1700 "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
     gen "$ROOT/fruitless" val "$s" "$(scale 2)" 1710 "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
     gen "$ROOT/fruitless" test "$s" "$(scale 4)" 1720 "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
-    k=$((k + 1))
   done
 }
 
-data_fmix() {  # $ROOT/fmix: links to shipped/train, fruitless/train and 6 random/train tiles per sensor (tiles
-  # 0-5 for the first sensor, 6-11 for the second, ...: 24 orchards); val: fruitless/val, shipped/val (no copies)
-  local w=$ROOT/fmix s f k=0
+data_fmix() {  # $ROOT/fmix: links to shipped/train, fruitless/train and the first 6 random/train tiles per sensor;
+  # val: fruitless/val and shipped/val (no copies)
+  local w=$ROOT/fmix s f
   for s in $SENSORS; do
     rm -rf "$w/train/$s" "$w/val/$s"
     mkdir -p "$w/train/$s" "$w/val/$s"
     for f in "$ROOT/shipped/train/$s"/*.ply "$ROOT/fruitless/train/$s"/*.ply \
-             $(find "$ROOT/random/train/$s" -name '*.ply' 2>/dev/null | sort | tail -n +$((6 * k + 1)) | head -n 6); do
+             $(find "$ROOT/random/train/$s" -name '*.ply' 2>/dev/null | sort | head -n 6); do
       if [[ -e $f ]]; then ln -sfn "$f" "$w/train/$s/$(basename "$f")"; fi
     done
     for f in "$ROOT/fruitless/val/$s"/*.ply "$ROOT/shipped/val/$s"/*.ply; do
       if [[ -e $f ]]; then ln -sfn "$f" "$w/val/$s/$(basename "$f")"; fi
     done
-    k=$((k + 1))
   done
 }
 

@@ -275,7 +275,7 @@ def test_build_script_data_part(tmp_path):
     assert "shifted/test/UGV/synth_r-shifted_ugv_s1630_0000.ply" in names
     assert "shipped/train/UGV/synth_rand_ugv_s200_0000.ply" in names
     assert "fruitless/test/UGV/synth_r-fruitless_ugv_s1720_0000.ply" in names
-    assert "fruitless/train/UGV/synth_r-fruitless_ugv_s1700_0000.ply" in names  # the first sensor's seed
+    assert "fruitless/train/UGV/synth_r-fruitless_ugv_s1700_0000.ply" in names
     a = read_tile(tmp_path / "nocolor/test/UGV/synth_r-train_ugv_s1620_0000.ply")
     b = read_tile(tmp_path / "random/test/UGV/synth_r-train_ugv_s1620_0000.ply")
     assert a.rgb is None and b.rgb is not None and np.array_equal(a.xyz, b.xyz)
