@@ -19,10 +19,15 @@
 #   $ROOT/shifted     synth --random --ranges shifted: test only (the held-out ranges)
 #   $ROOT/nocolor     the TLS and UGV tiles of $ROOT/random/test again, without colour
 #                     (same seeds, same scenes): the colourless test
+#   $ROOT/fruitless   synth --random --ranges configs/synth/fruitless.yaml: train / val / test, no fruit anywhere
+#   $ROOT/fmix        links: shipped/train + fruitless/train + the first 6 random/train tiles per sensor;
+#                     val = fruitless/val + shipped/val (the fruitless experiment's data)
 # Models: $RUNS/shipped (the 0.1.0 default.pt recipe), $RUNS/random150 (issue 16 colour model,
 # configs/train/random_cpu.yaml), $RUNS/wide/wide.pt (orchard_yield/models/wide.pt: default.pt fine-tuned
 # with wider augmentations, configs/train/wide_cpu.yaml), $RUNS/mixed (an experiment: the same on both
-# train sets, configs/train/wide_mixed_cpu.yaml), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
+# train sets, configs/train/wide_mixed_cpu.yaml), $RUNS/fruitless/fruitless.pt (an experiment: wide.pt
+# fine-tuned with fruitless orchards, configs/train/wide_fruitless_cpu.yaml, on $ROOT/fmix; the target
+# also makes all of $ROOT/random for its 6 tiles per sensor), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
 # geometry + intensity; skipped on an older checkout without `model.input_features`),
 # $RUNS/verifier/fruit_verifier.json (the count stage's fruit verifier, orchard_yield/models/fruit_verifier.json:
 # a logistic regression on default.pt's apple instances of $ROOT/verifier; docs/model-card.md "Fruit verifier").
@@ -100,22 +105,22 @@ data_verifier() {  # the fruit verifier's data: default scenes (the 0.1.0 synth)
 data_fruitless() {  # randomised orchards without fruit (configs/synth/fruitless.yaml): train, val, test. One seed
   # per split, so every sensor sees the same orchards (8 / 2 / 4); a seed per sensor (32 train orchards) was no
   # better (docs/model-card.md, "Fruitless orchards")
-  local s
+  local s fl=configs/synth/fruitless.yaml
   for s in $SENSORS; do
-    gen "$ROOT/fruitless" train "$s" "$(scale 8)" 1700 "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
-    gen "$ROOT/fruitless" val "$s" "$(scale 2)" 1710 "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
-    gen "$ROOT/fruitless" test "$s" "$(scale 4)" 1720 "$(pts 150000)" --random --ranges configs/synth/fruitless.yaml
+    gen "$ROOT/fruitless" train "$s" "$(scale 8)" 1700 "$(pts 150000)" --random --ranges "$fl"
+    gen "$ROOT/fruitless" val "$s" "$(scale 2)" 1710 "$(pts 150000)" --random --ranges "$fl"
+    gen "$ROOT/fruitless" test "$s" "$(scale 4)" 1720 "$(pts 150000)" --random --ranges "$fl"
   done
 }
 
 data_fmix() {  # $ROOT/fmix: links to shipped/train, fruitless/train and the first 6 random/train tiles per sensor;
-  # val: fruitless/val and shipped/val (no copies)
+  # val: fruitless/val and shipped/val (no copies; made afresh, so a SENSORS subset leaves no other sensor's links)
   local w=$ROOT/fmix s f
+  rm -rf "$w/train" "$w/val"
   for s in $SENSORS; do
-    rm -rf "$w/train/$s" "$w/val/$s"
     mkdir -p "$w/train/$s" "$w/val/$s"
-    for f in "$ROOT/shipped/train/$s"/*.ply "$ROOT/fruitless/train/$s"/*.ply \
-             $(find "$ROOT/random/train/$s" -name '*.ply' 2>/dev/null | sort | head -n 6); do
+    local r=("$ROOT/random/train/$s"/*.ply)  # sorted, zero-padded tile numbers
+    for f in "$ROOT/shipped/train/$s"/*.ply "$ROOT/fruitless/train/$s"/*.ply "${r[@]:0:6}"; do
       if [[ -e $f ]]; then ln -sfn "$f" "$w/train/$s/$(basename "$f")"; fi
     done
     for f in "$ROOT/fruitless/val/$s"/*.ply "$ROOT/shipped/val/$s"/*.ply; do
@@ -234,7 +239,7 @@ case $WHAT in
   colourless) data_random; model_colourless ;;
   verifier) data_verifier; model_verifier ;;
   eval) evaluate_all ;;
-  all) data_shipped; data_random; data_verifier; model_shipped; model_random; model_wide; model_colourless; model_verifier; evaluate_all ;;
+  all) data_shipped; data_random; data_fruitless; data_verifier; model_shipped; model_random; model_wide; model_colourless; model_verifier; evaluate_all ;;
   *) echo "usage: $0 [data|shipped|random|wide|mixed|fruitless|colourless|verifier|eval|all]" >&2; exit 2 ;;
 esac
 if [[ $SKIPPED == 1 ]]; then exit 3; fi

@@ -5,6 +5,7 @@ default generator's bytes unchanged."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -248,12 +249,25 @@ def test_ranges_file_extends_another(tmp_path):
                                                                          if k not in ("name", "fruit")}
     cloud, df, prm = generate_random_tile(3, f, "TLS", N)
     assert prm["fruitless_scene"] and not np.any(cloud.fields["semantic"] == APPLE) and (df.apples_total == 0).all()
-    for text, what in (("extends: nosuch.yaml\n", "nosuch.yaml"), ("extends: [1]\n", "not a name"),
-                       ("extends: c.yaml\n", "4 files deep"),
-                       ("extends: train\nscene:\n  row_spacing: [5, 1]\n", "scene.row_spacing")):  # fmt: skip
+    (tmp_path / "a.yaml").write_text("extends: train\nname: a\nscene:\n  row_spacing: [3.0, 3.6]\n")
+    assert load_ranges(tmp_path / "b.yaml")[2] != h_b  # a change of the base changes the hash
+    (tmp_path / "d.yaml").write_text("extends: c.yaml\n")
+    for text, what in (("extends: nosuch.yaml\n", "'nosuch.yaml' is neither"), ("extends: [1]\n", "not a name"),
+                       ("extends: c.yaml\n", "loop (c.yaml -> c.yaml)"),
+                       ("extends: d.yaml\n", "loop (c.yaml -> d.yaml -> c.yaml)"),
+                       ("extends: train\nscene:\n  row_spacing: [5, 1]\n", "c.yaml: scene.row_spacing")):  # fmt: skip
         (tmp_path / "c.yaml").write_text(text)
-        with pytest.raises(InputError, match=what.replace(".", r"\.")):
+        with pytest.raises(InputError, match=re.escape(what)):
             load_ranges(tmp_path / "c.yaml")
+    from typer.testing import CliRunner
+
+    from orchard_yield.cli import app
+
+    (tmp_path / "c.yaml").write_text("extends: nosuch.yaml\n")
+    r = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), "--random", "--ranges", str(tmp_path / "c.yaml")])
+    lines = r.output.strip().splitlines()
+    assert r.exit_code == 2 and len(lines) == 1 and "nosuch.yaml" in lines[0] and "Traceback" not in r.output
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.slow
@@ -276,6 +290,7 @@ def test_build_script_data_part(tmp_path):
     assert "shipped/train/UGV/synth_rand_ugv_s200_0000.ply" in names
     assert "fruitless/test/UGV/synth_r-fruitless_ugv_s1720_0000.ply" in names
     assert "fruitless/train/UGV/synth_r-fruitless_ugv_s1700_0000.ply" in names
+    assert "fruitless/val/UGV/synth_r-fruitless_ugv_s1710_0000.ply" in names
     a = read_tile(tmp_path / "nocolor/test/UGV/synth_r-train_ugv_s1620_0000.ply")
     b = read_tile(tmp_path / "random/test/UGV/synth_r-train_ugv_s1620_0000.ply")
     assert a.rgb is None and b.rgb is not None and np.array_equal(a.xyz, b.xyz)

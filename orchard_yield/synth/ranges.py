@@ -186,14 +186,18 @@ def _check(r: Ranges) -> None:
         raise ValueError(f"intensity.reflectance: missing {', '.join(sorted(missing))}")
 
 
-def load_ranges(spec: str | os.PathLike | None = None, _depth: int = 0) -> tuple[Ranges, dict, str]:
-    """(validated ranges, their plain dict, sha256 of the file) for a shipped name or a YAML path.
+def load_ranges(spec: str | os.PathLike | None = None) -> tuple[Ranges, dict, str]:
+    """(validated ranges, their plain dict, sha256) for a shipped name or a YAML path.
 
     A file may start from another with ``extends: NAME_OR_PATH`` (a shipped name, or a path relative to
-    the file) and give only what differs: mappings merge key by key, any other value replaces the base's.
-    Its sha256 then covers the base's as well."""
+    the file; the base must be a complete ranges file) and give only what differs: mappings merge key
+    by key, any other value replaces the base's; without ``name:`` it keeps the base's name, hence its
+    seeds and tile names. The sha256 is of the file's bytes, and for an extending file of those
+    followed by its base's sha256 (a change of the base changes it)."""
+    return _load("train" if spec is None else spec, ())
 
-    spec = "train" if spec is None else spec
+
+def _load(spec: str | os.PathLike, chain: tuple[Path, ...]) -> tuple[Ranges, dict, str]:
     path = SHIPPED.get(str(spec), Path(spec))
     if not path.is_file():
         raise InputError(f"ranges file {spec} not found", f"pass a YAML path or one of {', '.join(SHIPPED)}")
@@ -204,11 +208,18 @@ def load_ranges(spec: str | os.PathLike | None = None, _depth: int = 0) -> tuple
     digest = hashlib.sha256(text)
     if "extends" in raw:
         base = raw.pop("extends")
-        if _depth >= 4 or not isinstance(base, str):
-            why = "more than 4 files deep" if _depth >= 4 else "not a name or a path"
-            raise InputError(f"{path}: extends: {base!r} is {why}", "extend a shipped ranges file or a YAML path")
-        base_path = base if base in SHIPPED else str(path.parent / base)
-        _, merged, base_sha = load_ranges(base_path, _depth + 1)
+        if not isinstance(base, str) or not base:
+            raise InputError(f"{path}: extends: {base!r} is not a name or a path",
+                             f"extend one of {', '.join(SHIPPED)} or a YAML path")  # fmt: skip
+        here = (*chain, path.resolve())
+        base_path = SHIPPED.get(base, path.parent / base)
+        if not base_path.is_file():
+            raise InputError(f"{path}: extends: {base!r} is neither a shipped ranges name nor a file",
+                             f"extend one of {', '.join(SHIPPED)} or a YAML path relative to {path.name}")  # fmt: skip
+        if base_path.resolve() in here:
+            loop = " -> ".join(p.name for p in (*here, base_path))
+            raise InputError(f"{path}: extends: {base!r} makes a loop ({loop})", "make the chain end at a complete file")
+        _, merged, base_sha = _load(base_path, here)
         raw = _merged(merged, raw)
         digest.update(base_sha.encode())
     r = _validated(raw, str(path))
