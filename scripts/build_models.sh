@@ -113,32 +113,31 @@ data_fruitless() {  # randomised orchards without fruit (configs/synth/fruitless
   done
 }
 
+link_into() {  # link_into DIR FILE...: a link in DIR (made if needed) to each FILE that exists (unmatched globs skipped)
+  local d=$1 f
+  shift
+  mkdir -p "$d"
+  for f in "$@"; do
+    if [[ -e $f ]]; then ln -sfn "$f" "$d/$(basename "$f")"; fi
+  done
+}
+
 data_fmix() {  # $ROOT/fmix: links to shipped/train, fruitless/train and the first 6 random/train tiles per sensor;
   # val: fruitless/val and shipped/val (no copies; made afresh, so a SENSORS subset leaves no other sensor's links)
-  local w=$ROOT/fmix s f
+  local w=$ROOT/fmix s
   rm -rf "$w/train" "$w/val"
   for s in $SENSORS; do
-    mkdir -p "$w/train/$s" "$w/val/$s"
     local r=("$ROOT/random/train/$s"/*.ply)  # sorted, zero-padded tile numbers
-    for f in "$ROOT/shipped/train/$s"/*.ply "$ROOT/fruitless/train/$s"/*.ply "${r[@]:0:6}"; do
-      if [[ -e $f ]]; then ln -sfn "$f" "$w/train/$s/$(basename "$f")"; fi
-    done
-    for f in "$ROOT/fruitless/val/$s"/*.ply "$ROOT/shipped/val/$s"/*.ply; do
-      if [[ -e $f ]]; then ln -sfn "$f" "$w/val/$s/$(basename "$f")"; fi
-    done
+    link_into "$w/train/$s" "$ROOT/shipped/train/$s"/*.ply "$ROOT/fruitless/train/$s"/*.ply "${r[@]:0:6}"
+    link_into "$w/val/$s" "$ROOT/fruitless/val/$s"/*.ply "$ROOT/shipped/val/$s"/*.ply
   done
 }
 
 data_mixed() {  # $ROOT/mixed: links to the shipped and randomised train tiles, random/val (no copies)
-  local w=$ROOT/mixed s f
+  local w=$ROOT/mixed s
   for s in $SENSORS; do
-    mkdir -p "$w/train/$s" "$w/val/$s"
-    for f in "$ROOT/shipped/train/$s"/*.ply "$ROOT/random/train/$s"/*.ply; do
-      if [[ -e $f ]]; then ln -sfn "$f" "$w/train/$s/$(basename "$f")"; fi
-    done
-    for f in "$ROOT/random/val/$s"/*.ply; do
-      if [[ -e $f ]]; then ln -sfn "$f" "$w/val/$s/$(basename "$f")"; fi
-    done
+    link_into "$w/train/$s" "$ROOT/shipped/train/$s"/*.ply "$ROOT/random/train/$s"/*.ply
+    link_into "$w/val/$s" "$ROOT/random/val/$s"/*.ply
   done
 }
 
@@ -167,15 +166,18 @@ model_random() {
   [[ -f $RUNS/random150/tuned.pt ]] || $OY tune --data "$ROOT/random" --model "$RUNS/random150/best.pt" --out "$RUNS/random150/tuned.pt" --bn-tiles 40
 }
 
+carried() {  # carried RUN SETTINGS OUT: RUN/last.pt as a model file with SETTINGS' tuned settings (once)
+  [[ -f $3 ]] || PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH} $PY scripts/carry_settings.py "$1/last.pt" "$2" "$3"
+}
+
 model_wide() {  # models/wide.pt: configs/train/wide_cpu.yaml, then default.pt's tuned settings carried over
   train_run "$ROOT/shipped" configs/train/wide_cpu.yaml "$RUNS/wide"
-  [[ -f $RUNS/wide/wide.pt ]] || PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH} $PY scripts/carry_settings.py "$RUNS/wide/last.pt" orchard_yield/models/default.pt "$RUNS/wide/wide.pt"
+  carried "$RUNS/wide" orchard_yield/models/default.pt "$RUNS/wide/wide.pt"
 }
 
 model_fruitless() {  # the experiment of configs/train/wide_fruitless_cpu.yaml, then wide.pt's settings carried over
   train_run "$ROOT/fmix" configs/train/wide_fruitless_cpu.yaml "$RUNS/fruitless"
-  [[ -f $RUNS/fruitless/fruitless.pt ]] || PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH} $PY scripts/carry_settings.py \
-    "$RUNS/fruitless/last.pt" orchard_yield/models/wide.pt "$RUNS/fruitless/fruitless.pt"
+  carried "$RUNS/fruitless" orchard_yield/models/wide.pt "$RUNS/fruitless/fruitless.pt"
 }
 
 model_mixed() {  # the experiment of configs/train/wide_mixed_cpu.yaml (not shipped)
