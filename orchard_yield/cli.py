@@ -311,6 +311,7 @@ def count(
     min_fruit_points: Annotated[int | None, typer.Option(help=_h("CountOptions", "min_fruit_points"))] = None,
     min_p_fruit: Annotated[float | None, typer.Option(help=_h("CountOptions", "min_p_fruit"))] = None,
     fruit_verifier: Annotated[Path | None, typer.Option(help=_h("CountOptions", "fruit_verifier"))] = None,
+    tree_prior: Annotated[float | None, typer.Option(help=_h("CountOptions", "tree_prior"))] = None,
     canopy_voxel: Annotated[float | None, typer.Option(help=_h("CountOptions", "canopy_voxel"))] = None,
     border_margin: Annotated[float | None, typer.Option(help=_h("CountOptions", "border_margin"))] = None,
     seed: Annotated[int | None, typer.Option(help=_h("CountOptions", "seed"))] = None,
@@ -326,7 +327,7 @@ def count(
         min_diameter=min_diameter, max_diameter=max_diameter, min_points=min_points, min_fruit_points=min_fruit_points,
         min_p_fruit=min_p_fruit, canopy_voxel=canopy_voxel, border_margin=border_margin,
         seed=seed, calibration=str(calibration) if calibration else None,
-        fruit_verifier=str(fruit_verifier) if fruit_verifier else None,
+        fruit_verifier=str(fruit_verifier) if fruit_verifier else None, tree_prior=tree_prior,
     )  # fmt: skip
     run_cli(run_count, workspace, opts, force=force, dry_run=dry_run)
 

@@ -245,6 +245,11 @@ class CountOptions(Options):
                                        "default: the shipped orchard_yield/models/fruit_verifier.json; a relative "
                                        "path is from the current folder (as model and calibration); hashed as "
                                        "an input, not an option")
+    tree_prior: float | None = Field(None, ge=0, allow_inf_nan=False, description="adapt the verifier's p to "
+                                     "each tree's estimated share of real fruit, with this many pseudo-candidates "
+                                     "pulling a tree's share to its cloud's and the cloud's to the verifier's prior "
+                                     "(0 = off; default: the verifier file's, 0 for the shipped one: on orchards "
+                                     "unlike its training data it drops most real fruit, docs/model-card.md)")
     calibration_radius: float = 1.0  # m, hand-count position → nearest trunk
     seed: int = Field(0, description="random seed (sphere fits, bootstrap)")
     calibration: str | None = Field(None, description="hand counts CSV (tree_id,hand_count or x,y,hand_count); "

@@ -170,3 +170,119 @@ def test_the_verifier_file_is_an_input_of_count(tmp_path):
     with pytest.raises(InputError, match="fruit verifier"):
         run_count(ws, CountOptions(fruit_verifier=str(tmp_path / "none.json")))
     assert json.loads((ws / "count" / "summary.json").read_text())["fruits"] == 0  # outputs untouched
+
+
+def test_tree_prior_adaptation_hand_computed():
+    """EM of each tree's share of real candidates (Saerens et al. 2002): the cloud's share solves its
+    fixed-point equation, a tree of leaf-like candidates drops towards 0, a loaded tree keeps its fruit,
+    candidates on no tree take the cloud's share; strength 0 leaves p as it is."""
+    from scipy.optimize import brentq
+
+    from orchard_yield.orchard.fruit_verify import adapt_to_trees
+
+    prior, s = 0.7, 4.0
+    p = np.r_[np.full(20, 0.95), np.full(10, 0.3), np.full(30, 0.35), np.full(5, 0.5)]
+    tree = np.r_[np.ones(20), np.ones(10), np.full(30, 2), np.zeros(5)].astype(int)
+    q0, c0, _ = adapt_to_trees(p, tree, prior, 0.0)
+    assert np.array_equal(q0, p) and np.isnan(c0)
+    q, cloud, share = adapt_to_trees(p, tree, prior, s)
+    ratio = p / (1 - p) * (1 - prior) / prior
+
+    def post(pi):
+        return pi * ratio / (pi * ratio + 1 - pi)
+
+    want = brentq(lambda pi: pi - (post(pi).sum() + s * prior) / (len(p) + s), 1e-9, 1 - 1e-9)
+    assert cloud == pytest.approx(want, abs=1e-5)
+    for t in (1, 2):
+        m = tree == t  # each tree's share solves its own equation, pulled to the cloud's
+        got = brentq(lambda pi, m=m: pi - (post(pi)[m].sum() + s * cloud) / (m.sum() + s), 1e-9, 1 - 1e-9)
+        assert share[t] == pytest.approx(got, abs=1e-5)
+    assert share[2] < 0.1 < cloud < share[1]  # the leaf-like tree is all but emptied
+    assert np.all(q[tree == 2] < 0.05) and np.all(q[:20] > 0.9)  # the loaded tree keeps its fruit
+    assert share[0] == cloud and np.allclose(q[tree == 0], post(cloud)[tree == 0])
+    # candidates left out of the estimate (too small to count) are adapted but do not move the shares
+    used = np.ones(len(p), bool)
+    used[-5:] = False
+    used[0] = False  # one of tree 1's
+    qu, cloud_u, share_u = adapt_to_trees(p, tree, prior, s, used)
+    want_u = brentq(lambda pi: pi - (post(pi)[used].sum() + s * prior) / (used.sum() + s), 1e-9, 1 - 1e-9)
+    assert cloud_u == pytest.approx(want_u, abs=1e-5)
+    m1 = (tree == 1) & used
+    want_1 = brentq(lambda pi: pi - (post(pi)[m1].sum() + s * cloud_u) / (m1.sum() + s), 1e-9, 1 - 1e-9)
+    assert share_u[1] == pytest.approx(want_1, abs=1e-5) and qu[0] == pytest.approx(post(share_u[1])[0], abs=1e-6)
+    # weak evidence on a large cloud (likelihood ratios all near 1): still the fixed point, where plain
+    # EM iterations crawl
+    rng = np.random.default_rng(0)
+    pw = 1 / (1 + (1 - prior) / prior * np.exp(-rng.normal(-0.001, 0.03, 100_000)))
+    _, cw, _ = adapt_to_trees(pw, np.zeros(len(pw), int), prior, s)
+    rw = pw / (1 - pw) * (1 - prior) / prior
+    fw = brentq(lambda pi: pi - ((pi * rw / (pi * rw + 1 - pi)).sum() + s * prior) / (len(pw) + s), 1e-12, 1 - 1e-12)
+    assert cw == pytest.approx(fw, abs=1e-4)
+    # a p that is not a number stays as it is and moves nothing; no candidates, no work
+    qn, cn, _ = adapt_to_trees(np.r_[p, np.nan], np.r_[tree, 1], prior, s)
+    assert np.isnan(qn[-1]) and np.allclose(qn[:-1], q) and cn == pytest.approx(cloud)
+    qe, ce, se = adapt_to_trees(np.zeros(0), np.zeros(0, int), prior, s)
+    assert len(qe) == 0 and np.isnan(ce) and se == {}
+    # none used: every share is the prior's, and p comes back
+    qa, ca, _ = adapt_to_trees(p, tree, prior, s, np.zeros(len(p), bool))
+    assert ca == pytest.approx(prior) and np.allclose(qa, p)
+    # a share equal to the calibration prior gives p back
+    q1, _, _ = adapt_to_trees(np.array([0.2, 0.9]), np.array([0, 0]), 0.55, 1e9)
+    assert np.allclose(q1, [0.2, 0.9], atol=1e-6)
+
+
+def test_verifier_file_prior_and_tree_prior(tmp_path):
+    """The prior and the count stage's tree_prior travel in the verifier file; bad ones are one line;
+    count --tree-prior adapts p as adapt_to_trees does, writes each tree's share and overrides the file's
+    strength."""
+    from orchard_yield.errors import InputError
+    from orchard_yield.orchard.fruit_verify import VERIFIER_PATH, adapt_to_trees, candidates_from_labeled
+    from orchard_yield.stages.count import CountOptions, run_count
+
+    shipped = Verifier.load()
+    assert shipped.prior == pytest.approx(712 / 1007, abs=1e-3) and shipped.tree_prior == 0
+    d = json.loads(VERIFIER_PATH.read_text())
+    for bad, msg in (({"prior": 1.0}, "strictly between"), ({"tree_prior": -1}, "pseudo-count"),
+                     ({"prior": None, "tree_prior": 5}, "needs the prior")):  # fmt: skip
+        (tmp_path / "bad.json").write_text(json.dumps({**d, **bad}))
+        with pytest.raises(InputError, match=msg):
+            Verifier.load(tmp_path / "bad.json")
+    for v in (-2, float("inf"), float("nan")):
+        with pytest.raises(InputError, match="tree-prior"):
+            CountOptions.build(tree_prior=v)
+    xyz, fields, _, _ = make_scene(0)
+    ws = write_segment(tmp_path / "ws", xyz, fields)
+    old = tmp_path / "old.json"  # a verifier from before the prior was recorded: refused before any work
+    old.write_text(json.dumps({k: v for k, v in d.items() if k not in ("prior", "tree_prior")}))
+    with pytest.raises(InputError, match="no calibration prior") as e:
+        run_count(ws, CountOptions(fruit_verifier=str(old), tree_prior=20))
+    assert "\"prior\": 0.707" in e.value.hint
+    assert not (ws / "count").exists()
+    run_count(ws, CountOptions(tree_prior=0))
+    f0 = pd.read_parquet(ws / "count" / "fruits.parquet")
+    s0 = json.loads((ws / "count" / "summary.json").read_text())
+    assert pd.read_parquet(ws / "count" / "per_tree.parquet")["fruit_share"].isna().all()
+    assert run_count(ws).run is False  # None = the shipped file's 0: the same options
+    assert run_count(ws, CountOptions(tree_prior=20)).run is True  # a new value reruns count
+    s = json.loads((ws / "count" / "summary.json").read_text())
+    pt = pd.read_parquet(ws / "count" / "per_tree.parquet")
+    assert s["fruit_verifier"]["tree_prior"] == 20 and 0 < s["fruit_verifier"]["cloud_fruit_share"] < 1
+    assert pt["fruit_share"].between(0, 1).all() and s["fruits_expected"] != s0["fruits_expected"]
+    # every counted fruit's p is what adapt_to_trees gives on the same candidates
+    lab = ws / "segment" / "labeled.ply"
+    cand = candidates_from_labeled(lab)
+    want, cloud, _ = adapt_to_trees(shipped.predict(cand.features, cand.has_rgb), cand.tree, shipped.prior, 20,
+                                    cand.points >= CountOptions().min_points)  # fmt: skip
+    assert s["fruit_verifier"]["cloud_fruit_share"] == pytest.approx(cloud, abs=1e-4)
+    f1 = pd.read_parquet(ws / "count" / "fruits.parquet")
+    got = dict(zip(f1["fruit_id"], f1["p_fruit"]))
+    assert len(got) > 0 and all(got[i] == pytest.approx(w, abs=1e-9) for i, w in zip(cand.ids, want) if i in got)
+    raw = dict(zip(f0["fruit_id"], f0["p_fruit"]))
+    assert any(abs(got[i] - raw[i]) > 1e-3 for i in got if i in raw)  # adapted, not the raw p
+    # a verifier file with tree_prior set turns it on; --tree-prior 0 overrides the file
+    on = tmp_path / "on.json"
+    on.write_text(json.dumps({**d, "tree_prior": 20}))
+    run_count(ws, CountOptions(fruit_verifier=str(on)))
+    assert json.loads((ws / "count" / "summary.json").read_text())["fruit_verifier"]["tree_prior"] == 20
+    run_count(ws, CountOptions(fruit_verifier=str(on), tree_prior=0))
+    assert pd.read_parquet(ws / "count" / "per_tree.parquet")["fruit_share"].isna().all()

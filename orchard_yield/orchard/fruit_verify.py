@@ -19,6 +19,19 @@ Instances with ``p_fruit`` below ``min_p`` are not counted; the expected count o
 of ``p_fruit`` over its candidates, rejected ones included (a calibrated p makes that sum an unbiased
 count of the real fruits among them).
 
+**The tree's own prior** (:func:`adapt_to_trees`). The regression's p is calibrated for the share of
+real fruit among the candidates it was calibrated on (``Verifier.prior``, 71 % for the shipped file).
+A tree that carries no fruit breaks that: all its candidates are leaves, and a third of them still pass.
+So p is re-weighted to each tree's own share of real candidates, estimated from the candidates
+themselves (the fixed point of the EM of Saerens, Latinne & Decaestecker 2002, "Adjusting the outputs
+of a classifier to new a priori probabilities", found by bisection): first the cloud's share
+(``strength`` pseudo-candidates of the verifier's prior), then each tree's (``strength``
+pseudo-candidates of the cloud's). A tree whose best candidates
+look like leaves ends with a share near 0 and counts none; a loaded tree keeps its fruit. Off by
+default (``tree_prior`` 0 in the shipped file, ``count --tree-prior N`` turns it on): it is only as good
+as the regression's likelihood ratios, and on the held-out shifted orchards, whose real fruit looks like
+leaves to this regression, it drops nearly all of it (docs/model-card.md, "The tree's own prior").
+
 Training: ``python -m orchard_yield.training.fruit_verifier train --data ROOT --work DIR --out FILE``
 (orchard_yield/training/fruit_verifier.py). Logistic regression rather than gradient boosting: 15 coefficients ship as text and
 evaluate with numpy, and on the synthetic val tiles it scored F1 0.855 at p >= 0.5 against 0.876 for ``HistGradientBoostingClassifier``."""
@@ -251,6 +264,8 @@ class Verifier:
     platt_b: float = 0.0
     info: dict | None = None
     file: str = VERIFIER_PATH.name  # the file it was loaded from (named in the count summary)
+    prior: float | None = None  # share of real fruit among the candidates p is calibrated for
+    tree_prior: float = 0.0  # adapt_to_trees' strength (pseudo-candidates) that the count stage uses; 0 = off
 
     def logit(self, x: np.ndarray) -> np.ndarray:
         # standardised features clipped to +-Z_CLIP: a linear model must not extrapolate without bound
@@ -270,7 +285,8 @@ class Verifier:
     def to_dict(self) -> dict[str, Any]:
         return {"format": 1, "features": list(FEATURES), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
                 "coef": self.coef.tolist(), "intercept": self.intercept, "platt_a": self.platt_a,
-                "platt_b": self.platt_b, "info": self.info or {}}  # fmt: skip
+                "platt_b": self.platt_b, "prior": self.prior, "tree_prior": self.tree_prior,
+                "info": self.info or {}}  # fmt: skip
 
     @classmethod
     def load(cls, path: str | os.PathLike = VERIFIER_PATH) -> Verifier:
@@ -287,15 +303,91 @@ class Verifier:
             arrays = [np.asarray(d[k], dtype=np.float64) for k in ("mean", "scale", "coef")]
             if any(a.shape != (len(FEATURES),) or not np.all(np.isfinite(a)) for a in arrays):
                 raise ValueError(f"mean, scale and coef must be {len(FEATURES)} finite numbers each")
-            return cls(*arrays, float(d["intercept"]), float(d["platt_a"]), float(d["platt_b"]), d.get("info"), p.name)
+            prior = d.get("prior")
+            tree_prior = float(d.get("tree_prior") or 0.0)  # absent or null: off
+            if prior is not None and not 0.0 < float(prior) < 1.0:
+                raise ValueError(f"prior must lie strictly between 0 and 1 (got {prior})")
+            if not (np.isfinite(tree_prior) and tree_prior >= 0):
+                raise ValueError(f"tree_prior must be a pseudo-count >= 0 (got {tree_prior})")
+            if tree_prior > 0 and prior is None:
+                raise ValueError("tree_prior needs the prior the verifier was calibrated for: add \"prior\" or set tree_prior 0")
+            return cls(*arrays, float(d["intercept"]), float(d["platt_a"]), float(d["platt_b"]), d.get("info"), p.name,
+                       None if prior is None else float(prior), tree_prior)  # fmt: skip
         except (ValueError, KeyError, TypeError) as e:
             raise InputError(f"fruit verifier {p} is not a valid verifier file ({e})") from None
+
+
+# ============================================================================ the tree's own prior
+BISECTIONS = 60  # halvings of [0, 1]: every share to 1e-18
+
+
+def _shares(ratio: np.ndarray, g: np.ndarray, w: np.ndarray, n_groups: int, anchor: np.ndarray,
+            strength: float) -> np.ndarray:  # fmt: skip
+    """Per group k, the share pi solving the EM fixed point pi = (sum of w * posterior(pi) over k +
+    strength * anchor[k]) / (sum of w over k + strength), by bisection on [0, 1]: the fixed point is
+    unique (pi minus the right side is -strength * anchor / (n + strength) at 0, >= 0 at 1 and crosses
+    once), and bisection reaches it however weak the evidence, where plain EM iterations crawl."""
+    n = np.bincount(g, weights=w, minlength=n_groups)
+    lo, hi = np.zeros(n_groups), np.ones(n_groups)
+    for _ in range(BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        m = mid[g]
+        post = m * ratio / (m * ratio + 1 - m)
+        f = mid * (n + strength) - np.bincount(g, weights=post * w, minlength=n_groups) - strength * anchor
+        below = f < 0
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+def adapt_to_trees(p: np.ndarray, tree: np.ndarray, prior: float, strength: float,
+                   used: np.ndarray | None = None) -> tuple[np.ndarray, float, dict[int, float]]:  # fmt: skip
+    """``p`` (calibrated for a share ``prior`` of real candidates) re-weighted to each tree's own share,
+    estimated as an EM fixed point (module docstring): returns (adapted p, the cloud's share, {tree: its share}).
+
+    ``tree`` per candidate, 0 = on no tree (those take the cloud's share); ``strength`` the
+    pseudo-candidates that pull the cloud's share to ``prior`` and a tree's to the cloud's (0 = no
+    adaptation: p unchanged); ``used`` (bool) the candidates the shares are estimated from (default all;
+    the count stage leaves out those too small to count). A p that is not a number is left as it is and
+    not used. Written here: the fixed point is a few lines of numpy, and no kept library offers
+    prior-shift adaptation of a fixed classifier."""
+    p = np.asarray(p, np.float64)
+    tree = np.asarray(tree, np.int64)
+    if strength <= 0 or len(p) == 0:
+        return p.copy(), float("nan"), {}
+    if not 0.0 < prior < 1.0:
+        raise ValueError(f"prior must lie strictly between 0 and 1 (got {prior})")
+    ok = np.isfinite(p)
+    w = (np.ones(len(p)) if used is None else np.asarray(used, np.float64)) * ok
+    q = np.clip(np.where(ok, p, 0.5), 1e-9, 1 - 1e-9)
+    ratio = q / (1 - q) * (1 - prior) / prior  # P(features | real) / P(features | false): free of the prior
+    share_c = float(_shares(ratio, np.zeros(len(p), np.int64), w, 1, np.array([prior]), strength)[0])
+    ids, g = np.unique(tree, return_inverse=True)
+    g = g.reshape(-1)
+    share = _shares(ratio, g, w, len(ids), np.full(len(ids), share_c), strength)
+    share[ids == 0] = share_c
+    sg = share[g]
+    out = np.where(ok, sg * ratio / (sg * ratio + 1 - sg), p)
+    return out, share_c, dict(zip(ids.tolist(), share.tolist()))
+
+
+def tree_prior_strength(ver: Verifier, tree_prior: float | None) -> float:
+    """The count stage's strength: ``tree_prior`` when given, else the verifier file's; one line when
+    the verifier cannot adapt (it records no calibration prior)."""
+    strength = ver.tree_prior if tree_prior is None else float(tree_prior)
+    if strength > 0 and ver.prior is None:
+        cal = (ver.info or {}).get("calibration", {})
+        known = cal.get("precision_before") if cal.get("split") == "val" else None
+        fix = (f'add "prior": {known} to the file (its val candidates\' share of real fruit) or count with --tree-prior 0'
+               if known is not None else "count with --tree-prior 0, or retrain the verifier (it records the prior)")
+        raise InputError(f"fruit verifier {ver.file} records no calibration prior, so it cannot adapt to trees", fix)
+    return strength
 
 
 # ============================================================================ count stage hook
 @dataclass
 class Verification:
-    """p_fruit per candidate instance and which were rejected."""
+    """p_fruit per candidate instance (adapted to its tree when ``tree_prior`` > 0) and which were rejected."""
 
     ids: np.ndarray
     p: np.ndarray
@@ -303,10 +395,14 @@ class Verification:
     rejected: np.ndarray  # bool per candidate
     min_p: float
     file: str = VERIFIER_PATH.name
+    tree_prior: float = 0.0
+    cloud_share: float = float("nan")  # the cloud's estimated share of real candidates (tree_prior > 0)
+    tree_share: dict | None = None  # {segment tree id: its share}
 
     def annotate(self, per_tree, fruits, summary: dict) -> None:
         """Add ``p_fruit`` to the fruits table, ``n_fruits_expected`` (sum of p over the tree's counted
-        and rejected candidates) to the per-tree table, and the totals to the summary (in place)."""
+        and rejected candidates) and ``fruit_share`` (the tree's estimated share of real candidates; NaN
+        when not adapted) to the per-tree table, and the totals to the summary (in place)."""
         p_of = dict(zip(self.ids.tolist(), self.p.tolist()))
         fruits["p_fruit"] = np.array([p_of.get(int(i), np.nan) for i in fruits["fruit_id"]], dtype=np.float64)
         exp = fruits.groupby("tree_id")["p_fruit"].sum().to_dict()
@@ -314,21 +410,31 @@ class Verification:
             exp[t] = exp.get(t, 0.0) + p
         if per_tree is not None:
             per_tree["n_fruits_expected"] = [float(exp.get(int(t), 0.0)) for t in per_tree["tree_id"]]
+            shares = self.tree_share or {}
+            per_tree["fruit_share"] = [float(shares.get(int(t), self.cloud_share)) for t in per_tree["tree_id"]]
         summary["fruits_expected"] = round(float(fruits["p_fruit"].sum() + self.p[self.rejected].sum()), 3)
         summary["fruits_rejected"] = int(self.rejected.sum())
-        summary["fruit_verifier"] = {"min_p_fruit": self.min_p, "file": self.file}
+        summary["fruit_verifier"] = {"min_p_fruit": self.min_p, "file": self.file, "tree_prior": self.tree_prior}
+        if self.tree_prior > 0:
+            summary["fruit_verifier"]["cloud_fruit_share"] = round(self.cloud_share, 4) if np.isfinite(self.cloud_share) else None
 
 
 def verify_labeled(path: str | os.PathLike, pts, min_p: float = DEFAULT_MIN_P, chunk_points: int = 2_000_000,
-                   verifier: Verifier | None = None) -> Verification:  # fmt: skip
-    """p_fruit of every apple instance of the labeled cloud at ``path``; the instances below ``min_p``
-    are taken out of ``pts`` (the count stage's points: their instance id set to 0, so they are not
-    counted)."""
+                   verifier: Verifier | None = None, tree_prior: float | None = None,
+                   min_points: int = 0) -> Verification:  # fmt: skip
+    """p_fruit of every apple instance of the labeled cloud at ``path``, adapted to each tree's share
+    of real candidates (:func:`adapt_to_trees`, strength ``tree_prior``, None = the verifier file's,
+    estimated from the candidates of at least ``min_points`` points); the instances below ``min_p`` are
+    taken out of ``pts`` (the count stage's points: their instance id set to 0, so they are not counted)."""
     cand = candidates_from_labeled(path, chunk_points)
     ver = verifier or Verifier.load()
     p = ver.predict(cand.features, cand.has_rgb) if len(cand.ids) else np.zeros(0)
+    strength = tree_prior_strength(ver, tree_prior)
+    cloud_share, shares = float("nan"), None
+    if strength > 0:
+        p, cloud_share, shares = adapt_to_trees(p, cand.tree, ver.prior, strength, cand.points >= min_points)
     rejected = p < min_p
     if rejected.any():
         drop = np.isin(pts.instance, cand.ids[rejected]) & (pts.semantic == APPLE)
         pts.instance[drop] = 0
-    return Verification(cand.ids, p, cand.tree, rejected, min_p, ver.file)
+    return Verification(cand.ids, p, cand.tree, rejected, min_p, ver.file, strength, cloud_share, shares)

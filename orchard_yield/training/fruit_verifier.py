@@ -163,9 +163,11 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
                      "platt_on": platt_on}  # fmt: skip
     if platt_on == "val":
         platt = LogisticRegression(C=1e6, max_iter=2000).fit(ver.logit(xv)[:, None], yv)
+        ver.prior = float(yv.mean())  # p is calibrated for the val candidates' share of real fruit
     else:
         oof = _out_of_fold_logits(z, y, np.asarray(groups), seed, np.ones(len(y)) if w is None else w)
         platt = LogisticRegression(C=1e6, max_iter=2000).fit(oof[:, None], y, sample_weight=w)
+        ver.prior = float(np.average(y, weights=w))
         p_oof = platt.predict_proba(oof[:, None])[:, 1]
         tr_info.update(out_of_fold=verifier_scores(p_oof, y), f1_by_min_p=f1_by_threshold(p_oof, y))
     ver.platt_a, ver.platt_b = float(platt.coef_[0, 0]), float(platt.intercept_[0])
