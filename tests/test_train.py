@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 from pathlib import Path
 
 import numpy as np
@@ -95,6 +96,28 @@ def test_shipped_recipes_validate():
         load_train_config(f)
     wide = load_train_config(REPO / "configs/train/wide_cpu.yaml")
     assert wide.model.batchnorm == "tile-encoder" and wide.augment.channel_gain > 0 and wide.init == "default"
+    fl = load_train_config(REPO / "configs/train/wide_fruitless_cpu.yaml")  # extends wide_cpu.yaml
+    assert fl.init == "wide" and fl.optimizer.lr == 3e-4 and fl.optimizer.weight_decay == wide.optimizer.weight_decay
+    assert fl.augment == wide.augment and fl.model == wide.model and fl.data == wide.data
+
+
+def test_recipe_extends_another(tmp_path):
+    """``extends:`` lays a partial recipe on another (a path relative to it): mappings merge key by key,
+    overrides still apply; a missing base or a loop is one line naming the extending file."""
+    from orchard_yield.training.train import load_train_config
+
+    (tmp_path / "base.yaml").write_text((REPO / "configs/train/cpu_short.yaml").read_text())
+    (tmp_path / "a.yaml").write_text("extends: base.yaml\nepochs: 3\noptimizer:\n  lr: 0.001\n")
+    base = load_train_config(tmp_path / "base.yaml")
+    a = load_train_config(tmp_path / "a.yaml", **{"model.skip_scheme": "B"})
+    assert a.epochs == 3 and a.optimizer.lr == 1e-3 and a.optimizer.weight_decay == base.optimizer.weight_decay
+    assert a.model.skip_scheme == "B" and a.model.width == base.model.width and a.augment == base.augment
+    for text, what in (("extends: nosuch.yaml\n", "c.yaml: extends: 'nosuch.yaml' is not a file"),
+                       ("extends: c.yaml\n", "loop (c.yaml -> c.yaml)"), ("extends: 3\n", "not a name or a path"),
+                       ("extends: base.yaml\noptimizer: {momentum: 0.9}\n", "unknown key 'optimizer.momentum'")):  # fmt: skip
+        (tmp_path / "c.yaml").write_text(text)
+        with pytest.raises(InputError, match=re.escape(what)):
+            load_train_config(tmp_path / "c.yaml")
 
 
 def test_bad_config_names_the_key(tmp_path):

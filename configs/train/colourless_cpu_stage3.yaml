@@ -6,31 +6,8 @@
 # tuned as colourless.pt was, the colourless test tiles fell: TLS / UGV 66.5 / 57.1 -> 62.3 / 45.6.
 #   cd $RUNS && orchard-yield train --data $ROOT/random --config configs/train/colourless_cpu_stage3.yaml --out colourless_s3
 # (init is relative to the working folder)
+extends: colourless_cpu_finetune.yaml  # the same but for the seed, the start and the rate
 seed: 2
 init: colourless_ft/tuned.pt
-epochs: 4
-threads: 2
-device: auto
-validate_every: 1
-bn_recalibration_tiles: 24
-model:
-  input_features: geometry+intensity
-  width: 0.25
-  skip_scheme: D
-  stem_kernel: 3
-  voxel_size: 0.02
-  var_tree: 0.02
-  var_inst: 0.0002
-  var_trunk: 0.01
 optimizer:
   lr: 0.00081
-  weight_decay: 0.01
-scheduler:
-  gamma: 0.9
-loss:
-  class_weights: auto
-data:
-  max_points: 150000
-  val_sensors: [TLS, UAV, UGV]
-  max_val_tiles: 9
-  cache_tiles: true

@@ -1,6 +1,7 @@
 """YAML files read the one way: one clear line for a missing file, bad YAML (with its line), a top level that
 is not a mapping; pydantic errors named by key and line (``line_of``). Dates stay text, so that a bad date
-is reported as one. Used by the configuration tree, model and training configs and synth's ranges."""
+is reported as one. A file may start from another (``extends:``, :func:`read_yaml_extending`). Used by the
+configuration tree, model and training configs and synth's ranges."""
 
 from __future__ import annotations
 
@@ -69,6 +70,41 @@ def read_yaml_node(path: Path, what: str = "file", hint: str | None = None) -> t
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a mapping of keys at the top level")
     return data, node
+
+
+def merged(base: dict, over: dict) -> dict:
+    """``over`` laid on ``base``: nested mappings merged key by key, other values replaced."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_yaml_extending(path: Path, what: str, hint: str | None = None, names: dict[str, Path] | None = None,
+                        chain: tuple[Path, ...] = ()) -> tuple[dict[str, Any], list[Path]]:  # fmt: skip
+    """A YAML mapping that may start from another with ``extends: NAME_OR_PATH`` (one of ``names``, or a
+    path relative to the file) and give only what differs (:func:`merged`); returns (the merged mapping,
+    the files read, this one first). A base that is missing, not a string, or a loop is one line naming
+    the extending file."""
+    raw = read_yaml(path, what, hint)
+    files = [path]
+    if "extends" not in raw:
+        return raw, files
+    names = names or {}
+    kinds = f"one of {', '.join(names)} or a YAML path" if names else "a YAML path"
+    base = raw.pop("extends")
+    if not isinstance(base, str) or not base:
+        raise InputError(f"{path}: extends: {base!r} is not a name or a path", f"extend {kinds}")
+    here = (*chain, path.resolve())
+    base_path = names.get(base, path.parent / base)
+    if not base_path.is_file():
+        known = "neither a shipped name nor a file" if names else "not a file"
+        raise InputError(f"{path}: extends: {base!r} is {known}", f"extend {kinds} relative to {path.name}")
+    if base_path.resolve() in here:
+        loop = " -> ".join(p.name for p in (*here, base_path))
+        raise InputError(f"{path}: extends: {base!r} makes a loop ({loop})", "make the chain end at a complete file")
+    base_raw, base_files = read_yaml_extending(base_path, what, hint, names, here)
+    return merged(base_raw, raw), files + base_files
 
 
 def error_text(exc: ValidationError) -> tuple[tuple, str]:

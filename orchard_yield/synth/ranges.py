@@ -190,7 +190,8 @@ def load_ranges(spec: str | os.PathLike | None = None) -> tuple[Ranges, dict, st
     """(validated ranges, their plain dict, sha256) for a shipped name or a YAML path.
 
     A file may start from another with ``extends: NAME_OR_PATH`` (a shipped name, or a path relative to
-    the file; the base must be a complete ranges file) and give only what differs: mappings merge key
+    the file; runtime.yamlfiles.read_yaml_extending; the merged chain must be a complete ranges file) and
+    give only what differs: mappings merge key
     by key, any other value replaces the base's; without ``name:`` it keeps the base's name, hence its
     seeds and tile names. The sha256 is of the file's bytes, and for an extending file of those
     followed by its base's sha256 (a change of the base changes it)."""
@@ -201,37 +202,14 @@ def _load(spec: str | os.PathLike, chain: tuple[Path, ...]) -> tuple[Ranges, dic
     path = SHIPPED.get(str(spec), Path(spec))
     if not path.is_file():
         raise InputError(f"ranges file {spec} not found", f"pass a YAML path or one of {', '.join(SHIPPED)}")
-    from orchard_yield.runtime.yamlfiles import read_yaml
+    from orchard_yield.runtime.yamlfiles import read_yaml_extending
 
-    text = path.read_bytes()
-    raw = read_yaml(path, "ranges file", "start from orchard_yield/synth/ranges.yaml")
-    digest = hashlib.sha256(text)
-    if "extends" in raw:
-        base = raw.pop("extends")
-        if not isinstance(base, str) or not base:
-            raise InputError(f"{path}: extends: {base!r} is not a name or a path",
-                             f"extend one of {', '.join(SHIPPED)} or a YAML path")  # fmt: skip
-        here = (*chain, path.resolve())
-        base_path = SHIPPED.get(base, path.parent / base)
-        if not base_path.is_file():
-            raise InputError(f"{path}: extends: {base!r} is neither a shipped ranges name nor a file",
-                             f"extend one of {', '.join(SHIPPED)} or a YAML path relative to {path.name}")  # fmt: skip
-        if base_path.resolve() in here:
-            loop = " -> ".join(p.name for p in (*here, base_path))
-            raise InputError(f"{path}: extends: {base!r} makes a loop ({loop})", "make the chain end at a complete file")
-        _, merged, base_sha = _load(base_path, here)
-        raw = _merged(merged, raw)
-        digest.update(base_sha.encode())
+    raw, files = read_yaml_extending(path, "ranges file", "start from orchard_yield/synth/ranges.yaml", SHIPPED, chain)
+    sha = ""
+    for f in reversed(files):  # a file's bytes, then its base's sha256 (a change of the base changes it)
+        sha = hashlib.sha256(f.read_bytes() + sha.encode()).hexdigest()
     r = _validated(raw, str(path))
-    return r, r.model_dump(mode="json"), digest.hexdigest()
-
-
-def _merged(base: dict, over: dict) -> dict:
-    """``over`` laid on ``base``: nested mappings merged key by key, other values replaced."""
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
+    return r, r.model_dump(mode="json"), sha
 
 
 def _validated(raw: dict, where: str) -> Ranges:

@@ -108,11 +108,13 @@ def _first_error(e: ValidationError) -> str:
 
 
 def load_train_config(path: str | os.PathLike, **overrides) -> TrainConfig:
-    """Read a training recipe from YAML (overrides use dotted keys, e.g. ``{"model.skip_scheme": "B"}``)."""
-    from orchard_yield.runtime.yamlfiles import read_yaml
+    """Read a training recipe from YAML (overrides use dotted keys, e.g. ``{"model.skip_scheme": "B"}``).
+    A recipe may start from another with ``extends: PATH`` (relative to the file) and give only what
+    differs: mappings merge key by key, other values replace (runtime.yamlfiles.read_yaml_extending)."""
+    from orchard_yield.runtime.yamlfiles import read_yaml_extending
 
     p = Path(path)
-    data = read_yaml(p, "training config", "pass a file such as configs/train/cpu_short.yaml")
+    data, _ = read_yaml_extending(p, "training config", "pass a file such as configs/train/cpu_short.yaml")
     for key, value in overrides.items():
         if value is None:
             continue
