@@ -26,11 +26,11 @@ So p is re-weighted to each tree's own share of real candidates, estimated from 
 themselves (the fixed point of the EM of Saerens, Latinne & Decaestecker 2002, "Adjusting the outputs
 of a classifier to new a priori probabilities", found by bisection): first the cloud's share
 (``strength`` pseudo-candidates of the verifier's prior), then each tree's (``strength``
-pseudo-candidates of the cloud's). A tree whose best candidates
-look like leaves ends with a share near 0 and counts none; a loaded tree keeps its fruit. Off by
-default (``tree_prior`` 0 in the shipped file, ``count --tree-prior N`` turns it on): it is only as good
-as the regression's likelihood ratios, and on the held-out shifted orchards, whose real fruit looks like
-leaves to this regression, it drops nearly all of it (docs/model-card.md, "The tree's own prior").
+pseudo-candidates of the cloud's). A tree whose best candidates look like leaves ends with a share
+near 0 and counts none; a loaded tree keeps its fruit. Off by default (``tree_prior`` 0 in the shipped
+file, ``count --tree-prior N`` turns it on): it is only as good as the regression's likelihood ratios,
+and on the held-out shifted orchards, whose real fruit looks like leaves to this regression, it drops
+nearly all of it (docs/model-card.md, "The tree's own prior").
 
 Training: ``python -m orchard_yield.training.fruit_verifier train --data ROOT --work DIR --out FILE``
 (orchard_yield/training/fruit_verifier.py). Logistic regression rather than gradient boosting: 15 coefficients ship as text and
@@ -321,6 +321,11 @@ class Verifier:
 BISECTIONS = 60  # halvings of [0, 1]: every share to 1e-18
 
 
+def _posterior(share: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """P(real) of a candidate with likelihood ratio ``ratio`` on a tree whose share of real fruit is ``share``."""
+    return share * ratio / (share * ratio + 1 - share)
+
+
 def _shares(ratio: np.ndarray, g: np.ndarray, w: np.ndarray, n_groups: int, anchor: np.ndarray,
             strength: float) -> np.ndarray:  # fmt: skip
     """Per group k, the share pi solving the EM fixed point pi = (sum of w * posterior(pi) over k +
@@ -331,8 +336,7 @@ def _shares(ratio: np.ndarray, g: np.ndarray, w: np.ndarray, n_groups: int, anch
     lo, hi = np.zeros(n_groups), np.ones(n_groups)
     for _ in range(BISECTIONS):
         mid = 0.5 * (lo + hi)
-        m = mid[g]
-        post = m * ratio / (m * ratio + 1 - m)
+        post = _posterior(mid[g], ratio)
         f = mid * (n + strength) - np.bincount(g, weights=post * w, minlength=n_groups) - strength * anchor
         below = f < 0
         lo = np.where(below, mid, lo)
@@ -366,8 +370,7 @@ def adapt_to_trees(p: np.ndarray, tree: np.ndarray, prior: float, strength: floa
     g = g.reshape(-1)
     share = _shares(ratio, g, w, len(ids), np.full(len(ids), share_c), strength)
     share[ids == 0] = share_c
-    sg = share[g]
-    out = np.where(ok, sg * ratio / (sg * ratio + 1 - sg), p)
+    out = np.where(ok, _posterior(share[g], ratio), p)
     return out, share_c, dict(zip(ids.tolist(), share.tolist()))
 
 

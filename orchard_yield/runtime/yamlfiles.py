@@ -72,18 +72,18 @@ def read_yaml_node(path: Path, what: str = "file", hint: str | None = None) -> t
     return data, node
 
 
-def merged(base: dict, over: dict) -> dict:
+def _merged(base: dict, over: dict) -> dict:
     """``over`` laid on ``base``: nested mappings merged key by key, other values replaced."""
     out = dict(base)
     for k, v in over.items():
-        out[k] = merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
 def read_yaml_extending(path: Path, what: str, hint: str | None = None, names: dict[str, Path] | None = None,
                         chain: tuple[Path, ...] = ()) -> tuple[dict[str, Any], list[Path]]:  # fmt: skip
     """A YAML mapping that may start from another with ``extends: NAME_OR_PATH`` (one of ``names``, or a
-    path relative to the file) and give only what differs (:func:`merged`); returns (the merged mapping,
+    path relative to the file) and give only what differs (:func:`_merged`); returns (the merged mapping,
     the files read, this one first). A base that is missing, not a string, or a loop is one line naming
     the extending file."""
     raw = read_yaml(path, what, hint)
@@ -104,7 +104,7 @@ def read_yaml_extending(path: Path, what: str, hint: str | None = None, names: d
         loop = " -> ".join(p.name for p in (*here, base_path))
         raise InputError(f"{path}: extends: {base!r} makes a loop ({loop})", "make the chain end at a complete file")
     base_raw, base_files = read_yaml_extending(base_path, what, hint, names, here)
-    return merged(base_raw, raw), files + base_files
+    return _merged(base_raw, raw), files + base_files
 
 
 def error_text(exc: ValidationError) -> tuple[tuple, str]:

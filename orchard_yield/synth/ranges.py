@@ -190,21 +190,18 @@ def load_ranges(spec: str | os.PathLike | None = None) -> tuple[Ranges, dict, st
     """(validated ranges, their plain dict, sha256) for a shipped name or a YAML path.
 
     A file may start from another with ``extends: NAME_OR_PATH`` (a shipped name, or a path relative to
-    the file; runtime.yamlfiles.read_yaml_extending; the merged chain must be a complete ranges file) and
-    give only what differs: mappings merge key
-    by key, any other value replaces the base's; without ``name:`` it keeps the base's name, hence its
-    seeds and tile names. The sha256 is of the file's bytes, and for an extending file of those
-    followed by its base's sha256 (a change of the base changes it)."""
-    return _load("train" if spec is None else spec, ())
-
-
-def _load(spec: str | os.PathLike, chain: tuple[Path, ...]) -> tuple[Ranges, dict, str]:
+    the file; runtime.yamlfiles.read_yaml_extending; the merged chain must be a complete ranges file)
+    and give only what differs: mappings merge key by key, any other value replaces the base's; without
+    ``name:`` it keeps the base's name, hence its seeds and tile names. The sha256 is of the file's
+    bytes, and for an extending file of those followed by its base's sha256 (a change of the base
+    changes it)."""
+    spec = "train" if spec is None else spec
     path = SHIPPED.get(str(spec), Path(spec))
     if not path.is_file():
         raise InputError(f"ranges file {spec} not found", f"pass a YAML path or one of {', '.join(SHIPPED)}")
     from orchard_yield.runtime.yamlfiles import read_yaml_extending
 
-    raw, files = read_yaml_extending(path, "ranges file", "start from orchard_yield/synth/ranges.yaml", SHIPPED, chain)
+    raw, files = read_yaml_extending(path, "ranges file", "start from orchard_yield/synth/ranges.yaml", SHIPPED)
     sha = ""
     for f in reversed(files):  # a file's bytes, then its base's sha256 (a change of the base changes it)
         sha = hashlib.sha256(f.read_bytes() + sha.encode()).hexdigest()
