@@ -25,7 +25,7 @@ from orchard_yield.errors import InputError, OrchardError
 T = TypeVar("T", bound="Options")
 
 DEFAULT_DENSITY = 0.808  # g/cm³, apple flesh
-DEFAULT_MIN_P = 0.3  # fruit verifier: F1-best of 0.2-0.5 on the synth val tiles (docs/model-card.md)
+DEFAULT_MIN_P = 0.3  # fruit verifier files that record no operating point (the 0.1.0 file's F1-best on its val tiles)
 
 
 def describe_error(exc: ValidationError, prefix: str = "--") -> tuple[str, str]:
@@ -239,8 +239,9 @@ class CountOptions(Options):
     orphan_fraction: float = 0.2  # more orphans nearby than this × n_fruits (and ≥ 3) → flagged
     low_confidence: float = 0.5
     uncertain_p: float = 0.8  # fruit whose tree assignment confidence is below this widen the count interval
-    min_p_fruit: float = Field(DEFAULT_MIN_P, description="apple instances the fruit verifier gives a lower "
-                               "p_fruit are not counted (0 counts all)")
+    min_p_fruit: float | None = Field(None, description="apple instances the fruit verifier gives a lower "
+                                      "p_fruit are not counted (0 counts all; default: the verifier file's "
+                                      "operating point, chosen on its val tiles)")
     fruit_verifier: str | None = Field(None, description="fruit verifier file (.json, training.fruit_verifier); "
                                        "default: the shipped orchard_yield/models/fruit_verifier.json; a relative "
                                        "path is from the current folder (as model and calibration); hashed as "
@@ -248,8 +249,8 @@ class CountOptions(Options):
     tree_prior: float | None = Field(None, ge=0, allow_inf_nan=False, description="adapt the verifier's p to "
                                      "each tree's estimated share of real fruit, with this many pseudo-candidates "
                                      "pulling a tree's share to its cloud's and the cloud's to the verifier's prior "
-                                     "(0 = off; default: the verifier file's, 0 for the shipped one: on orchards "
-                                     "unlike its training data it drops most real fruit, docs/model-card.md)")
+                                     "(0 = off; default: the verifier file's, 20 for the shipped one, "
+                                     "docs/model-card.md)")
     calibration_radius: float = 1.0  # m, hand-count position → nearest trunk
     seed: int = Field(0, description="random seed (sphere fits, bootstrap)")
     calibration: str | None = Field(None, description="hand counts CSV (tree_id,hand_count or x,y,hand_count); "
@@ -282,6 +283,8 @@ class CountOptions(Options):
                              "apples are about 0.05–0.10 m")  # fmt: skip
         for name in ("low_point_fraction", "orphan_fraction", "low_confidence", "uncertain_p", "min_p_fruit"):
             v = getattr(o, name)
+            if v is None:  # min_p_fruit: the verifier file's
+                continue
             if not (math.isfinite(v) and 0 <= v <= 1):
                 raise InputError(f"--{name.replace('_', '-')} must be between 0 and 1 (got {v})")
         if not 1 <= o.min_points <= 10_000:

@@ -22,6 +22,8 @@
 #   $ROOT/fruitless   synth --random --ranges configs/synth/fruitless.yaml: train / val / test, no fruit anywhere
 #   $ROOT/fmix        links: shipped/train + fruitless/train + the first 6 random/train tiles per sensor;
 #                     val = fruitless/val + shipped/val (the fruitless experiment's data)
+#   $ROOT/vmix        links: the first 10 random/train tiles per sensor + verifier/train + the first 4
+#                     fruitless/train tiles; val = random/val + verifier/val + fruitless/val (the fruit verifier's data)
 # Models: $RUNS/shipped (the 0.1.0 default.pt recipe), $RUNS/random150 (issue 16 colour model,
 # configs/train/random_cpu.yaml), $RUNS/wide/wide.pt (orchard_yield/models/wide.pt: default.pt fine-tuned
 # with wider augmentations, configs/train/wide_cpu.yaml), $RUNS/mixed (an experiment: the same on both
@@ -30,7 +32,8 @@
 # also makes all of $ROOT/random for its 6 tiles per sensor), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
 # geometry + intensity; skipped on an older checkout without `model.input_features`),
 # $RUNS/verifier/fruit_verifier.json (the count stage's fruit verifier, orchard_yield/models/fruit_verifier.json:
-# a logistic regression on default.pt's apple instances of $ROOT/verifier; docs/model-card.md "Fruit verifier").
+# a logistic regression on default.pt's apple instances of $ROOT/vmix, tree prior 20; docs/model-card.md
+# "Fruit verifier" and "A colour cue that transfers").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -133,6 +136,17 @@ data_fmix() {  # $ROOT/fmix: links to shipped/train, fruitless/train and the fir
   done
 }
 
+data_vmix() {  # $ROOT/vmix: links to the first 10 random/train tiles per sensor, verifier/train and the first 4
+  # fruitless/train tiles; val: random/val, verifier/val and fruitless/val (made afresh, as data_fmix)
+  local w=$ROOT/vmix s
+  rm -rf "$w/train" "$w/val"
+  for s in $SENSORS; do
+    local r=("$ROOT/random/train/$s"/*.ply) f=("$ROOT/fruitless/train/$s"/*.ply)
+    link_into "$w/train/$s" "${r[@]:0:10}" "$ROOT/verifier/train/$s"/*.ply "${f[@]:0:4}"
+    link_into "$w/val/$s" "$ROOT/random/val/$s"/*.ply "$ROOT/verifier/val/$s"/*.ply "$ROOT/fruitless/val/$s"/*.ply
+  done
+}
+
 data_mixed() {  # $ROOT/mixed: links to the shipped and randomised train tiles, random/val (no copies)
   local w=$ROOT/mixed s
   for s in $SENSORS; do
@@ -210,12 +224,13 @@ save_model(sys.argv[2], m, cfg.model, extra={'epoch': ck['epoch'], 'class_weight
     --out "$RUNS/colourless_ft/tuned.pt" --sensor TLS --sensor UAV --sensor UGV --bn-tiles 24
 }
 
-model_verifier() {  # tile -> segment with the shipped default.pt on every tile (resumable), the fit, Platt on val
+model_verifier() {  # tile -> segment with the shipped default.pt on every tile of $ROOT/vmix (resumable), the fit,
+  # Platt on val, the operating point where the count stage's fruit F1 on val peaks with the tree prior on
   local out=$RUNS/verifier/fruit_verifier.json
   [[ -f $out ]] && { echo "up to date: $out"; return; }
   mkdir -p "$RUNS/verifier"
-  $PY -m orchard_yield.training.fruit_verifier train --data "$ROOT/verifier" --work "$RUNS/verifier/work" \
-    --out "$out" --platt-on val
+  $PY -m orchard_yield.training.fruit_verifier train --data "$ROOT/vmix" --work "$RUNS/verifier/work" \
+    --out "$out" --platt-on val --tree-prior 20
 }
 
 evaluate_all() {  # in-distribution, shifted and colourless test sets, per model present
@@ -232,16 +247,16 @@ evaluate_all() {  # in-distribution, shifted and colourless test sets, per model
 }
 
 case $WHAT in
-  data) data_shipped; data_random; data_fruitless; data_verifier ;;
+  data) data_shipped; data_random; data_fruitless; data_verifier; data_vmix ;;
   shipped) data_shipped; model_shipped ;;
   random) data_random; model_random ;;
   wide) data_shipped; model_wide ;;
   mixed) data_shipped; data_random; data_mixed; model_mixed ;;
   fruitless) data_shipped; data_random; data_fruitless; data_fmix; model_fruitless ;;
   colourless) data_random; model_colourless ;;
-  verifier) data_verifier; model_verifier ;;
+  verifier) data_random; data_fruitless; data_verifier; data_vmix; model_verifier ;;
   eval) evaluate_all ;;
-  all) data_shipped; data_random; data_fruitless; data_verifier; model_shipped; model_random; model_wide; model_colourless; model_verifier; evaluate_all ;;
+  all) data_shipped; data_random; data_fruitless; data_verifier; data_vmix; model_shipped; model_random; model_wide; model_colourless; model_verifier; evaluate_all ;;
   *) echo "usage: $0 [data|shipped|random|wide|mixed|fruitless|colourless|verifier|eval|all]" >&2; exit 2 ;;
 esac
 if [[ $SKIPPED == 1 ]]; then exit 3; fi

@@ -11,8 +11,22 @@ from test_count import make_scene, write_segment
 
 from orchard_yield.config import DEFAULT_MIN_P
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE
-from orchard_yield.orchard.fruit_verify import FEATURES, Verifier, candidates_from_arrays
-from orchard_yield.training.fruit_verifier import f1_by_threshold, reliability, verifier_scores
+from orchard_yield.orchard.fruit_verify import (
+    COLOUR_VARIANCE_FLOOR,
+    FEATURES,
+    LOCAL_COLOUR_MIN_VOXELS,
+    Verifier,
+    _colour_spread,
+    _mahalanobis,
+    candidates_from_arrays,
+)
+from orchard_yield.training.fruit_verifier import (
+    best_min_p,
+    count_f1_by_min_p,
+    f1_by_threshold,
+    reliability,
+    verifier_scores,
+)
 
 
 def _scene(seed=0):
@@ -42,8 +56,10 @@ def _scene(seed=0):
     xyz = np.concatenate([p[0] for p in parts])
     sem = np.concatenate([np.full(len(p[0]), p[1]) for p in parts])
     inst = np.concatenate([np.full(len(p[0]), p[2]) for p in parts])
-    rgb = np.concatenate([p[3] for p in parts]).astype(np.uint8)
-    return xyz, rgb, sem, inst
+    rgb = np.concatenate([p[3] for p in parts]).astype(np.int64)
+    leafy = sem == CANOPY  # leaves vary in colour: the canopy's colour spread is what an outlier is measured in
+    rgb[leafy] += rng.integers(-12, 13, (int(leafy.sum()), 3))
+    return xyz, rgb.astype(np.uint8), sem, inst
 
 
 def test_features_tell_shape_colour_and_position():
@@ -54,10 +70,47 @@ def test_features_tell_shape_colour_and_position():
     apple, leaf, ground, pole = 0, 1, 2, 3
     assert f["sphere_radius"][apple] == pytest.approx(0.035, abs=0.002) and f["sphere_rms_rel"][apple] < 0.05
     assert f["flatness"][leaf] < 0.01 < f["flatness"][apple]  # a flat patch: one tiny PCA eigenvalue
-    assert f["chroma_r_diff"][apple] > 0.2 and abs(f["chroma_r_diff"][leaf]) < 0.05  # red vs the canopy
+    for col in ("colour_outlier", "colour_outlier_local"):  # red stands out of the green canopy, green doesn't
+        assert np.expm1(f[col][apple]) > 4 * np.expm1(f[col][leaf]) and np.expm1(f[col][leaf]) < 3  # in sds
     assert f["height"][ground] < 0.1 and f["height"][apple] > 1.5
     assert f["pole_distance"][pole] < 0.1 < f["pole_distance"][apple]
     assert f["canopy_distance"][apple] < 0.2 and f["canopy_distance"][ground] > 1.0
+
+
+def test_colour_outlier_hand_computed():
+    # a canopy whose colour varies only in red chromaticity (sd 0.1 over 8 voxels: values m +- 0.1 * sqrt(7/8)):
+    # a candidate 0.2 redder than its mean is 2 sds away; one of the canopy's mean colour is 0 away
+    h = 0.1 * np.sqrt(7 / 8)
+    canopy = np.array([[0.3 + h * (-1) ** k, 0.4, 0.5] for k in range(8)])
+    mean, inv = _colour_spread(canopy)
+    assert mean == pytest.approx([0.3, 0.4, 0.5])
+    want = np.log1p(0.2 / np.sqrt(0.01 + COLOUR_VARIANCE_FLOOR))
+    got = _mahalanobis(np.array([[0.2, 0.0, 0.0], [0.0, 0.0, 0.0], [-0.2, 0.0, 0.0]]), inv)
+    assert got == pytest.approx([want, 0.0, want])
+    # the other two directions barely vary: the floor alone scales them
+    assert _mahalanobis(np.array([[0.0, 0.01, 0.0]]), inv)[0] == pytest.approx(np.log1p(0.01 / np.sqrt(COLOUR_VARIANCE_FLOOR)))
+
+
+def test_no_canopy_colour_is_no_colour_evidence():
+    """Without canopy, or with a canopy of one colour (a cloud stored with constant RGB), the colour
+    features are NaN and count as the training mean, like a cloud without colour."""
+    xyz, rgb, sem, inst = _scene()
+    ver = Verifier.load()
+    full = candidates_from_arrays(xyz, rgb, sem, inst, np.zeros(len(inst)), np.full(len(inst), 0.9))
+    assert np.all(np.isfinite(full.features))
+    grey = rgb.copy()
+    grey[sem == CANOPY] = 128
+    no_canopy = sem != CANOPY
+    for c in (candidates_from_arrays(xyz, grey, sem, inst, np.zeros(len(inst)), np.full(len(inst), 0.9)),
+              candidates_from_arrays(xyz[no_canopy], rgb[no_canopy], sem[no_canopy], inst[no_canopy],
+                                     np.zeros(int(no_canopy.sum())), np.full(int(no_canopy.sum()), 0.9))):  # fmt: skip
+        colour = [FEATURES.index("colour_outlier"), FEATURES.index("colour_outlier_local")]
+        assert np.isnan(c.features[:, colour]).all()
+        assert np.isfinite(np.delete(c.features, colour, axis=1)).all()
+        p = ver.predict(c.features)
+        assert np.all(np.isfinite(p)) and np.allclose(p, ver.predict(c.features, has_rgb=False))
+    # a handful of canopy voxels is no spread either (below LOCAL_COLOUR_MIN_VOXELS)
+    assert _colour_spread(np.random.default_rng(0).random((LOCAL_COLOUR_MIN_VOXELS - 1, 3))) is None
 
 
 def test_shipped_verifier_prefers_the_apple():
@@ -84,6 +137,11 @@ def test_reliability_and_scores_hand_computed():
     # keep p >= 0.6: 3 kept, 2 of them real, 3 real in all -> F1 = 2*2 / (3 + 3); p >= 0.1: 5 kept, 3 real
     f1 = f1_by_threshold(p, y, thresholds=(0.1, 0.6))
     assert f1 == {"0.1": pytest.approx(2 * 3 / (5 + 3), abs=1e-4), "0.6": pytest.approx(4 / 6, abs=1e-4)}
+    # the count stage's F1 counts the 10 observable apples the segmenter found or not: p >= 0.1 keeps 5 (3 real)
+    # -> 2*3 / (5 + 10); p >= 0.6 keeps 3 (2 real) -> 4 / 13; p >= 0.99 keeps none -> 0
+    c = count_f1_by_min_p(p, y, observable=10, grid=(0.1, 0.6, 0.99))
+    assert c == {"0.1": pytest.approx(6 / 15, abs=1e-4), "0.6": pytest.approx(4 / 13, abs=1e-4), "0.99": 0.0}
+    assert best_min_p(c) == 0.1 and best_min_p({"0.2": 0.5, "0.3": 0.5, "0.1": 0.4}) == 0.2  # ties: the lowest
 
 
 def test_out_of_fold_logits_never_see_their_own_tile():
@@ -110,7 +168,7 @@ def test_count_outputs_p_fruit_and_expected_counts(tmp_path):
     fr = pd.read_parquet(ws / "count" / "fruits.parquet")
     pt = pd.read_parquet(ws / "count" / "per_tree.parquet")
     summary = json.loads((ws / "count" / "summary.json").read_text())
-    assert fr["p_fruit"].between(0, 1).all() and (fr["p_fruit"] >= DEFAULT_MIN_P).all()
+    assert fr["p_fruit"].between(0, 1).all() and (fr["p_fruit"] >= Verifier.load().min_p).all()
     exp = fr.groupby("tree_id")["p_fruit"].sum()
     if summary["fruits_rejected"] == 0:
         assert np.allclose(pt.set_index("tree_id")["n_fruits_expected"], exp.reindex(pt["tree_id"]).fillna(0))
@@ -240,7 +298,8 @@ def test_verifier_file_prior_and_tree_prior(tmp_path):
     from orchard_yield.stages.count import CountOptions, run_count
 
     shipped = Verifier.load()
-    assert shipped.prior == pytest.approx(712 / 1007, abs=1e-3) and shipped.tree_prior == 0
+    cal = shipped.info["calibration"]
+    assert shipped.prior == pytest.approx(cal["real"] / cal["candidates"]) and shipped.tree_prior == 20
     d = json.loads(VERIFIER_PATH.read_text())
     for bad, msg in (({"prior": 1.0}, "strictly between"), ({"tree_prior": -1}, "pseudo-count"),
                      ({"prior": None, "tree_prior": 5}, "needs the prior")):  # fmt: skip
@@ -256,14 +315,14 @@ def test_verifier_file_prior_and_tree_prior(tmp_path):
     old.write_text(json.dumps({k: v for k, v in d.items() if k not in ("prior", "tree_prior")}))
     with pytest.raises(InputError, match="no calibration prior") as e:
         run_count(ws, CountOptions(fruit_verifier=str(old), tree_prior=20))
-    assert "\"prior\": 0.707" in e.value.hint
+    assert f'"prior": {cal["precision_before"]}' in e.value.hint
     assert not (ws / "count").exists()
     run_count(ws, CountOptions(tree_prior=0))
     f0 = pd.read_parquet(ws / "count" / "fruits.parquet")
     s0 = json.loads((ws / "count" / "summary.json").read_text())
     assert pd.read_parquet(ws / "count" / "per_tree.parquet")["fruit_share"].isna().all()
-    assert run_count(ws).run is False  # None = the shipped file's 0: the same options
-    assert run_count(ws, CountOptions(tree_prior=20)).run is True  # a new value reruns count
+    assert run_count(ws).run is True  # None = the shipped file's 20: another strength reruns count
+    assert run_count(ws, CountOptions(tree_prior=20)).run is False  # the same strength given: no rerun
     s = json.loads((ws / "count" / "summary.json").read_text())
     pt = pd.read_parquet(ws / "count" / "per_tree.parquet")
     assert s["fruit_verifier"]["tree_prior"] == 20 and 0 < s["fruit_verifier"]["cloud_fruit_share"] < 1
@@ -279,10 +338,40 @@ def test_verifier_file_prior_and_tree_prior(tmp_path):
     assert len(got) > 0 and all(got[i] == pytest.approx(w, abs=1e-9) for i, w in zip(cand.ids, want) if i in got)
     raw = dict(zip(f0["fruit_id"], f0["p_fruit"]))
     assert any(abs(got[i] - raw[i]) > 1e-3 for i in got if i in raw)  # adapted, not the raw p
-    # a verifier file with tree_prior set turns it on; --tree-prior 0 overrides the file
-    on = tmp_path / "on.json"
-    on.write_text(json.dumps({**d, "tree_prior": 20}))
-    run_count(ws, CountOptions(fruit_verifier=str(on)))
-    assert json.loads((ws / "count" / "summary.json").read_text())["fruit_verifier"]["tree_prior"] == 20
-    run_count(ws, CountOptions(fruit_verifier=str(on), tree_prior=0))
+    # a verifier file with tree_prior 0 turns it off; --tree-prior 5 overrides the file
+    off = tmp_path / "off.json"
+    off.write_text(json.dumps({**d, "tree_prior": 0}))
+    run_count(ws, CountOptions(fruit_verifier=str(off)))
     assert pd.read_parquet(ws / "count" / "per_tree.parquet")["fruit_share"].isna().all()
+    run_count(ws, CountOptions(fruit_verifier=str(off), tree_prior=5))
+    assert json.loads((ws / "count" / "summary.json").read_text())["fruit_verifier"]["tree_prior"] == 5
+
+
+def test_the_verifier_file_carries_its_operating_point(tmp_path):
+    """min_p_fruit None = the verifier file's min_p (DEFAULT_MIN_P for a file without one); the option
+    overrides; the value used is what is hashed, so the same threshold given explicitly does not rerun."""
+    from orchard_yield.errors import InputError
+    from orchard_yield.orchard.fruit_verify import VERIFIER_PATH, operating_min_p
+    from orchard_yield.stages.count import CountOptions, run_count
+
+    shipped = Verifier.load()
+    assert shipped.min_p is not None and 0 < shipped.min_p < 1
+    assert operating_min_p(shipped, None) == shipped.min_p and operating_min_p(shipped, 0.7) == 0.7
+    d = json.loads(VERIFIER_PATH.read_text())
+    (tmp_path / "none.json").write_text(json.dumps({k: v for k, v in d.items() if k != "min_p"}))
+    assert operating_min_p(Verifier.load(tmp_path / "none.json"), None) == DEFAULT_MIN_P
+    for bad in (1.5, -0.1, float("nan")):
+        (tmp_path / "bad.json").write_text(json.dumps({**d, "min_p": bad}))
+        with pytest.raises(InputError, match="min_p must lie between 0 and 1"):
+            Verifier.load(tmp_path / "bad.json")
+    xyz, fields, _, _ = make_scene(0)
+    ws = write_segment(tmp_path / "ws", xyz, fields)
+    high = tmp_path / "high.json"
+    high.write_text(json.dumps({**d, "min_p": 0.999}))
+    run_count(ws, CountOptions(fruit_verifier=str(high)))
+    s = json.loads((ws / "count" / "summary.json").read_text())
+    assert s["fruit_verifier"]["min_p_fruit"] == 0.999 and s["fruits"] == 0 and s["fruits_rejected"] > 0
+    assert run_count(ws, CountOptions(fruit_verifier=str(high), min_p_fruit=0.999)).run is False
+    run_count(ws, CountOptions(fruit_verifier=str(high), min_p_fruit=0.0))  # the option overrides the file
+    s = json.loads((ws / "count" / "summary.json").read_text())
+    assert s["fruit_verifier"]["min_p_fruit"] == 0.0 and s["fruits_rejected"] == 0 and s["fruits"] > 0

@@ -6,8 +6,12 @@ counts an instance, :func:`verify_labeled` describes it by
 - **shape**: algebraic sphere fit of its points (radius, RMS residual against the radius), PCA
   flatness and elongation, extent against an apple's diameter;
 - **point count against the sensor's density**: its points against the median instance of the cloud;
-- **colour against the canopy around it**: chromaticity and brightness minus those of the canopy
-  within 20 cm;
+- **how far its colour stands out from the canopy's**: the Mahalanobis distance of its mean
+  chromaticity and brightness from the colours of the cloud's canopy (5 cm voxels), and from those of
+  the canopy within 20 cm, each in units of that canopy's own colour spread. The distance has no
+  direction, so a fruit counts as apple-coloured by being unlike the leaves, whether it is brighter
+  (most synthetic orchards), redder and darker (the held-out shifted ones) or yellow; a signed colour
+  difference learnt on one orchard flipped sign on the other (docs/model-card.md, "Fruit verifier");
 - **position**: height above the local ground, distance to the canopy and the canopy around it,
   distance to the nearest pole;
 - the segmenter's mean confidence,
@@ -15,26 +19,30 @@ counts an instance, :func:`verify_labeled` describes it by
 and a logistic regression on those features (standardised; trained by ``training.fruit_verifier.train`` on synthetic
 train tiles run through the stages, then Platt-calibrated on held-out val tiles) gives ``p_fruit``.
 The weights are a small JSON file shipped beside the model (``models/fruit_verifier.json``).
-Instances with ``p_fruit`` below ``min_p`` are not counted; the expected count of a tree is the sum
+Instances with ``p_fruit`` below ``min_p`` are not counted (the file's own operating point, chosen where
+the training's estimate of the count stage's fruit F1 on its val tiles peaks; ``count --min-p-fruit``
+overrides it); the expected count of a tree is the sum
 of ``p_fruit`` over its candidates, rejected ones included (a calibrated p makes that sum an unbiased
 count of the real fruits among them).
 
 **The tree's own prior** (:func:`adapt_to_trees`). The regression's p is calibrated for the share of
-real fruit among the candidates it was calibrated on (``Verifier.prior``, 71 % for the shipped file).
-A tree that carries no fruit breaks that: all its candidates are leaves, and a third of them still pass.
+real fruit among the candidates it was calibrated on (``Verifier.prior``, 7 % for the shipped file).
+A tree that carries no fruit breaks that: all its candidates are leaves, and some of them still pass.
 So p is re-weighted to each tree's own share of real candidates, estimated from the candidates
 themselves (the fixed point of the EM of Saerens, Latinne & Decaestecker 2002, "Adjusting the outputs
 of a classifier to new a priori probabilities", found by bisection): first the cloud's share
 (``strength`` pseudo-candidates of the verifier's prior), then each tree's (``strength``
 pseudo-candidates of the cloud's). A tree whose best candidates look like leaves ends with a share
-near 0 and counts none; a loaded tree keeps its fruit. Off by default (``tree_prior`` 0 in the shipped
-file, ``count --tree-prior N`` turns it on): it is only as good as the regression's likelihood ratios,
-and on the held-out shifted orchards, whose real fruit looks like leaves to this regression, it drops
-nearly all of it (docs/model-card.md, "The tree's own prior").
+near 0 and counts none; a loaded tree keeps its fruit. It is only as good as the regression's
+likelihood ratios: with the signed colour differences of the first verifier it dropped nearly all the
+fruit of the held-out shifted orchards, whose apples looked like leaves to it; with the colour-outlier
+features it holds there, so the shipped file turns it on (``tree_prior`` 20; ``count --tree-prior 0``
+turns it off; docs/model-card.md, "The tree's own prior" and "A colour cue that transfers").
 
 Training: ``python -m orchard_yield.training.fruit_verifier train --data ROOT --work DIR --out FILE``
-(orchard_yield/training/fruit_verifier.py). Logistic regression rather than gradient boosting: 15 coefficients ship as text and
-evaluate with numpy, and on the synthetic val tiles it scored F1 0.855 at p >= 0.5 against 0.876 for ``HistGradientBoostingClassifier``."""
+(orchard_yield/training/fruit_verifier.py). Logistic regression rather than gradient boosting: 14 coefficients ship as text and
+evaluate with numpy, and on the 0.1.0 synthetic val tiles the first verifier scored F1 0.855 at p >= 0.5 against
+0.876 for ``HistGradientBoostingClassifier``."""
 
 from __future__ import annotations
 
@@ -46,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from orchard_yield.config import DEFAULT_MIN_P  # F1-best of 0.2-0.5 on the synth val tiles
+from orchard_yield.config import DEFAULT_MIN_P  # for verifier files that record no operating point
 from orchard_yield.errors import InputError
 from orchard_yield.labels import APPLE, CANOPY, GROUND, POLE
 
@@ -56,19 +64,22 @@ APPLE_DIAMETER_M = 0.07
 CONTEXT_VOXEL_M = 0.05  # canopy/pole context kept on a 5 cm grid (bounded memory on any cloud)
 GROUND_CELL_M = 0.5
 COLOUR_RADIUS_M = 0.2
+LOCAL_COLOUR_MIN_VOXELS = 8  # fewer canopy voxels: no spread (within COLOUR_RADIUS_M: the cloud's is used)
+COLOUR_VARIANCE_FLOOR = 1e-5  # added to the canopy colour covariance (a uniform canopy is not infinitely tight)
 FEATURES = (
     "log_points", "log_points_rel", "sphere_radius", "sphere_rms_rel", "flatness", "elongation", "extent_rel",
-    "chroma_r_diff", "chroma_g_diff", "brightness_diff", "height", "canopy_distance", "log_canopy_near",
+    "colour_outlier", "colour_outlier_local", "height", "canopy_distance", "log_canopy_near",
     "pole_distance", "confidence",
 )  # fmt: skip
-COLOUR_COLUMNS = [FEATURES.index(f) for f in ("chroma_r_diff", "chroma_g_diff", "brightness_diff")]
+COLOUR_COLUMNS = [FEATURES.index(f) for f in ("colour_outlier", "colour_outlier_local")]
 
 
 # ============================================================================ features
 @dataclass
 class Candidates:
-    """Apple instances of a labeled cloud: ``ids`` (sorted), ``features`` (n, len(FEATURES)), the
-    majority ``tree`` label of each, and ``points`` per instance."""
+    """Apple instances of a labeled cloud: ``ids`` (sorted), ``features`` (n, len(FEATURES); the colour
+    features NaN where the cloud's canopy has no colour to compare with), the majority ``tree`` label of
+    each, and ``points`` per instance."""
 
     ids: np.ndarray
     features: np.ndarray
@@ -106,6 +117,23 @@ def _chroma(rgb: np.ndarray) -> np.ndarray:
     tot = rgb.sum(axis=1)
     safe = np.maximum(tot, 1.0)
     return np.stack([rgb[:, 0] / safe, rgb[:, 1] / safe, tot / 765.0], axis=1)
+
+
+def _colour_spread(colours: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Mean and inverse covariance (floored by COLOUR_VARIANCE_FLOOR) of rows of (r, g, brightness);
+    None when they cannot say what the canopy's colour is: fewer than LOCAL_COLOUR_MIN_VOXELS rows, or
+    one colour throughout (total variance under the floor: a cloud stored with a constant RGB)."""
+    if len(colours) < LOCAL_COLOUR_MIN_VOXELS:
+        return None
+    cov = np.cov(colours.T)
+    if np.trace(cov) < COLOUR_VARIANCE_FLOOR:
+        return None
+    return colours.mean(axis=0), np.linalg.inv(cov + COLOUR_VARIANCE_FLOOR * np.eye(3))
+
+
+def _mahalanobis(diff: np.ndarray, inv_cov: np.ndarray) -> np.ndarray:
+    """log(1 + Mahalanobis distance) of rows of colour differences (log: heavy tails of bright fruit)."""
+    return np.log1p(np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", diff, inv_cov, diff), 0.0)))
 
 
 def candidates_from_arrays(
@@ -188,6 +216,7 @@ def _features(acc: _Accumulator) -> Candidates:
     feats = np.zeros((len(ids), len(FEATURES)))
     trees = np.zeros(len(ids), np.int64)
     centres = np.zeros((len(ids), 3))
+    colours = np.zeros((len(ids), 3))
     for k, g in enumerate(groups):
         p = a["xyz"][g]
         c = p.mean(axis=0)
@@ -211,28 +240,29 @@ def _features(acc: _Accumulator) -> Candidates:
         trees[k] = int(np.bincount(t).argmax()) if len(t) else 0
         feats[k, :7] = [np.log(len(p)), np.log(len(p) / med_n), radius, rms_rel, ev[2] / ev[0], ev[1] / ev[0],
                         extent / APPLE_DIAMETER_M]  # fmt: skip
-        feats[k, 14] = float(a["conf"][g].mean())
-        fc = chroma[g].mean(axis=0)
-        feats[k, 7:10] = fc  # absolute until the canopy around it is known (below)
-    # colour against the canopy within COLOUR_RADIUS_M, canopy distance and crowd, pole distance, height
+        feats[k, 13] = float(a["conf"][g].mean())
+        colours[k] = chroma[g].mean(axis=0)
+    # colour outlier against the cloud's and the nearby canopy, canopy distance and crowd, pole distance, height
     if c_kd is not None:
         d, _ = c_kd.query(centres)
-        feats[:, 11] = np.minimum(d, 2.0)
+        feats[:, 10] = np.minimum(d, 2.0)
         near = c_kd.query_ball_point(centres, COLOUR_RADIUS_M)
-        glob = cvals[:, :3].mean(axis=0)
+        cc = cvals[:, :3]
+        spread = _colour_spread(cc)
+        feats[:, 7] = _mahalanobis(colours - spread[0], spread[1]) if spread else np.nan
         for k, nb in enumerate(near):
-            ref = cvals[nb, :3].mean(axis=0) if len(nb) else glob
-            feats[k, 7:10] -= ref
-            feats[k, 12] = np.log1p(len(nb))
-    else:
-        feats[:, 11] = 2.0
-        feats[:, 7:10] -= np.array([1 / 3, 1 / 3, 0.5])
-    feats[:, 13] = np.minimum(p_kd.query(centres)[0], 2.0) if p_kd is not None else 2.0
+            feats[k, 11] = np.log1p(len(nb))
+            local = _colour_spread(cc[nb]) if spread else None
+            feats[k, 8] = _mahalanobis(colours[k : k + 1] - local[0], local[1])[0] if local else feats[k, 7]
+    else:  # no canopy to stand out from: no colour evidence
+        feats[:, 10] = 2.0
+        feats[:, COLOUR_COLUMNS] = np.nan
+    feats[:, 12] = np.minimum(p_kd.query(centres)[0], 2.0) if p_kd is not None else 2.0
     if g_kd is not None:
         _, j = g_kd.query(centres[:, :2])
-        feats[:, 10] = centres[:, 2] - g_z[j]
+        feats[:, 9] = centres[:, 2] - g_z[j]
     else:
-        feats[:, 10] = centres[:, 2] - z_floor
+        feats[:, 9] = centres[:, 2] - z_floor
     return Candidates(ids.astype(np.int64), feats, trees, counts.astype(np.int64), acc.has_rgb)
 
 
@@ -251,6 +281,13 @@ def candidates_from_labeled(path: str | os.PathLike, chunk_points: int = 2_000_0
     return _features(acc)
 
 
+def fill_colour(x: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """``x`` (modified) with each NaN colour feature replaced by ``mean``'s value for it."""
+    c = x[:, COLOUR_COLUMNS]
+    x[:, COLOUR_COLUMNS] = np.where(np.isfinite(c), c, mean[COLOUR_COLUMNS])
+    return x
+
+
 # ============================================================================ the model
 @dataclass
 class Verifier:
@@ -266,16 +303,19 @@ class Verifier:
     file: str = VERIFIER_PATH.name  # the file it was loaded from (named in the count summary)
     prior: float | None = None  # share of real fruit among the candidates p is calibrated for
     tree_prior: float = 0.0  # adapt_to_trees' strength (pseudo-candidates) that the count stage uses; 0 = off
+    min_p: float | None = None  # its operating point: the count stage's min_p_fruit (None: DEFAULT_MIN_P)
 
     def logit(self, x: np.ndarray) -> np.ndarray:
         # standardised features clipped to +-Z_CLIP: a linear model must not extrapolate without bound
         # from a feature that barely varied in training (e.g. the canopy distance of synthetic fruit)
-        z = np.clip((np.asarray(x, np.float64) - self.mean) / self.scale, -Z_CLIP, Z_CLIP)
+        x = fill_colour(np.array(x, dtype=np.float64), self.mean)
+        z = np.clip((x - self.mean) / self.scale, -Z_CLIP, Z_CLIP)
         return z @ self.coef + self.intercept
 
     def predict(self, x: np.ndarray, has_rgb: bool = True) -> np.ndarray:
-        """Calibrated probability per row of features; without colour the colour features count as
-        their training mean (no evidence either way)."""
+        """Calibrated probability per row of features; without colour (or with a NaN colour feature:
+        no canopy colour to compare with) the colour features count as their training mean (no evidence
+        either way)."""
         x = np.array(x, dtype=np.float64)
         if not has_rgb:
             x[:, COLOUR_COLUMNS] = self.mean[COLOUR_COLUMNS]
@@ -283,9 +323,9 @@ class Verifier:
         return 1.0 / (1.0 + np.exp(-np.clip(s, -50, 50)))
 
     def to_dict(self) -> dict[str, Any]:
-        return {"format": 1, "features": list(FEATURES), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
+        return {"format": 2, "features": list(FEATURES), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
                 "coef": self.coef.tolist(), "intercept": self.intercept, "platt_a": self.platt_a,
-                "platt_b": self.platt_b, "prior": self.prior, "tree_prior": self.tree_prior,
+                "platt_b": self.platt_b, "prior": self.prior, "tree_prior": self.tree_prior, "min_p": self.min_p,
                 "info": self.info or {}}  # fmt: skip
 
     @classmethod
@@ -309,10 +349,14 @@ class Verifier:
                 raise ValueError(f"prior must lie strictly between 0 and 1 (got {prior})")
             if not (np.isfinite(tree_prior) and tree_prior >= 0):
                 raise ValueError(f"tree_prior must be a pseudo-count >= 0 (got {tree_prior})")
+            min_p = d.get("min_p")
+            if min_p is not None and not (np.isfinite(float(min_p)) and 0.0 <= float(min_p) <= 1.0):
+                raise ValueError(f"min_p must lie between 0 and 1 (got {min_p})")
             if tree_prior > 0 and prior is None:
                 raise ValueError("tree_prior needs the prior the verifier was calibrated for: add \"prior\" or set tree_prior 0")
             return cls(*arrays, float(d["intercept"]), float(d["platt_a"]), float(d["platt_b"]), d.get("info"), p.name,
-                       None if prior is None else float(prior), tree_prior)  # fmt: skip
+                       None if prior is None else float(prior), tree_prior,
+                       None if min_p is None else float(min_p))  # fmt: skip
         except (ValueError, KeyError, TypeError) as e:
             raise InputError(f"fruit verifier {p} is not a valid verifier file ({e})") from None
 
@@ -387,6 +431,14 @@ def tree_prior_strength(ver: Verifier, tree_prior: float | None) -> float:
     return strength
 
 
+def operating_min_p(ver: Verifier, min_p_fruit: float | None) -> float:
+    """The count stage's min_p_fruit: the option when given, else the verifier file's operating point
+    (chosen when it was trained), else DEFAULT_MIN_P (files that record none)."""
+    if min_p_fruit is not None:
+        return float(min_p_fruit)
+    return DEFAULT_MIN_P if ver.min_p is None else float(ver.min_p)
+
+
 # ============================================================================ count stage hook
 @dataclass
 class Verification:
@@ -422,15 +474,17 @@ class Verification:
             summary["fruit_verifier"]["cloud_fruit_share"] = round(self.cloud_share, 4) if np.isfinite(self.cloud_share) else None
 
 
-def verify_labeled(path: str | os.PathLike, pts, min_p: float = DEFAULT_MIN_P, chunk_points: int = 2_000_000,
+def verify_labeled(path: str | os.PathLike, pts, min_p: float | None = None, chunk_points: int = 2_000_000,
                    verifier: Verifier | None = None, tree_prior: float | None = None,
                    min_points: int = 0) -> Verification:  # fmt: skip
     """p_fruit of every apple instance of the labeled cloud at ``path``, adapted to each tree's share
     of real candidates (:func:`adapt_to_trees`, strength ``tree_prior``, None = the verifier file's,
     estimated from the candidates of at least ``min_points`` points); the instances below ``min_p`` are
-    taken out of ``pts`` (the count stage's points: their instance id set to 0, so they are not counted)."""
+    taken out of ``pts`` (the count stage's points: their instance id set to 0, so they are not counted);
+    ``min_p`` None: the verifier file's operating point (:func:`operating_min_p`)."""
     cand = candidates_from_labeled(path, chunk_points)
     ver = verifier or Verifier.load()
+    min_p = operating_min_p(ver, min_p)
     p = ver.predict(cand.features, cand.has_rgb) if len(cand.ids) else np.zeros(0)
     strength = tree_prior_strength(ver, tree_prior)
     cloud_share, shares = float("nan"), None

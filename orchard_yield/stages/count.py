@@ -31,10 +31,11 @@ from orchard_yield.labels import APPLE, CANOPY, TRUNK
 from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "7"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
+CODE_VERSION = "8"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
 # delineation, count intervals; 4: noise-aware sizing, merged fruit, shrinkage, kg intervals, size classes;
 # 5: fruit verifier (p_fruit, n_fruits_expected, min_p_fruit); 6: summary in_rows, open_alleys, stands_in_rows, layout_note;
-# 7: p_fruit adapted to each tree's share of real candidates (tree_prior, per_tree.fruit_share)
+# 7: p_fruit adapted to each tree's share of real candidates (tree_prior, per_tree.fruit_share);
+# 8: the verifier's colour-outlier features and its own operating point (min_p_fruit from the file)
 Options = CountOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False
@@ -559,9 +560,10 @@ def run_count(
 
     ver_path = Path(opts.fruit_verifier).absolute() if opts.fruit_verifier else VERIFIER_PATH
     verifier = Verifier.load(ver_path)  # a missing or foreign file is one line before any work
-    from orchard_yield.orchard.fruit_verify import tree_prior_strength
+    from orchard_yield.orchard.fruit_verify import operating_min_p, tree_prior_strength
 
     strength = tree_prior_strength(verifier, opts.tree_prior)  # so is a verifier that cannot adapt to trees
+    min_p = operating_min_p(verifier, opts.min_p_fruit)
 
     def body(run: StageRun) -> dict[str, Path]:
         with run.timed("read"):
@@ -570,7 +572,7 @@ def run_count(
         with run.timed("verify"):  # p_fruit per apple instance; those below min_p_fruit leave pts
             from orchard_yield.orchard.fruit_verify import verify_labeled
 
-            verified = verify_labeled(labeled, pts, opts.min_p_fruit, opts.chunk_points, verifier, strength,
+            verified = verify_labeled(labeled, pts, min_p, opts.chunk_points, verifier, strength,
                                       opts.min_points)  # fmt: skip
         with run.timed("count"):
             per_tree, fruits, summary, size_classes = count_trees(pts, opts, seg, hand, str(cal_path) if cal_path else None)
@@ -628,6 +630,7 @@ def run_count(
     o.pop("calibration")
     o.pop("fruit_verifier")
     o["tree_prior"] = strength  # the strength used (the file's when not given; the file is hashed as well)
+    o["min_p_fruit"] = min_p  # likewise the operating point used
     return run_stage(ws, STAGE, inputs, o, body, CODE_VERSION, force=force, dry_run=dry_run)
 
 

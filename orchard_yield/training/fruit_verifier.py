@@ -1,11 +1,12 @@
 """Training and scoring the fruit verifier (orchard_yield.orchard.fruit_verify) on synthetic tiles run
 through tile → segment: features of each apple instance, labelled real when it matches an observable true
 apple (IoU > 0.5); logistic regression, Platt-calibrated on val (or with ``--platt-on out-of-fold`` on the
-training tiles' out-of-fold logits). Writes ``models/fruit_verifier.json``; the shipped file's recipe is
+training tiles' out-of-fold logits); its operating point (``min_p``, the count stage's default
+min_p_fruit) is where the count stage's fruit F1 on the calibration tiles peaks (:func:`count_f1_by_min_p`). Writes ``models/fruit_verifier.json``; the shipped file's recipe is
 ``scripts/build_models.sh verifier``.
 
     python -m orchard_yield.training.fruit_verifier train --data ROOT [--data ROOT2 ...] --work DIR [--out FILE]
-        [--platt-on val|out-of-fold] [--ignore FEATURE ...]
+        [--platt-on val|out-of-fold] [--ignore FEATURE ...] [--tree-prior N]
     python -m orchard_yield.training.fruit_verifier score --data ROOT --work DIR [--split test]
 """
 
@@ -24,7 +25,9 @@ from orchard_yield.orchard.fruit_verify import (
     VERIFIER_PATH,
     Candidates,
     Verifier,
+    adapt_to_trees,
     candidates_from_labeled,
+    fill_colour,
 )
 
 
@@ -45,10 +48,12 @@ def labelled_candidates(workspace: str | os.PathLike, truth) -> tuple[Candidates
     return cand, np.array([ok.get(int(i), False) for i in cand.ids], dtype=bool)
 
 
-def _collect(data_root, split: str, work: Path, min_points: int, model=None,
-             tiles: list | None = None) -> tuple[np.ndarray, np.ndarray, list]:  # fmt: skip
+def _collect(data_root, split: str, work: Path, min_points: int, model=None, tiles: list | None = None,
+             observable: list | None = None, trees: list | None = None) -> tuple[np.ndarray, np.ndarray, list]:  # fmt: skip
     """Features and labels of every candidate of ``split`` run through tile -> segment; ``names`` the sensor
-    of each; ``tiles`` (when given, a list) receives the index of each candidate's tile."""
+    of each; ``tiles`` (when given, a list) receives the index of each candidate's tile, ``observable`` the
+    number of true apples of at least ``min_points`` points of each tile (what the evaluation counts),
+    ``trees`` each candidate's tree id."""
     from orchard_yield.io.hops import list_tiles
     from orchard_yield.training.evaluate import cloud_truth, run_stages_on
 
@@ -56,13 +61,18 @@ def _collect(data_root, split: str, work: Path, min_points: int, model=None,
     for k, (sensor, path) in enumerate(list_tiles(data_root, split)):
         ws = work / split / sensor / path.stem
         run_stages_on(path, ws, model, count=False)  # the verifier learns from segment's instances
-        cand, y = labelled_candidates(ws, cloud_truth(path))
+        truth = cloud_truth(path)
+        cand, y = labelled_candidates(ws, truth)
+        if observable is not None:
+            observable.append(int((np.unique(truth.fruit[truth.fruit > 0], return_counts=True)[1] >= min_points).sum()))
         keep = cand.points >= min_points  # what the count stage would consider
         xs.append(cand.features[keep])
         ys.append(y[keep])
         names += [sensor] * int(keep.sum())
         if tiles is not None:
             tiles += [k] * int(keep.sum())
+        if trees is not None:
+            trees += cand.tree[keep].tolist()
     return np.concatenate(xs), np.concatenate(ys), names
 
 
@@ -105,6 +115,37 @@ def f1_by_threshold(p: np.ndarray, y: np.ndarray, thresholds=(0.1, 0.2, 0.3, 0.4
     return out
 
 
+def _adapted(p: np.ndarray, tiles: list, trees: list, ver: Verifier) -> np.ndarray:
+    """``p`` adapted to each tree of each tile (one cloud each) as the count stage adapts it with the
+    verifier's tree_prior; unchanged when that is 0."""
+    if ver.tree_prior <= 0:
+        return p
+    p, t, tr = p.copy(), np.asarray(tiles), np.asarray(trees)
+    for k in np.unique(t):
+        m = t == k
+        p[m] = adapt_to_trees(p[m], tr[m], ver.prior, ver.tree_prior)[0]
+    return p
+
+
+def best_min_p(count_f1: dict[str, float]) -> float:
+    """The F1-best threshold of :func:`count_f1_by_min_p`'s table (the lowest of equal ones)."""
+    return float(max(count_f1, key=lambda t: (count_f1[t], -float(t))))
+
+
+MIN_P_GRID = tuple(round(0.05 * k, 2) for k in range(1, 13))  # 0.05 ... 0.6: the operating points tried
+
+
+def count_f1_by_min_p(p: np.ndarray, y: np.ndarray, observable: int, grid=MIN_P_GRID) -> dict[str, float]:
+    """The count stage's fruit F1 if it kept the candidates with p >= each threshold: 2 TP / (kept +
+    observable true apples); the verifier's own F1 ignores the apples the segmenter never found, and with
+    most of them missed (docs/model-card.md) the F1-best threshold is lower than the candidates' own."""
+    out = {}
+    for t in grid:
+        keep = p >= t
+        out[str(t)] = round(2.0 * float((keep & y).sum()) / max(int(keep.sum()) + observable, 1), 4)
+    return out
+
+
 def verifier_scores(p: np.ndarray, y: np.ndarray, min_p: float = DEFAULT_MIN_P) -> dict[str, float]:
     """The verifier's own precision/recall at ``min_p`` (positives: real fruits), and the candidates'."""
     keep = p >= min_p
@@ -119,7 +160,7 @@ def verifier_scores(p: np.ndarray, y: np.ndarray, min_p: float = DEFAULT_MIN_P) 
 
 def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str | os.PathLike = VERIFIER_PATH,
           train_split: str = "train", calib_split: str = "val", model=None, seed: int = 0,
-          ignore: tuple[str, ...] = (), platt_on: str = "val") -> dict:  # fmt: skip
+          ignore: tuple[str, ...] = (), platt_on: str = "val", tree_prior: float = 0.0) -> dict:  # fmt: skip
     """Fit the verifier on ``train_split`` of one or more data roots (run through the stages into ``work``),
     Platt-calibrate it, write ``out`` and return its info (scores and reliability on ``calib_split``).
 
@@ -127,7 +168,9 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
     ``"out-of-fold"`` on the training candidates' out-of-fold logits (5 folds of whole tiles), ``calib_split``
     then only scored: with few val tiles p follows their share of real candidates (5 % on the randomised
     val tiles against 23 % in training). Several roots pool their candidates, each root weighing the same.
-    ``ignore``: features left out (held at their mean, coefficient 0)."""
+    ``ignore``: features left out (held at their mean, coefficient 0). ``tree_prior``: the count stage's
+    strength recorded in the file (0 = off); the operating point is then chosen on the val p adapted to
+    each val tree, as the count stage will adapt it."""
     from sklearn.linear_model import LogisticRegression
 
     from orchard_yield.config import CountOptions
@@ -138,20 +181,26 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
     work = Path(work)
     mp = CountOptions().min_points
     roots = [data_root] if isinstance(data_root, (str, os.PathLike)) else list(data_root)
-    parts, val_parts, groups = [], [], []
+    if not (np.isfinite(tree_prior) and tree_prior >= 0):
+        raise ValueError(f"tree_prior must be a pseudo-count >= 0 (got {tree_prior})")
+    parts, val_parts, groups, observable, val_trees, val_tiles = [], [], [], [], [], []
     for i, root in enumerate(roots):  # each root's workspaces apart
         wr = work / f"root{i}" if len(roots) > 1 else work
         g: list[int] = []
         parts.append(_collect(root, train_split, wr, mp, model, tiles=g))
         groups += [1000 * i + k for k in g]
-        val_parts.append(_collect(root, calib_split, wr, mp, model))
+        vk: list[int] = []
+        val_parts.append(_collect(root, calib_split, wr, mp, model, tiles=vk, observable=observable, trees=val_trees))
+        val_tiles += [1000 * i + k for k in vk]
     x, y = np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts])
     w = None  # one root: unweighted (the shipped recipe)
     if len(roots) > 1:  # each root weighs the same in total (randomised orchards give 10x the candidates)
         w = np.concatenate([np.full(len(q[1]), len(y) / (len(roots) * max(len(q[1]), 1))) for q in parts])
     xv, yv = np.concatenate([q[0] for q in val_parts]), np.concatenate([q[1] for q in val_parts])
     names_v = [n for q in val_parts for n in q[2]]
-    mean, scale = x.mean(axis=0), x.std(axis=0)
+    mean = np.nanmean(x, axis=0)  # NaN: a colour feature of a cloud without canopy colour (counts as the mean)
+    x = fill_colour(x, mean)
+    scale = x.std(axis=0)
     scale[scale < 1e-9] = 1.0
     for f in ignore:
         j = FEATURES.index(f)
@@ -172,10 +221,17 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
         tr_info.update(out_of_fold=verifier_scores(p_oof, y), f1_by_min_p=f1_by_threshold(p_oof, y))
     ver.platt_a, ver.platt_b = float(platt.coef_[0, 0]), float(platt.intercept_[0])
     pv = ver.predict(xv)
-    per = {s: verifier_scores(pv[np.array(names_v) == s], yv[np.array(names_v) == s]) for s in sorted(set(names_v))}
+    ver.tree_prior = float(tree_prior)
+    pv = _adapted(pv, val_tiles, val_trees, ver)  # p as the count stage gives it
+    count_f1 = count_f1_by_min_p(pv, yv, sum(observable))
+    ver.min_p = best_min_p(count_f1)
+    per = {s: verifier_scores(pv[np.array(names_v) == s], yv[np.array(names_v) == s], ver.min_p)
+           for s in sorted(set(names_v))}
     ver.info = {"train": tr_info,
-                "calibration": {"split": calib_split, **verifier_scores(pv, yv), "per_sensor": per,
-                                "reliability": reliability(pv, yv), "f1_by_min_p": f1_by_threshold(pv, yv)},
+                "calibration": {"split": calib_split, **verifier_scores(pv, yv, ver.min_p), "per_sensor": per,
+                                "reliability": reliability(pv, yv), "f1_by_min_p": f1_by_threshold(pv, yv),
+                                "observable": int(sum(observable)), "count_f1_by_min_p": count_f1,
+                                "min_p": ver.min_p},
                 "data_root": [str(r) for r in roots]}  # fmt: skip
     atomic_write_json(Path(out), ver.to_dict())
     return ver.info
@@ -183,14 +239,22 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
 
 def score(data_root: str | os.PathLike, work: str | os.PathLike, split: str = "test", model=None,
           verifier: Verifier | None = None) -> dict:  # fmt: skip
-    """The verifier's own precision/recall (and reliability) on ``split`` run through tile -> segment."""
+    """The verifier's own precision/recall (and reliability) on ``split`` run through tile -> segment, with
+    p adapted to each tree as the count stage adapts it and at the file's operating point."""
     from orchard_yield.config import CountOptions
+    from orchard_yield.orchard.fruit_verify import operating_min_p
 
-    x, y, names = _collect(data_root, split, Path(work), CountOptions().min_points, model)
-    p = (verifier or Verifier.load()).predict(x)
+    obs: list[int] = []
+    tiles: list[int] = []
+    trees: list[int] = []
+    x, y, names = _collect(data_root, split, Path(work), CountOptions().min_points, model, tiles=tiles,
+                           observable=obs, trees=trees)  # fmt: skip
+    ver = verifier or Verifier.load()
+    p, t = _adapted(ver.predict(x), tiles, trees, ver), operating_min_p(ver, None)
     nm = np.array(names)
-    return {"split": split, **verifier_scores(p, y), "reliability": reliability(p, y),
-            "per_sensor": {s: verifier_scores(p[nm == s], y[nm == s]) for s in sorted(set(names))}}  # fmt: skip
+    return {"split": split, "min_p": t, **verifier_scores(p, y, t), "reliability": reliability(p, y),
+            "observable": int(sum(obs)), "count_f1_by_min_p": count_f1_by_min_p(p, y, sum(obs)),
+            "per_sensor": {s: verifier_scores(p[nm == s], y[nm == s], t) for s in sorted(set(names))}}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -211,10 +275,13 @@ def main(argv: list[str] | None = None) -> None:
     t.add_argument("--platt-on", choices=("val", "out-of-fold"), default="val",
                    help="fit the calibration on the val split (the shipped recipe) or on out-of-fold training logits")
     t.add_argument("--ignore", action="append", default=[], choices=FEATURES, help="leave a feature out (repeatable)")
+    t.add_argument("--tree-prior", type=float, default=0.0,
+                   help="the count stage's tree_prior recorded in the file (0 = off); the operating point is chosen with it")
     s.add_argument("--split", default="test")
     a = ap.parse_args(argv)
     if a.cmd == "train":
-        info = train(a.data, a.work, a.out, model=a.model, ignore=tuple(a.ignore), platt_on=a.platt_on)
+        info = train(a.data, a.work, a.out, model=a.model, ignore=tuple(a.ignore), platt_on=a.platt_on,
+                     tree_prior=a.tree_prior)
         print(json.dumps(info, indent=1))
     else:
         print(json.dumps(score(a.data, a.work, a.split, a.model), indent=1))
