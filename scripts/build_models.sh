@@ -32,7 +32,7 @@
 # also makes all of $ROOT/random for its 6 tiles per sensor), $RUNS/colourless (configs/train/colourless_cpu.yaml, input
 # geometry + intensity; skipped on an older checkout without `model.input_features`),
 # $RUNS/verifier/fruit_verifier.json (the count stage's fruit verifier, orchard_yield/models/fruit_verifier.json:
-# a logistic regression on default.pt's apple instances of $ROOT/vmix, tree prior 20; docs/model-card.md
+# gradient-boosted trees on default.pt's apple instances of $ROOT/vmix, tree prior 20; docs/model-card.md
 # "Fruit verifier" and "A colour cue that transfers").
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -230,7 +230,7 @@ model_verifier() {  # tile -> segment with the shipped default.pt on every tile 
   [[ -f $out ]] && { echo "up to date: $out"; return; }
   mkdir -p "$RUNS/verifier"
   $PY -m orchard_yield.training.fruit_verifier train --data "$ROOT/vmix" --work "$RUNS/verifier/work" \
-    --out "$out" --platt-on val --tree-prior 20
+    --out "$out" --platt-on val --tree-prior 20 --kind trees
 }
 
 evaluate_all() {  # in-distribution, shifted and colourless test sets, per model present

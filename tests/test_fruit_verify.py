@@ -221,7 +221,7 @@ def test_the_verifier_file_is_an_input_of_count(tmp_path):
     assert run_count(ws, CountOptions(fruit_verifier=str(mine))).run is False
     s1 = json.loads((ws / "count" / "summary.json").read_text())
     assert s1["fruits"] == s0["fruits"] and s1["fruit_verifier"]["file"] == "mine.json"
-    d["intercept"] = float(d["intercept"]) - 50.0  # a verifier that rejects every candidate
+    d["platt_b"] = float(d["platt_b"]) - 50.0  # a verifier that rejects every candidate
     mine.write_text(json.dumps(d))
     assert run_count(ws, CountOptions(fruit_verifier=str(mine))).run is True
     assert json.loads((ws / "count" / "summary.json").read_text())["fruits"] == 0
@@ -317,7 +317,7 @@ def test_verifier_file_prior_and_tree_prior(tmp_path):
         run_count(ws, CountOptions(fruit_verifier=str(old), tree_prior=20))
     assert f'"prior": {cal["precision_before"]}' in e.value.hint
     assert not (ws / "count").exists()
-    run_count(ws, CountOptions(tree_prior=0))
+    run_count(ws, CountOptions(tree_prior=0, min_p_fruit=0.0))  # every candidate counted, with its raw p
     f0 = pd.read_parquet(ws / "count" / "fruits.parquet")
     s0 = json.loads((ws / "count" / "summary.json").read_text())
     assert pd.read_parquet(ws / "count" / "per_tree.parquet")["fruit_share"].isna().all()
@@ -375,3 +375,37 @@ def test_the_verifier_file_carries_its_operating_point(tmp_path):
     run_count(ws, CountOptions(fruit_verifier=str(high), min_p_fruit=0.0))  # the option overrides the file
     s = json.loads((ws / "count" / "summary.json").read_text())
     assert s["fruit_verifier"]["min_p_fruit"] == 0.0 and s["fruits_rejected"] == 0 and s["fruits"] > 0
+
+
+def test_tree_ensemble_equals_scikit_learn_and_survives_the_file(tmp_path):
+    """The exported trees give scikit-learn's own logits (NaN included), round-trip through the verifier
+    file, and a broken node table is one line on load."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from orchard_yield.errors import InputError
+    from orchard_yield.orchard.fruit_verify import TreeEnsemble
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(1500, len(FEATURES)))
+    x[rng.random(x.shape) < 0.05] = np.nan
+    y = np.nan_to_num(x[:, 0]) + np.nan_to_num(x[:, 3]) ** 2 > 1
+    gb = HistGradientBoostingClassifier(max_iter=20, max_leaf_nodes=7, early_stopping=False, random_state=0).fit(x, y)
+    trees = TreeEnsemble.from_sklearn(gb)
+    xt = rng.normal(size=(3000, len(FEATURES)))
+    xt[rng.random(xt.shape) < 0.05] = np.nan
+    assert np.allclose(trees.raw(xt), gb.decision_function(xt), rtol=0, atol=1e-12)
+    ver = Verifier(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), np.zeros(len(FEATURES)), 0.0, trees=trees)
+    path = tmp_path / "trees.json"
+    path.write_text(json.dumps(ver.to_dict()))
+    back = Verifier.load(path)
+    finite = np.nan_to_num(xt)  # the colour columns' NaN would count as the mean (0 here): compare on numbers
+    assert np.array_equal(back.predict(finite), ver.predict(finite))
+    assert np.allclose(back.logit(finite), gb.decision_function(finite), rtol=0, atol=1e-12)
+    d = json.loads(path.read_text())
+    inner = d["trees"]["leaf"].index(False)
+    for key, bad in (("left", 0), ("feature", len(FEATURES))):  # a loop back to the root; a feature not there
+        broken = json.loads(json.dumps(d))
+        broken["trees"][key][inner] = bad if key == "feature" else broken["trees"]["roots"][0]
+        path.write_text(json.dumps(broken))
+        with pytest.raises(InputError, match="not a valid verifier file"):
+            Verifier.load(path)

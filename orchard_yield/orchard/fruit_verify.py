@@ -16,8 +16,9 @@ counts an instance, :func:`verify_labeled` describes it by
   distance to the nearest pole;
 - the segmenter's mean confidence,
 
-and a logistic regression on those features (standardised; trained by ``training.fruit_verifier.train`` on synthetic
-train tiles run through the stages, then Platt-calibrated on held-out val tiles) gives ``p_fruit``.
+and a classifier on those features (trained by ``training.fruit_verifier.train`` on synthetic train tiles
+run through the stages, then Platt-calibrated on held-out val tiles) gives ``p_fruit``: gradient-boosted
+trees (:class:`TreeEnsemble`) in the shipped file, or a logistic regression on the standardised features.
 The weights are a small JSON file shipped beside the model (``models/fruit_verifier.json``).
 Instances with ``p_fruit`` below ``min_p`` are not counted (the file's own operating point, chosen where
 the training's estimate of the count stage's fruit F1 on its val tiles peaks; ``count --min-p-fruit``
@@ -40,9 +41,10 @@ features it holds there, so the shipped file turns it on (``tree_prior`` 20; ``c
 turns it off; docs/model-card.md, "The tree's own prior" and "A colour cue that transfers").
 
 Training: ``python -m orchard_yield.training.fruit_verifier train --data ROOT --work DIR --out FILE``
-(orchard_yield/training/fruit_verifier.py). Logistic regression rather than gradient boosting: 14 coefficients ship as text and
-evaluate with numpy, and on the 0.1.0 synthetic val tiles the first verifier scored F1 0.855 at p >= 0.5 against
-0.876 for ``HistGradientBoostingClassifier``."""
+(orchard_yield/training/fruit_verifier.py). The first verifier was a logistic regression: on the 0.1.0
+synthetic val tiles it scored F1 0.855 at p >= 0.5 against 0.876 for gradient boosting. On the held-out
+shifted orchards the trees kept more of the fruit whose colour is like the leaves', whose shape is the
+only cue, so they are shipped (``--kind trees``; docs/model-card.md, "A colour cue that transfers")."""
 
 from __future__ import annotations
 
@@ -289,6 +291,85 @@ def fill_colour(x: np.ndarray, mean: np.ndarray) -> np.ndarray:
 
 
 # ============================================================================ the model
+TREE_FIELDS = ("feature", "threshold", "left", "right", "missing_left", "leaf", "value")
+
+
+@dataclass
+class TreeEnsemble:
+    """Gradient-boosted regression trees on the raw features (a binary classifier's logit), exported
+    from scikit-learn's ``HistGradientBoostingClassifier`` and evaluated here: the verifier file stays
+    plain JSON read with numpy, and the count stage needs no scikit-learn. Node arrays of all trees
+    concatenated; ``roots`` the first node of each tree; a row goes left where its feature is
+    <= ``threshold`` (a NaN where ``missing_left``)."""
+
+    baseline: float
+    roots: np.ndarray
+    feature: np.ndarray
+    threshold: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+    missing_left: np.ndarray
+    leaf: np.ndarray
+    value: np.ndarray
+
+    def raw(self, x: np.ndarray) -> np.ndarray:
+        """The ensemble's logit per row of ``x``: the baseline plus the leaf value each tree sends it to."""
+        x = np.asarray(x, np.float64)
+        out = np.full(len(x), self.baseline)
+        for root in self.roots.tolist():
+            node = np.full(len(x), root, np.int64)
+            rows = np.arange(len(x))
+            while len(rows):
+                n = node[rows]
+                inner = ~self.leaf[n]
+                rows, n = rows[inner], n[inner]
+                v = x[rows, self.feature[n]]
+                left = np.where(np.isnan(v), self.missing_left[n], v <= self.threshold[n])
+                node[rows] = np.where(left, self.left[n], self.right[n])
+            out += self.value[node]
+        return out
+
+    @classmethod
+    def from_sklearn(cls, clf) -> TreeEnsemble:
+        """From a fitted binary ``HistGradientBoostingClassifier`` without categorical features."""
+        parts, roots, offset = [], [], 0
+        for (pred,) in clf._predictors:  # one tree per iteration (binary); scikit-learn's node table
+            nd = pred.nodes
+            if np.any(nd["is_categorical"]):
+                raise ValueError("categorical splits are not exported")
+            roots.append(offset)
+            parts.append((nd["feature_idx"], nd["num_threshold"], nd["left"] + offset, nd["right"] + offset,
+                          nd["missing_go_to_left"].astype(bool), nd["is_leaf"].astype(bool), nd["value"]))  # fmt: skip
+            offset += len(nd)
+        cols = [np.concatenate([q[k] for q in parts]) for k in range(len(TREE_FIELDS))]
+        return cls(float(np.ravel(clf._baseline_prediction)[0]), np.array(roots, np.int64),
+                   cols[0].astype(np.int64), cols[1].astype(np.float64), cols[2].astype(np.int64),
+                   cols[3].astype(np.int64), cols[4], cols[5], cols[6].astype(np.float64))  # fmt: skip
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"baseline": self.baseline, "roots": self.roots.tolist(),
+                **{k: getattr(self, k).tolist() for k in TREE_FIELDS}}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, d: dict, n_features: int) -> TreeEnsemble:
+        """Checked: equal lengths, features and children in range, finite thresholds and values."""
+        a = {k: np.asarray(d[k]) for k in TREE_FIELDS}
+        n = len(a["value"])
+        if n == 0 or any(len(v) != n for v in a.values()):
+            raise ValueError("trees: node arrays of unequal or zero length")
+        t = cls(float(d["baseline"]), np.asarray(d["roots"], np.int64), a["feature"].astype(np.int64),
+                a["threshold"].astype(np.float64), a["left"].astype(np.int64), a["right"].astype(np.int64),
+                a["missing_left"].astype(bool), a["leaf"].astype(bool), a["value"].astype(np.float64))  # fmt: skip
+        inner = ~t.leaf
+        if (len(t.roots) == 0 or np.any((t.roots < 0) | (t.roots >= n)) or not np.isfinite(t.baseline)
+                or np.any((t.feature[inner] < 0) | (t.feature[inner] >= n_features))
+                or np.any(t.left[inner] <= np.arange(n)[inner]) or np.any(t.right[inner] <= np.arange(n)[inner])
+                or np.any(t.left[inner] >= n) or np.any(t.right[inner] >= n)
+                or not np.all(np.isfinite(t.value)) or np.any(np.isnan(t.threshold[inner]))):  # fmt: skip
+            raise ValueError("trees: a node points outside its table, to itself or backwards, or holds no number")
+        return t
+
+
 @dataclass
 class Verifier:
     """Standardised logistic regression with Platt calibration: p = sigmoid(a * (w . z + b) + c)."""
@@ -304,11 +385,14 @@ class Verifier:
     prior: float | None = None  # share of real fruit among the candidates p is calibrated for
     tree_prior: float = 0.0  # adapt_to_trees' strength (pseudo-candidates) that the count stage uses; 0 = off
     min_p: float | None = None  # its operating point: the count stage's min_p_fruit (None: DEFAULT_MIN_P)
+    trees: TreeEnsemble | None = None  # gradient-boosted trees instead of the regression (coef unused)
 
     def logit(self, x: np.ndarray) -> np.ndarray:
         # standardised features clipped to +-Z_CLIP: a linear model must not extrapolate without bound
         # from a feature that barely varied in training (e.g. the canopy distance of synthetic fruit)
         x = fill_colour(np.array(x, dtype=np.float64), self.mean)
+        if self.trees is not None:  # trees split on raw values and extrapolate flat by themselves
+            return self.trees.raw(x)
         z = np.clip((x - self.mean) / self.scale, -Z_CLIP, Z_CLIP)
         return z @ self.coef + self.intercept
 
@@ -326,7 +410,7 @@ class Verifier:
         return {"format": 2, "features": list(FEATURES), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
                 "coef": self.coef.tolist(), "intercept": self.intercept, "platt_a": self.platt_a,
                 "platt_b": self.platt_b, "prior": self.prior, "tree_prior": self.tree_prior, "min_p": self.min_p,
-                "info": self.info or {}}  # fmt: skip
+                "trees": None if self.trees is None else self.trees.to_dict(), "info": self.info or {}}  # fmt: skip
 
     @classmethod
     def load(cls, path: str | os.PathLike = VERIFIER_PATH) -> Verifier:
@@ -354,10 +438,11 @@ class Verifier:
                 raise ValueError(f"min_p must lie between 0 and 1 (got {min_p})")
             if tree_prior > 0 and prior is None:
                 raise ValueError("tree_prior needs the prior the verifier was calibrated for: add \"prior\" or set tree_prior 0")
+            trees = TreeEnsemble.from_dict(d["trees"], len(FEATURES)) if d.get("trees") else None
             return cls(*arrays, float(d["intercept"]), float(d["platt_a"]), float(d["platt_b"]), d.get("info"), p.name,
                        None if prior is None else float(prior), tree_prior,
-                       None if min_p is None else float(min_p))  # fmt: skip
-        except (ValueError, KeyError, TypeError) as e:
+                       None if min_p is None else float(min_p), trees)  # fmt: skip
+        except (ValueError, KeyError, TypeError, IndexError) as e:
             raise InputError(f"fruit verifier {p} is not a valid verifier file ({e})") from None
 
 

@@ -1,12 +1,13 @@
 """Training and scoring the fruit verifier (orchard_yield.orchard.fruit_verify) on synthetic tiles run
 through tile → segment: features of each apple instance, labelled real when it matches an observable true
-apple (IoU > 0.5); logistic regression, Platt-calibrated on val (or with ``--platt-on out-of-fold`` on the
-training tiles' out-of-fold logits); its operating point (``min_p``, the count stage's default
-min_p_fruit) is where the count stage's fruit F1 on the calibration tiles peaks (:func:`count_f1_by_min_p`). Writes ``models/fruit_verifier.json``; the shipped file's recipe is
-``scripts/build_models.sh verifier``.
+apple (IoU > 0.5); logistic regression or gradient-boosted trees (``--kind``), Platt-calibrated on val
+(or, for the regression, with ``--platt-on out-of-fold`` on the training tiles' out-of-fold logits). Its
+operating point (``min_p``, the count stage's default min_p_fruit) is where the count stage's fruit F1
+on the calibration tiles peaks (:func:`count_f1_by_min_p`). Writes ``models/fruit_verifier.json``; the
+shipped file's recipe is ``scripts/build_models.sh verifier``.
 
     python -m orchard_yield.training.fruit_verifier train --data ROOT [--data ROOT2 ...] --work DIR [--out FILE]
-        [--platt-on val|out-of-fold] [--ignore FEATURE ...] [--tree-prior N]
+        [--platt-on val|out-of-fold] [--ignore FEATURE ...] [--tree-prior N] [--kind logistic|trees]
     python -m orchard_yield.training.fruit_verifier score --data ROOT --work DIR [--split test]
 """
 
@@ -24,6 +25,7 @@ from orchard_yield.orchard.fruit_verify import (
     FEATURES,
     VERIFIER_PATH,
     Candidates,
+    TreeEnsemble,
     Verifier,
     adapt_to_trees,
     candidates_from_labeled,
@@ -132,7 +134,8 @@ def best_min_p(count_f1: dict[str, float]) -> float:
     return float(max(count_f1, key=lambda t: (count_f1[t], -float(t))))
 
 
-MIN_P_GRID = tuple(round(0.05 * k, 2) for k in range(1, 13))  # 0.05 ... 0.6: the operating points tried
+MIN_P_GRID = tuple(round(0.05 * k, 2) for k in range(1, 19))  # 0.05 ... 0.9: the operating points tried
+TREES = {"max_iter": 100, "learning_rate": 0.1, "max_leaf_nodes": 15, "early_stopping": False}  # kind "trees"
 
 
 def count_f1_by_min_p(p: np.ndarray, y: np.ndarray, observable: int, grid=MIN_P_GRID) -> dict[str, float]:
@@ -160,7 +163,8 @@ def verifier_scores(p: np.ndarray, y: np.ndarray, min_p: float = DEFAULT_MIN_P) 
 
 def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str | os.PathLike = VERIFIER_PATH,
           train_split: str = "train", calib_split: str = "val", model=None, seed: int = 0,
-          ignore: tuple[str, ...] = (), platt_on: str = "val", tree_prior: float = 0.0) -> dict:  # fmt: skip
+          ignore: tuple[str, ...] = (), platt_on: str = "val", tree_prior: float = 0.0,
+          kind: str = "logistic") -> dict:  # fmt: skip
     """Fit the verifier on ``train_split`` of one or more data roots (run through the stages into ``work``),
     Platt-calibrate it, write ``out`` and return its info (scores and reliability on ``calib_split``).
 
@@ -168,6 +172,8 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
     ``"out-of-fold"`` on the training candidates' out-of-fold logits (5 folds of whole tiles), ``calib_split``
     then only scored: with few val tiles p follows their share of real candidates (5 % on the randomised
     val tiles against 23 % in training). Several roots pool their candidates, each root weighing the same.
+    ``kind``: ``"logistic"`` regression on the standardised features, or gradient-boosted ``"trees"``
+    (scikit-learn's HistGradientBoostingClassifier with ``TREES``, exported to the file as node tables).
     ``ignore``: features left out (held at their mean, coefficient 0). ``tree_prior``: the count stage's
     strength recorded in the file (0 = off); the operating point is then chosen on the val p adapted to
     each val tree, as the count stage will adapt it."""
@@ -178,6 +184,8 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
 
     if platt_on not in ("val", "out-of-fold"):
         raise ValueError(f"platt_on must be val or out-of-fold (got {platt_on!r})")
+    if kind not in ("logistic", "trees") or (kind == "trees" and platt_on != "val"):
+        raise ValueError(f"kind must be logistic, or trees with platt_on val (got {kind!r}, {platt_on!r})")
     work = Path(work)
     mp = CountOptions().min_points
     roots = [data_root] if isinstance(data_root, (str, os.PathLike)) else list(data_root)
@@ -206,10 +214,16 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
         j = FEATURES.index(f)
         x[:, j] = mean[j]
     z = (x - mean) / scale
-    lr = LogisticRegression(C=1.0, max_iter=2000, random_state=seed).fit(z, y, sample_weight=w)
-    ver = Verifier(mean, scale, lr.coef_[0].copy(), float(lr.intercept_[0]))
+    if kind == "trees":
+        from sklearn.ensemble import HistGradientBoostingClassifier
+
+        gb = HistGradientBoostingClassifier(**TREES, random_state=seed).fit(x, y, sample_weight=w)
+        ver = Verifier(mean, scale, np.zeros(len(FEATURES)), 0.0, trees=TreeEnsemble.from_sklearn(gb))
+    else:
+        lr = LogisticRegression(C=1.0, max_iter=2000, random_state=seed).fit(z, y, sample_weight=w)
+        ver = Verifier(mean, scale, lr.coef_[0].copy(), float(lr.intercept_[0]))
     tr_info: dict = {"split": train_split, "candidates": int(len(y)), "real": int(y.sum()), "ignored": list(ignore),
-                     "platt_on": platt_on}  # fmt: skip
+                     "platt_on": platt_on, "kind": kind}  # fmt: skip
     if platt_on == "val":
         platt = LogisticRegression(C=1e6, max_iter=2000).fit(ver.logit(xv)[:, None], yv)
         ver.prior = float(yv.mean())  # p is calibrated for the val candidates' share of real fruit
@@ -275,13 +289,15 @@ def main(argv: list[str] | None = None) -> None:
     t.add_argument("--platt-on", choices=("val", "out-of-fold"), default="val",
                    help="fit the calibration on the val split (the shipped recipe) or on out-of-fold training logits")
     t.add_argument("--ignore", action="append", default=[], choices=FEATURES, help="leave a feature out (repeatable)")
+    t.add_argument("--kind", choices=("logistic", "trees"), default="logistic",
+                   help="logistic regression or gradient-boosted trees (with --platt-on val)")
     t.add_argument("--tree-prior", type=float, default=0.0,
                    help="the count stage's tree_prior recorded in the file (0 = off); the operating point is chosen with it")
     s.add_argument("--split", default="test")
     a = ap.parse_args(argv)
     if a.cmd == "train":
         info = train(a.data, a.work, a.out, model=a.model, ignore=tuple(a.ignore), platt_on=a.platt_on,
-                     tree_prior=a.tree_prior)
+                     tree_prior=a.tree_prior, kind=a.kind)
         print(json.dumps(info, indent=1))
     else:
         print(json.dumps(score(a.data, a.work, a.split, a.model), indent=1))
