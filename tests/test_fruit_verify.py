@@ -394,7 +394,8 @@ def test_tree_ensemble_equals_scikit_learn_and_survives_the_file(tmp_path):
     xt = rng.normal(size=(3000, len(FEATURES)))
     xt[rng.random(xt.shape) < 0.05] = np.nan
     assert np.allclose(trees.raw(xt), gb.decision_function(xt), rtol=0, atol=1e-12)
-    ver = Verifier(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), np.zeros(len(FEATURES)), 0.0, trees=trees)
+    ver = Verifier(np.zeros(len(FEATURES)), np.ones(len(FEATURES)), np.zeros(len(FEATURES)), 0.0, trees=trees,
+                   info={"train": {"kind": "trees"}})  # fmt: skip
     path = tmp_path / "trees.json"
     path.write_text(json.dumps(ver.to_dict()))
     back = Verifier.load(path)
@@ -403,9 +404,13 @@ def test_tree_ensemble_equals_scikit_learn_and_survives_the_file(tmp_path):
     assert np.allclose(back.logit(finite), gb.decision_function(finite), rtol=0, atol=1e-12)
     d = json.loads(path.read_text())
     inner = d["trees"]["leaf"].index(False)
-    for key, bad in (("left", 0), ("feature", len(FEATURES))):  # a loop back to the root; a feature not there
+    for key, bad in (("left", 0), ("feature", len(FEATURES))):  # a root that is its own child; a feature not there
         broken = json.loads(json.dumps(d))
         broken["trees"][key][inner] = bad if key == "feature" else broken["trees"]["roots"][0]
         path.write_text(json.dumps(broken))
+        with pytest.raises(InputError, match="not a valid verifier file"):
+            Verifier.load(path)
+    for trees in ({**d["trees"], "value": [[v] for v in d["trees"]["value"]]}, {}, None):  # not flat; empty; gone
+        path.write_text(json.dumps({**d, "trees": trees}))
         with pytest.raises(InputError, match="not a valid verifier file"):
             Verifier.load(path)

@@ -355,8 +355,10 @@ class TreeEnsemble:
         """Checked: equal lengths, features and children in range, finite thresholds and values."""
         a = {k: np.asarray(d[k]) for k in TREE_FIELDS}
         n = len(a["value"])
-        if n == 0 or any(len(v) != n for v in a.values()):
-            raise ValueError("trees: node arrays of unequal or zero length")
+        if n == 0 or any(v.ndim != 1 or len(v) != n for v in a.values()) or np.ndim(d["roots"]) != 1:
+            raise ValueError("trees: node arrays of unequal or zero length, or not flat lists")
+        if any(a[k].dtype.kind not in "iub" for k in ("feature", "left", "right", "missing_left", "leaf")):
+            raise ValueError("trees: feature, left, right, missing_left and leaf must be integers or booleans")
         t = cls(float(d["baseline"]), np.asarray(d["roots"], np.int64), a["feature"].astype(np.int64),
                 a["threshold"].astype(np.float64), a["left"].astype(np.int64), a["right"].astype(np.int64),
                 a["missing_left"].astype(bool), a["leaf"].astype(bool), a["value"].astype(np.float64))  # fmt: skip
@@ -372,7 +374,8 @@ class TreeEnsemble:
 
 @dataclass
 class Verifier:
-    """Standardised logistic regression with Platt calibration: p = sigmoid(a * (w . z + b) + c)."""
+    """A classifier's logit with Platt calibration, p = sigmoid(a * logit + c): a standardised logistic
+    regression (logit = w . z + b) or, when ``trees`` is set, gradient-boosted trees on the raw features."""
 
     mean: np.ndarray
     scale: np.ndarray
@@ -438,7 +441,9 @@ class Verifier:
                 raise ValueError(f"min_p must lie between 0 and 1 (got {min_p})")
             if tree_prior > 0 and prior is None:
                 raise ValueError("tree_prior needs the prior the verifier was calibrated for: add \"prior\" or set tree_prior 0")
-            trees = TreeEnsemble.from_dict(d["trees"], len(FEATURES)) if d.get("trees") else None
+            trees = TreeEnsemble.from_dict(d["trees"], len(FEATURES)) if d.get("trees") is not None else None
+            if trees is None and ((d.get("info") or {}).get("train") or {}).get("kind") == "trees":
+                raise ValueError("trained as trees, but its trees are missing")
             return cls(*arrays, float(d["intercept"]), float(d["platt_a"]), float(d["platt_b"]), d.get("info"), p.name,
                        None if prior is None else float(prior), tree_prior,
                        None if min_p is None else float(min_p), trees)  # fmt: skip

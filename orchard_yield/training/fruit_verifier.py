@@ -218,7 +218,12 @@ def train(data_root: str | os.PathLike | list, work: str | os.PathLike, out: str
         from sklearn.ensemble import HistGradientBoostingClassifier
 
         gb = HistGradientBoostingClassifier(**TREES, random_state=seed).fit(x, y, sample_weight=w)
-        ver = Verifier(mean, scale, np.zeros(len(FEATURES)), 0.0, trees=TreeEnsemble.from_sklearn(gb))
+        if gb.n_trees_per_iteration_ != 1:
+            raise ValueError("the trees must be a binary classifier's")
+        trees = TreeEnsemble.from_sklearn(gb)  # reads scikit-learn's node tables: checked against its own logits
+        if not np.allclose(trees.raw(x), gb.decision_function(x), rtol=0, atol=1e-9):
+            raise RuntimeError("this scikit-learn's tree tables are not read correctly; use --kind logistic")
+        ver = Verifier(mean, scale, np.zeros(len(FEATURES)), 0.0, trees=trees)
     else:
         lr = LogisticRegression(C=1.0, max_iter=2000, random_state=seed).fit(z, y, sample_weight=w)
         ver = Verifier(mean, scale, lr.coef_[0].copy(), float(lr.intercept_[0]))
