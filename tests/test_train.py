@@ -178,7 +178,10 @@ def test_same_seed_same_weights_and_resume_matches_straight_run(data_root, tiny_
     train(data_root, one, tmp_path / "c")
     with pytest.raises(InputError, match="--resume"):
         train(data_root, cfg, tmp_path / "c")  # refuses to overwrite a run
+    stray = tmp_path / "c" / ".best.pt.x1y2.tmp.pt"  # what a kill during a checkpoint write leaves
+    stray.write_bytes(b"half a checkpoint")
     c = train(data_root, cfg, tmp_path / "c", resume=True)
+    assert not stray.exists()  # the resume removes it
     wa, wb, wc = _weights(tmp_path / "a"), _weights(tmp_path / "b"), _weights(tmp_path / "c")
     for k, v in wa["model"].items():
         assert torch.equal(v, wb["model"][k]), k

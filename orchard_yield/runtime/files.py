@@ -53,6 +53,17 @@ def _fsync_dir(d: Path) -> None:
             os.close(fd)
 
 
+def remove_stray_temporaries(d: str | os.PathLike) -> None:
+    """Delete the temporary files under ``d`` of writes cut short by a kill (:func:`atomic_path`'s
+    ``.<name>.*.tmp*``): they are never complete, and a resumed run writes its own."""
+    d = Path(d)
+    if d.exists():
+        for p in d.rglob(".*.tmp*"):
+            if p.is_file():
+                with contextlib.suppress(OSError):
+                    p.unlink()
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)

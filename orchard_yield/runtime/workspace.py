@@ -34,7 +34,13 @@ from typing import Any
 
 from orchard_yield import __version__
 from orchard_yield.errors import InputError, OrchardError, WorkspaceLockedError
-from orchard_yield.runtime.files import _json_default, atomic_write_json, hash_file, hash_json
+from orchard_yield.runtime.files import (
+    _json_default,
+    atomic_write_json,
+    hash_file,
+    hash_json,
+    remove_stray_temporaries,
+)
 
 WORKSPACE_FORMAT = 1
 
@@ -342,15 +348,6 @@ def plan_stage(
     return Plan(stage, False, "up to date", key), hashes
 
 
-def _remove_stray_temporaries(d: Path) -> None:
-    """Temporary files of writes cut short by a kill (see runtime.files.atomic_path) are never complete."""
-    if d.exists():
-        for p in d.rglob(".*.tmp*"):
-            if p.is_file():
-                with contextlib.suppress(OSError):
-                    p.unlink()
-
-
 def run_stage(
     ws: Workspace,
     stage: str,
@@ -387,7 +384,7 @@ def run_stage(
             for d in wroot.iterdir():
                 if d.name != plan.key[:16]:
                     shutil.rmtree(d, ignore_errors=True)
-        _remove_stray_temporaries(ws.stage_dir(stage))
+        remove_stray_temporaries(ws.stage_dir(stage))
         old = ws.manifest_path(stage)
         previous = ws.manifest(stage)
         if old.exists():

@@ -475,6 +475,10 @@ def train(
 
     run = Path(run_dir)
     _check_run_dir(run, resume)
+    if resume:  # a kill during a checkpoint write leaves its temporary file behind
+        from orchard_yield.runtime.files import remove_stray_temporaries
+
+        remove_stray_temporaries(run)
     data = find_data(data_root, cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
