@@ -291,7 +291,8 @@ def fill_colour(x: np.ndarray, mean: np.ndarray) -> np.ndarray:
 
 
 # ============================================================================ the model
-TREE_FIELDS = ("feature", "threshold", "left", "right", "missing_left", "leaf", "value")
+TREE_FIELDS = {"feature": np.int64, "threshold": np.float64, "left": np.int64, "right": np.int64,
+               "missing_left": bool, "leaf": bool, "value": np.float64}  # node table columns and their types
 
 
 @dataclass
@@ -338,13 +339,17 @@ class TreeEnsemble:
             if np.any(nd["is_categorical"]):
                 raise ValueError("categorical splits are not exported")
             roots.append(offset)
-            parts.append((nd["feature_idx"], nd["num_threshold"], nd["left"] + offset, nd["right"] + offset,
-                          nd["missing_go_to_left"].astype(bool), nd["is_leaf"].astype(bool), nd["value"]))  # fmt: skip
+            parts.append({"feature": nd["feature_idx"], "threshold": nd["num_threshold"], "left": nd["left"] + offset,
+                          "right": nd["right"] + offset, "missing_left": nd["missing_go_to_left"],
+                          "leaf": nd["is_leaf"], "value": nd["value"]})  # fmt: skip
             offset += len(nd)
-        cols = [np.concatenate([q[k] for q in parts]) for k in range(len(TREE_FIELDS))]
-        return cls(float(np.ravel(clf._baseline_prediction)[0]), np.array(roots, np.int64),
-                   cols[0].astype(np.int64), cols[1].astype(np.float64), cols[2].astype(np.int64),
-                   cols[3].astype(np.int64), cols[4], cols[5], cols[6].astype(np.float64))  # fmt: skip
+        return cls._of(float(np.ravel(clf._baseline_prediction)[0]), roots,
+                       {k: np.concatenate([q[k] for q in parts]) for k in TREE_FIELDS})  # fmt: skip
+
+    @classmethod
+    def _of(cls, baseline: float, roots, columns: dict) -> TreeEnsemble:
+        return cls(float(baseline), np.asarray(roots, np.int64),
+                   **{k: np.asarray(columns[k]).astype(t) for k, t in TREE_FIELDS.items()})  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         return {"baseline": self.baseline, "roots": self.roots.tolist(),
@@ -359,9 +364,7 @@ class TreeEnsemble:
             raise ValueError("trees: node arrays of unequal or zero length, or not flat lists")
         if any(a[k].dtype.kind not in "iub" for k in ("feature", "left", "right", "missing_left", "leaf")):
             raise ValueError("trees: feature, left, right, missing_left and leaf must be integers or booleans")
-        t = cls(float(d["baseline"]), np.asarray(d["roots"], np.int64), a["feature"].astype(np.int64),
-                a["threshold"].astype(np.float64), a["left"].astype(np.int64), a["right"].astype(np.int64),
-                a["missing_left"].astype(bool), a["leaf"].astype(bool), a["value"].astype(np.float64))  # fmt: skip
+        t = cls._of(d["baseline"], d["roots"], a)
         inner = ~t.leaf
         if (len(t.roots) == 0 or np.any((t.roots < 0) | (t.roots >= n)) or not np.isfinite(t.baseline)
                 or np.any((t.feature[inner] < 0) | (t.feature[inner] >= n_features))

@@ -30,6 +30,7 @@ from orchard_yield.orchard.fruit_verify import (
     adapt_to_trees,
     candidates_from_labeled,
     fill_colour,
+    operating_min_p,
 )
 
 
@@ -261,7 +262,6 @@ def score(data_root: str | os.PathLike, work: str | os.PathLike, split: str = "t
     """The verifier's own precision/recall (and reliability) on ``split`` run through tile -> segment, with
     p adapted to each tree as the count stage adapts it and at the file's operating point."""
     from orchard_yield.config import CountOptions
-    from orchard_yield.orchard.fruit_verify import operating_min_p
 
     obs: list[int] = []
     tiles: list[int] = []
