@@ -20,6 +20,7 @@
 #   $ROOT/nocolor     the TLS and UGV tiles of $ROOT/random/test again, without colour
 #                     (same seeds, same scenes): the colourless test
 #   $ROOT/fruitless   synth --random --ranges configs/synth/fruitless.yaml: train / val / test, no fruit anywhere
+#   $ROOT/nocolor_fruitless  its TLS and UGV test orchards again, without colour
 #   $ROOT/fmix        links: shipped/train + fruitless/train + the first 6 random/train tiles per sensor;
 #                     val = fruitless/val + shipped/val (the fruitless experiment's data)
 #   $ROOT/vmix        links: the first 10 random/train tiles per sensor + verifier/train + the first 4
@@ -113,6 +114,9 @@ data_fruitless() {  # randomised orchards without fruit (configs/synth/fruitless
     gen "$ROOT/fruitless" train "$s" "$(scale 8)" 1700 "$(pts 150000)" --random --ranges "$fl"
     gen "$ROOT/fruitless" val "$s" "$(scale 2)" 1710 "$(pts 150000)" --random --ranges "$fl"
     gen "$ROOT/fruitless" test "$s" "$(scale 4)" 1720 "$(pts 150000)" --random --ranges "$fl"
+  done
+  for s in TLS UGV; do  # the same fruitless test orchards without colour (the colourless fruitless check)
+    gen "$ROOT/nocolor_fruitless" test "$s" "$(scale 4)" 1720 "$(pts 150000)" --random --ranges "$fl" --no-color
   done
 }
 

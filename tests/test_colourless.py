@@ -246,6 +246,26 @@ def test_the_shipped_colourless_model_is_chosen_by_default(synth_tiles, tmp_path
                 tile_options=TileOptions(tile_size=20.0, overlap=0.5))  # fmt: skip
     choice = json.loads((tmp_path / "ws" / "segment" / "manifest.json").read_text())["extra"]["model_choice"]
     assert Path(choice["model"]).resolve() == p.resolve() and "no colour" in choice["chosen"]
+    # count says that a colourless cloud's fruit counts are not to be trusted, and the report shows it
+    from orchard_yield.stages.count import CountOptions, load_count, run_count
+    from orchard_yield.stages.report import run_report
+
+    run_count(tmp_path / "ws", CountOptions(per_tree=True))
+    note = load_count(tmp_path / "ws")["summary"]["fruit_note"]
+    assert "no colour" in note and "not reliable" in note and "--calibration" in note
+    html = run_report([tmp_path / "ws"], tmp_path / "report").read_text()
+    assert "fruit counts not reliable" in html
+
+
+def test_fruit_note_only_for_clouds_segmented_without_colour() -> None:
+    from orchard_yield.stages.count import fruit_note
+
+    assert fruit_note(None) is None  # no segment manifest
+    assert fruit_note({"extra": {}}) is None  # a coloured cloud: segment records no model choice
+    grey = fruit_note({"extra": {"model_choice": {"input_features": "rgb", "chosen": "--model"}}})
+    assert "uniform grey" in grey and "not reliable" in grey
+    geo = fruit_note({"extra": {"model_choice": {"input_features": "geometry+intensity"}}})
+    assert "colourless model" in geo and "not reliable" in geo
 
 
 def test_cli_colourless_model_option(synth_tiles, tmp_path) -> None:

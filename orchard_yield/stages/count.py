@@ -31,11 +31,12 @@ from orchard_yield.labels import APPLE, CANOPY, TRUNK
 from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "8"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
+CODE_VERSION = "9"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
 # delineation, count intervals; 4: noise-aware sizing, merged fruit, shrinkage, kg intervals, size classes;
 # 5: fruit verifier (p_fruit, n_fruits_expected, min_p_fruit); 6: summary in_rows, open_alleys, stands_in_rows, layout_note;
 # 7: p_fruit adapted to each tree's share of real candidates (tree_prior, per_tree.fruit_share);
-# 8: the verifier's colour-outlier features and its own operating point (min_p_fruit from the file)
+# 8: the verifier's colour-outlier features and its own operating point (min_p_fruit from the file);
+# 9: summary fruit_note (a cloud without colour: its fruit counts are not reliable)
 Options = CountOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False
@@ -502,6 +503,19 @@ def _summary(per_tree, fruits, pts: _Points, opts: CountOptions, cal, rows_df) -
     return s
 
 
+def fruit_note(segment_manifest: dict | None) -> str | None:
+    """The warning for a cloud segmented without colour (segment's ``extra.model_choice``, written only
+    for such clouds), or None: the colourless model finds trees and trunks but few apples, and the grey
+    fallback none (docs/model-card.md, "Colourless model")."""
+    choice = ((segment_manifest or {}).get("extra") or {}).get("model_choice") or {}
+    if not choice:
+        return None
+    how = ("it was segmented as uniform grey by a colour model" if choice.get("input_features") == "rgb"
+           else "the colourless model finds trees and trunks but few of the apples")  # fmt: skip
+    return (f"the cloud has no colour and {how}: fruit counts and kilograms are not reliable (undercounts); "
+            "count a coloured cloud of the block, or calibrate with hand counts (--calibration)")
+
+
 # ============================================================================ stage
 # input name (in count's manifest) → the segment output it is (docs/workspace.md)
 SEGMENT_OUTPUTS = {"labeled": "labeled_ply", "instances": "instances", "trees": "trees", "rows": "rows"}
@@ -595,6 +609,11 @@ def run_count(
             from orchard_yield.runtime.progress import warn
 
             warn(f"count: {summary['layout_note']}")
+        summary["fruit_note"] = fruit_note(ws.manifest("segment"))
+        if summary["fruit_note"]:
+            from orchard_yield.runtime.progress import warn
+
+            warn(f"count: {summary['fruit_note']}")
         with run.timed("write"):
             if opts.per_tree:
                 gis.write_parquet(per_tree, d / "per_tree.parquet", crs)

@@ -36,7 +36,8 @@ from orchard_yield.errors import InputError
 from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "report"
-CODE_VERSION = "2"  # 2: a note for blocks whose trees do not stand in rows (count summary layout_note)
+CODE_VERSION = "3"  # 2: a note for blocks whose trees do not stand in rows (count summary layout_note);
+# 3: a note for blocks counted from a cloud without colour (count summary fruit_note)
 Options = ReportOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False
@@ -435,6 +436,9 @@ def _html_yield_table(es: list[Entry], plots: dict[str, str]) -> list[str]:
         if e.data["summary"].get("layout_note"):  # the trees do not stand in rows (a forest, a garden)
             parts.append(f'<p class="note"><b>{html.escape(e.block)}, {e.date}: trees not in rows</b> — '
                          f'{html.escape(e.data["summary"]["layout_note"])}.</p>')  # fmt: skip
+        if e.data["summary"].get("fruit_note"):  # no colour: the fruit counts undercount (count summary)
+            parts.append(f'<p class="note"><b>{html.escape(e.block)}, {e.date}: fruit counts not reliable</b> — '
+                         f'{html.escape(e.data["summary"]["fruit_note"])}.</p>')  # fmt: skip
     return parts
 
 

@@ -422,6 +422,14 @@ def run_stages_on(cloud: str | os.PathLike, workspace: str | os.PathLike, model_
         run_count(workspace, CountOptions(per_tree=True, fruit_verifier=str(fruit_verifier) if fruit_verifier else None))
 
 
+def _segment_models(workspace: Path) -> list[str]:
+    """The names of the model files the workspace's finished segment stage used (from its manifest)."""
+    from orchard_yield.runtime.workspace import Workspace
+
+    m = Workspace(workspace, create=False).manifest("segment") or {}
+    return [Path(f["path"]).name for f in m.get("inputs", {}).get("model", [])]
+
+
 def evaluate_through_stages(
     data_root: str | os.PathLike,
     work_dir: str | os.PathLike,
@@ -449,6 +457,7 @@ def evaluate_through_stages(
         raise InputError(f"--work {work} is a file, not a folder")
     acc: dict[str, tuple] = {}
     clouds = []
+    used: set[str] = set()  # the model files segment used (a cloud without colour gets the colourless model)
     t0 = time.perf_counter()
     with bar(f"evaluate {split} through the stages", len(tiles)) as b:
         for sensor, path in tiles:
@@ -456,6 +465,7 @@ def evaluate_through_stages(
             t1 = time.perf_counter()
             run_stages_on(path, ws, model_path, device, predictor, fruit_verifier=fruit_verifier)
             dt = time.perf_counter() - t1
+            used.update(_segment_models(ws))
             s = score_workspace(cloud_truth(path), ws)
             a = acc.setdefault(sensor, (TreeCounts(), FruitCounts(), PanopticEvaluator(), []))
             a[0].add(s["trees"])
@@ -475,6 +485,8 @@ def evaluate_through_stages(
         ff.add(a[1])
         pp.merge(a[2])
     name = str(model_path) if model_path else (getattr(predictor, "key", None) or str(default_model_path()))
+    if used and used != {Path(name).name}:
+        name = " + ".join(sorted(used))
     from orchard_yield.stages.tile import TileOptions
 
     return StagedReport(split=split, model=name, per_sensor=per_sensor,
