@@ -73,7 +73,10 @@ FEATURES = (
     "colour_outlier", "colour_outlier_local", "height", "canopy_distance", "log_canopy_near",
     "pole_distance", "confidence",
 )  # fmt: skip
-COLOUR_COLUMNS = [FEATURES.index(f) for f in ("colour_outlier", "colour_outlier_local")]
+COLUMN = {f: k for k, f in enumerate(FEATURES)}  # feature name -> its column
+COLOUR_COLUMNS = [COLUMN[f] for f in ("colour_outlier", "colour_outlier_local")]
+SHAPE_COLUMNS = [COLUMN[f] for f in ("log_points", "log_points_rel", "sphere_radius", "sphere_rms_rel", "flatness",
+                                     "elongation", "extent_rel")]  # fmt: skip
 
 
 # ============================================================================ features
@@ -240,31 +243,33 @@ def _features(acc: _Accumulator) -> Candidates:
         t = a["tree"][g]
         t = t[t > 0]
         trees[k] = int(np.bincount(t).argmax()) if len(t) else 0
-        feats[k, :7] = [np.log(len(p)), np.log(len(p) / med_n), radius, rms_rel, ev[2] / ev[0], ev[1] / ev[0],
+        feats[k, SHAPE_COLUMNS] = [np.log(len(p)), np.log(len(p) / med_n), radius, rms_rel, ev[2] / ev[0], ev[1] / ev[0],
                         extent / APPLE_DIAMETER_M]  # fmt: skip
-        feats[k, 13] = float(a["conf"][g].mean())
+        feats[k, COLUMN["confidence"]] = float(a["conf"][g].mean())
         colours[k] = chroma[g].mean(axis=0)
     # colour outlier against the cloud's and the nearby canopy, canopy distance and crowd, pole distance, height
     if c_kd is not None:
         d, _ = c_kd.query(centres)
-        feats[:, 10] = np.minimum(d, 2.0)
+        feats[:, COLUMN["canopy_distance"]] = np.minimum(d, 2.0)
         near = c_kd.query_ball_point(centres, COLOUR_RADIUS_M)
         cc = cvals[:, :3]
         spread = _colour_spread(cc)
-        feats[:, 7] = _mahalanobis(colours - spread[0], spread[1]) if spread else np.nan
+        cloud_out = _mahalanobis(colours - spread[0], spread[1]) if spread else np.full(len(ids), np.nan)
+        feats[:, COLUMN["colour_outlier"]] = cloud_out
         for k, nb in enumerate(near):
-            feats[k, 11] = np.log1p(len(nb))
+            feats[k, COLUMN["log_canopy_near"]] = np.log1p(len(nb))
             local = _colour_spread(cc[nb]) if spread else None
-            feats[k, 8] = _mahalanobis(colours[k : k + 1] - local[0], local[1])[0] if local else feats[k, 7]
+            feats[k, COLUMN["colour_outlier_local"]] = (
+                _mahalanobis(colours[k : k + 1] - local[0], local[1])[0] if local else cloud_out[k])
     else:  # no canopy to stand out from: no colour evidence
-        feats[:, 10] = 2.0
+        feats[:, COLUMN["canopy_distance"]] = 2.0
         feats[:, COLOUR_COLUMNS] = np.nan
-    feats[:, 12] = np.minimum(p_kd.query(centres)[0], 2.0) if p_kd is not None else 2.0
+    feats[:, COLUMN["pole_distance"]] = np.minimum(p_kd.query(centres)[0], 2.0) if p_kd is not None else 2.0
     if g_kd is not None:
         _, j = g_kd.query(centres[:, :2])
-        feats[:, 9] = centres[:, 2] - g_z[j]
+        feats[:, COLUMN["height"]] = centres[:, 2] - g_z[j]
     else:
-        feats[:, 9] = centres[:, 2] - z_floor
+        feats[:, COLUMN["height"]] = centres[:, 2] - z_floor
     return Candidates(ids.astype(np.int64), feats, trees, counts.astype(np.int64), acc.has_rgb)
 
 
