@@ -92,6 +92,13 @@ def main(ws: Path) -> None:
     print(f"whole cloud: {len(pt)} trees in {pt['row'].nunique() if len(pt) else 0} rows (the photos see the "
           f"neighbouring rows and the row's continuation, which have no truth); true trunks mapped into the "
           f"cloud with the photos' GPS (similarity scale {s:.3f})")  # fmt: skip
+    seen, total = int(truth["apples_visible"].sum()), int(truth["apples_total"].sum())
+    found = int(sum(r["fruits found"] for r in rows))
+    print(f"fruit: {found} found on the labelled trees; the photos show {seen} of their {total} apples with at "
+          f"least 5 pixels in some image")
+    if seen < 0.1 * total:  # this example: 20 m altitude at 640x480, a 63 mm apple is about 2 pixels across
+        print("  so this example shows the flow and the trees, not a fruit count: counting fruit from the air "
+              "needs a lower flight or a finer camera")  # fmt: skip
 
 
 if __name__ == "__main__":
