@@ -94,9 +94,16 @@ def main(ws: Path) -> None:
           f"cloud with the photos' GPS (similarity scale {s:.3f})")  # fmt: skip
     seen, total = int(truth["apples_visible"].sum()), int(truth["apples_total"].sum())
     found = int(sum(r["fruits found"] for r in rows))
+    from orchard_yield.stages.count import fruit_mass_g
+
+    kg_true = float((truth["apples_total"] * fruit_mass_g(truth["mean_apple_diameter_m"].to_numpy())).sum() / 1000)
+    kg_found = float(sum(r["kg found"] for r in rows))
+    sized = pt["diameter_tree_mm"].iloc[[match[k] for k in sorted(match)]].to_numpy(float) if match else []
     print(f"fruit: {found} found on the labelled trees; the photos show {seen} of their {total} apples with at "
-          f"least 5 pixels in some image")
-    if seen < 0.1 * total:  # this example: 20 m altitude at 640x480, a 63 mm apple is about 2 pixels across
+          f"least 5 pixels in some image; {kg_found:.1f} kg found against about {kg_true:.1f} kg on them "
+          f"(true mean diameter {1000 * truth['mean_apple_diameter_m'].mean():.0f} mm"
+          + (f", found {np.nanmean(sized):.0f} mm)" if len(sized) and np.isfinite(sized).any() else ")"))
+    if seen < 0.1 * total:  # e.g. from 20 m at 640x480 a 63 mm apple is about 2 pixels across
         print("  so this example shows the flow and the trees, not a fruit count: counting fruit from the air "
               "needs a lower flight or a finer camera")  # fmt: skip
 

@@ -137,6 +137,9 @@ def synth(
     n_images: Annotated[int, typer.Option(help="Images per flight/drive with --images.")] = 20,
     image_width: Annotated[int, typer.Option(help="Rendered image width (px).")] = 960,
     image_height: Annotated[int, typer.Option(help="Rendered image height (px).")] = 720,
+    image_altitude: Annotated[
+        float, typer.Option(min=2.0, max=200.0, help="UAV flight altitude of the rendered images (m).")
+    ] = 20.0,
     preview: Annotated[bool, typer.Option("--preview", help="Write a PNG top/side view per tile.")] = False,
 ) -> None:
     """Generate labeled synthetic orchards in the HOPS layout (plus *.trees.csv ground truth)."""
@@ -152,6 +155,7 @@ def synth(
         generate, out, sensor=sensor, tiles=tiles, seed=seed, split=split, n_points=points, randomize=random_sensor,
         images=images, preview=preview, n_images=n_images, image_size=(image_width, image_height),
         progress=_progress, ranges=(ranges or "train") if random else None, color=not no_color,
+        image_altitude=image_altitude,
     )  # fmt: skip
     typer.echo(f"{len(paths)} tile(s) in {out / split / sensor.upper()}")
 

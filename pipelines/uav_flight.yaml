@@ -1,7 +1,7 @@
 # A UAV flight: nadir and oblique photos with GPS in EXIF → georeferenced cloud → per-tree counts.
 # orchard-yield run FLIGHT_IMAGES/ -w runs/blockA_2026-08-20 --pipeline pipelines/uav_flight.yaml
 name: uav-flight
-description: UAV photos (nadir + 45°/135° obliques at ~20 m) to per-tree counts
+description: UAV photos (nadir + 45°/135° obliques, low enough that apples span several pixels) to per-tree counts
 input: images
 stages:
   reconstruct:
@@ -10,6 +10,8 @@ stages:
     mapper: incremental
     max_image_size: 1600
     dense: true
+    dense_max_image_size: 960  # px; fruit must span several dense pixels: at 960 a 63 mm apple seen from 8 m
+                               # does (the example: 77 fruits found), at 640 (the stage default) it does not (4)
     threads: 1             # reruns as alike as pycolmap allows (docs/benchmarks.md); null (all cores) is faster
                            # but pycolmap's parallel extraction/matching/mapping differ run to run
   tile:

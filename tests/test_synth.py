@@ -231,3 +231,16 @@ def test_cli_synth(tmp_path):
     assert (d / "synth_ugv_s2_0000.preview.png").stat().st_size > 10_000
     bad = CliRunner().invoke(app, ["synth", str(tmp_path), "--sensor", "lidar"])
     assert bad.exit_code == 2 and "unknown sensor" in bad.output
+
+
+def test_image_altitude_reaches_the_rendered_flight(tmp_path):
+    """synth --images --image-altitude: the UAV photos' GPS altitudes are the flight's (about 8 m above the
+    site's origin, not the 20 m default); the UGV drive does not fly."""
+    from orchard_yield.synth.generate import generate
+    from orchard_yield.synth.images import GPS_ORIGIN
+
+    generate(tmp_path, "TLS", tiles=1, seed=7, split="test", n_points=2000, images=True, n_images=3,
+             image_size=(48, 36), image_altitude=8.0)  # fmt: skip
+    alt = pd.read_csv(tmp_path / "images" / "uav" / "gps.csv")["alt"].to_numpy() - GPS_ORIGIN[2]
+    assert len(alt) == 3 and np.all(np.abs(alt - 8.0) < 1.5)
+    assert not (tmp_path / "images" / "ugv" / "gps.csv").exists()

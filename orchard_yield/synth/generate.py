@@ -158,10 +158,12 @@ def write_trees_csv(path: str | os.PathLike, df: pd.DataFrame) -> None:
 def generate(out: str | os.PathLike, sensor: str = "TLS", tiles: int = 1, seed: int = 0, split: str = "train",
              n_points: int = 300_000, randomize: bool = False, images: bool = False, preview: bool = False,
              n_images: int = 24, image_size: tuple[int, int] = (1024, 768), progress=None,
-             ranges: str | os.PathLike | None = None, color: bool = True, intensity: bool = True) -> list[Path]:
+             ranges: str | os.PathLike | None = None, color: bool = True, intensity: bool = True,
+             image_altitude: float = 20.0) -> list[Path]:
     """Write ``tiles`` tiles to ``out/<split>/<SENSOR>/<name>.ply`` (+ ``<name>.trees.csv``, and with
     ``preview`` ``<name>.preview.png``); with ``images`` also render UAV and UGV images of tile 0's
-    scene to ``out/images/<uav|ugv>/`` with the COLMAP truth model in ``truth/``. Returns the tile paths.
+    scene to ``out/images/<uav|ugv>/`` with the COLMAP truth model in ``truth/`` (the UAV flying at
+    ``image_altitude`` metres). Returns the tile paths.
 
     ``ranges`` (a shipped name such as ``train``/``shifted`` or a YAML path) draws every scene from
     those ranges (docs/synth.md), with an ``intensity`` field for the LiDAR profiles and the drawn
@@ -208,5 +210,5 @@ def generate(out: str | os.PathLike, sensor: str = "TLS", tiles: int = 1, seed: 
         w, h = image_size
         for kind in ("uav", "ugv"):
             render_views(scene, kind=kind, n_images=n_images, width=w, height=h, seed=seed,
-                         out=out / "images" / kind)
+                         out=out / "images" / kind, altitude=image_altitude)
     return paths
