@@ -227,6 +227,7 @@ class CountOptions(Options):
     size_min_points: int = 8  # fewer points: not sized
     merge_extent: float = 1.35  # × the diameter range's middle: a wider instance is tested for merged fruit
     max_merged: int = 3  # most fruits one instance may hold (1 = never split)
+    oversized: bool = True  # sizes far above the block's (merged or smeared instances) are not measurements (sizing.py)
     bootstrap: int = 8  # parametric-bootstrap refits per fruit that correct a one-sided view's noise bias (0 = off)
     size_classes: tuple[float, ...] = (60.0, 65.0, 70.0, 75.0, 80.0, 85.0, 90.0)  # mm, class edges
     min_points: int = Field(5, description="apple instances with fewer points are not counted")

@@ -190,6 +190,49 @@ def test_shrinkage_hand_checked():
     assert s.sd[0] == pytest.approx(math.sqrt(v)) and 70 < s.mean[0] < t1
 
 
+def test_oversized_fits_are_told_from_the_block():
+    """The mixture of :func:`oversized`: a clean block keeps every size; a block where a third of the fits
+    are merged pairs (1.4-2.2 x the fruit) loses those, not its large fruit, and its mean comes back."""
+    from orchard_yield.orchard.sizing import OVERSIZED_MIN, _robust_block, oversized
+
+    rng = np.random.default_rng(5)
+    clean = rng.normal(66.0, 5.0, 200) + rng.normal(0, 3.0, 200)
+    sd = np.full(200, 3.0)
+    assert not oversized(clean, sd, 150.0).any()
+    true = rng.normal(66.0, 5.0, 60)
+    big = 66.0 * rng.uniform(1.4, 2.2, 30)
+    x = np.r_[true + rng.normal(0, 3.0, 60), big]
+    out = oversized(x, np.full(90, 3.0), 150.0)
+    assert out[60:].mean() >= 0.9 and out[:60].sum() <= 3  # the merged fits go, and the top 5 % of fruit at most
+    assert abs(np.mean(x[~out]) - 66.0) < 2.0 and _robust_block(x, np.full(90, 9.0))[0] > 75.0  # before: biased
+    # NaN (unsized) stays out; too few measurements: nothing is judged
+    few = np.r_[x[: OVERSIZED_MIN - 2], np.nan, 140.0]  # OVERSIZED_MIN - 1 measurements
+    assert not oversized(few, np.full(len(few), 3.0), 150.0).any()
+    assert oversized(np.r_[x[:OVERSIZED_MIN], 140.0], np.full(OVERSIZED_MIN + 1, 3.0), 150.0)[-1]
+
+
+def test_count_marks_oversized_fits_and_sizes_the_block_without_them():
+    """size_fruits on 40 single apples of 64 mm and 12 instances that fit as one sphere of 110-140 mm (what a
+    cluster of touching apples on a noisy cloud gives when the merged-fruit split cannot separate it): those
+    are unsized ("oversized"), the apples stay sized, and the block's diameter is the apples'."""
+    from orchard_yield.orchard.sizing import block_sizes, size_fruits
+
+    rng = np.random.default_rng(11)
+    groups = [_cap(rng, 0.064, 120, 180, 0.004) for _ in range(40)]
+    groups += [_cap(rng, d, 160, 180, 0.004) for d in rng.uniform(0.11, 0.14, 12)]
+    ids = np.arange(1, len(groups) + 1)
+    opts = CountOptions.build(noise=0.006)
+    _, plain = size_fruits(groups, CountOptions.build(noise=0.006, oversized=False), ids)
+    _, sizes = size_fruits(groups, opts, ids)
+    assert all(s.sized for s in sizes[:40]) and not any(s.reason == "oversized" for s in sizes[:40])
+    marked = [s for s in sizes[40:] if s.reason == "oversized"]
+    assert marked and all(not s.sized and np.isnan(s.diameter) for s in marked)
+    bs = block_sizes(sizes, np.ones(len(sizes), np.int64), [1], opts)
+    bs_plain = block_sizes(plain, np.ones(len(plain), np.int64), [1], opts)
+    assert abs(bs.shrunk.block_mean - 64.0) < abs(bs_plain.shrunk.block_mean - 64.0)
+    assert abs(bs.shrunk.block_mean - 64.0) < 3.0
+
+
 def test_size_classes_counts():
     from orchard_yield.orchard.sizing import class_labels, size_class_table
 

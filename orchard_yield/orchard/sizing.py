@@ -19,15 +19,21 @@ yield intervals and size classes (used by the `count` stage, :mod:`orchard_yield
 3. Merged fruit: an instance wider than ``merge_extent`` × the range's middle diameter is split by
    k-means into k = 2…``max_merged`` parts, each fitted; the k with the lowest BIC (sum of the
    points' likelihoods under their best sphere + 4k·log n) wins (``fruit_count_k``).
-4. Shrinkage (:func:`shrink`): empirical Bayes with three levels, block → tree → fruit. The block's
+4. Oversized fits (:func:`oversized`): touching apples that segment as one instance, or an apple smeared
+   with leaf points, fit as one sphere bigger than the fruit, and nothing smaller stands against them: the
+   error is one-sided. With ``oversized`` on and at least ``OVERSIZED_MIN`` sized parts, a two-component
+   mixture (the block's sizes, normal; anything from its mean up to the plausibility bound, uniform) gives
+   each measurement's chance of being a fruit's size; below one half it is unsized (``size_reason``
+   "oversized") and takes its tree's distribution. On clean blocks the uniform part gets no weight.
+5. Shrinkage (:func:`shrink`): empirical Bayes with three levels, block → tree → fruit. The block's
    mean and true-size spread τ² (Paule–Mandel), split into between-tree ω² and within-tree τw² by
    moments; each tree's mean is the precision-weighted mix of the block mean and its fruits (each
    weighted by 1/(τw² + sd²)); each fruit's posterior mixes its tree's and its own measurement;
    unsized fruits take their tree's distribution.
-5. Yield (:func:`yield_draws`): Monte-Carlo draws (fixed seed) of block mean → tree means → fruit
+6. Yield (:func:`yield_draws`): Monte-Carlo draws (fixed seed) of block mean → tree means → fruit
    diameters give kg per tree (and by summing, per row and block) with 95 % intervals; a count
    calibration factor's interval multiplies in as a log-normal.
-6. Size classes (:func:`size_class_table`): expected fruits per diameter bin from each fruit's
+7. Size classes (:func:`size_class_table`): expected fruits per diameter bin from each fruit's
    posterior (unsized fruit spread by their tree's distribution), plus the measured ones."""
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ NOISE_FLOOR = 0.0005  # m, below this the scanner's noise is not resolved by ~10
 BOOTSTRAP_MIN_AXIAL = 0.002  # m, below this axial noise the bias it causes (< 0.1 mm) is not worth 8 refits
 NOISE_CEILING = 0.05  # m, noisier than this no apple is measurable; the estimate stops here
 FEW_SIZED = 20  # fewer sized fruit than this (or under 20 % of them): the summary warns
+OVERSIZED_MIN = 10  # sized parts below this: too few to tell the block's sizes from oversized fits
 _TAU_W_FLOOR = 1.0  # mm, within-tree spread floor (the shrinkage never trusts a tree to be uniform)
 _OMEGA_FLOOR = 0.5  # mm, between-tree spread floor
 
@@ -55,7 +62,7 @@ class FruitSize:
     center: np.ndarray
     k: int
     sized: bool
-    reason: str  # "" when sized, else why not (too_few_points, small_cap, uncertain, implausible, fit_failed)
+    reason: str  # "" when sized, else why not (too_few_points, small_cap, uncertain, implausible, fit_failed, oversized)
     diameter: float  # mean of the sized parts
     diameter_sd: float
     cap_deg: float
@@ -583,9 +590,78 @@ def block_sizes(sizes: list[FruitSize], f_tree: np.ndarray, trees: list[int], op
 
 
 def size_fruits(groups: list[np.ndarray], opts, ids: np.ndarray) -> tuple[Noise, list[FruitSize]]:
-    """(noise, sizing per instance) of the apple instances' point arrays ``groups``."""
+    """(noise, sizing per instance) of the apple instances' point arrays ``groups``; with ``opts.oversized``
+    the parts :func:`oversized` rejects are unsized ("oversized")."""
     noise = estimate_noise(groups, opts)
-    return noise, [size_fruit(g, noise, opts, seed=opts.seed + int(i)) for g, i in zip(groups, ids)]
+    sizes = [size_fruit(g, noise, opts, seed=opts.seed + int(i)) for g, i in zip(groups, ids)]
+    if getattr(opts, "oversized", False):
+        sizes = _drop_oversized(sizes, opts)
+    return noise, sizes
+
+
+def oversized(x_mm: np.ndarray, sd_mm: np.ndarray, upper_mm: float, iters: int = 100) -> np.ndarray:
+    """Which finite measurements ``x_mm`` (sd ``sd_mm``) are more likely oversized fits than fruit sizes.
+
+    EM on a two-component mixture: the block's sizes N(μ, sd² + τ²) and, above μ only, a uniform density on
+    (μ, ``upper_mm``] (merged or smeared instances can only make a fit bigger); weight π ≤ 0.5. A measurement
+    is oversized when above μ with responsibility for the normal part below one half. Fewer than
+    ``OVERSIZED_MIN`` measurements: none is."""
+    x = np.asarray(x_mm, np.float64)
+    s2 = np.asarray(sd_mm, np.float64) ** 2
+    ok = np.isfinite(x) & np.isfinite(s2)
+    out = np.zeros(len(x), bool)
+    if ok.sum() < OVERSIZED_MIN:
+        return out
+    xv, sv = x[ok], s2[ok]
+    med = float(np.median(xv))
+    mu, t2 = med, max((1.4826 * float(np.median(np.abs(xv - med)))) ** 2 - float(np.median(sv)), _TAU_W_FLOOR**2)
+    pi = 0.1
+    r = np.ones(len(xv))
+    for _ in range(iters):
+        v = sv + t2
+        g = np.exp(-((xv - mu) ** 2) / (2 * v)) / np.sqrt(2 * np.pi * v)
+        u = np.where(xv > mu, 1.0 / max(upper_mm - mu, 1.0), 0.0)
+        r = (1 - pi) * g / np.maximum((1 - pi) * g + pi * u, 1e-300)
+        pi = float(np.clip(1.0 - r.mean(), 0.0, 0.5))
+        w = r / v
+        mu_n = float(np.sum(w * xv) / np.sum(w))
+        t2_n = max(float(np.sum(r * ((xv - mu_n) ** 2 - sv)) / max(float(r.sum()), 1e-9)), _TAU_W_FLOOR**2)
+        done = abs(mu_n - mu) < 1e-6 and abs(t2_n - t2) < 1e-6
+        mu, t2 = mu_n, t2_n
+        if done:
+            break
+    out[np.flatnonzero(ok)] = (xv > mu) & (r < 0.5)
+    return out
+
+
+def _drop_oversized(sizes: list[FruitSize], opts) -> list[FruitSize]:
+    """``sizes`` with the parts :func:`oversized` rejects unsized; an instance left with no sized part is
+    unsized with reason "oversized"."""
+    from dataclasses import replace as dc_replace
+
+    d = np.array([v for s in sizes for v in s.parts_d], np.float64) * 1000.0
+    sd = np.array([v for s in sizes for v in s.parts_sd], np.float64) * 1000.0
+    bad = oversized(d, sd, 1.5 * opts.max_diameter * 1000.0)
+    if not bad.any():
+        return sizes
+    out, j = [], 0
+    for s in sizes:
+        b = bad[j : j + len(s.parts_d)]
+        j += len(s.parts_d)
+        if not b.any():
+            out.append(s)
+            continue
+        pd_ = [float("nan") if bb else v for v, bb in zip(s.parts_d, b)]
+        ps_ = [float("nan") if bb else v for v, bb in zip(s.parts_sd, b)]
+        keep = [i for i, v in enumerate(pd_) if np.isfinite(v)]
+        if keep:
+            dm = float(np.mean([pd_[i] for i in keep]))
+            sdm = float(math.sqrt(np.sum(np.square([ps_[i] for i in keep]))) / len(keep))
+            out.append(dc_replace(s, diameter=dm, diameter_sd=sdm, parts_d=pd_, parts_sd=ps_))
+        else:
+            out.append(dc_replace(s, sized=False, reason="oversized", diameter=float("nan"),
+                                  diameter_sd=float("nan"), parts_d=pd_, parts_sd=ps_))  # fmt: skip
+    return out
 
 
 def _r(v: float) -> float | None:
