@@ -221,11 +221,15 @@ def test_trunk_offset_scale_applies_to_trunk_voxels_only():
     xyz, rgb, _ = _tile(n=1500)
     torch.manual_seed(1)
     model = HAPT3D(ModelConfig(**TINY)).eval()
-    for b in np.linspace(-3, 3, 61):  # a trunk bias that gives both trunk and other voxels
-        cfg = ModelConfig(**TINY, semantic_bias=(0, 0, 0, 0, float(b), 0))
+    lo, hi = -3.0, 3.0  # bisect for a trunk bias that gives both trunk and other voxels (the share grows with it)
+    for _ in range(12):
+        b = (lo + hi) / 2
+        cfg = ModelConfig(**TINY, semantic_bias=(0, 0, 0, 0, b, 0))
         base = predict_tile(model, cfg, xyz, rgb)
-        if 0.2 < (base["semantic"] == 4).mean() < 0.8:
+        share = (base["semantic"] == 4).mean()
+        if 0.2 < share < 0.8:
             break
+        lo, hi = (b, hi) if share <= 0.2 else (lo, b)
     split = cfg.model_copy(update={"postprocess": PostprocessConfig(trunk_offset_scale=0)})
     res = predict_tile(model, split, xyz, rgb)
     batch = prepare_tile(xyz, rgb, cfg)

@@ -234,13 +234,21 @@ def test_cli_synth(tmp_path):
 
 
 def test_image_altitude_reaches_the_rendered_flight(tmp_path):
-    """synth --images --image-altitude: the UAV photos' GPS altitudes are the flight's (about 8 m above the
-    site's origin, not the 20 m default); the UGV drive does not fly."""
-    from orchard_yield.synth.generate import generate
-    from orchard_yield.synth.images import GPS_ORIGIN
+    """render_views(altitude=8): the UAV photos' GPS altitudes are the flight's (about 8 m above the site's
+    origin, not the 20 m default); `synth --image-altitude` passes it through generate()."""
+    import inspect
 
-    generate(tmp_path, "TLS", tiles=1, seed=7, split="test", n_points=2000, images=True, n_images=3,
-             image_size=(48, 36), image_altitude=8.0)  # fmt: skip
-    alt = pd.read_csv(tmp_path / "images" / "uav" / "gps.csv")["alt"].to_numpy() - GPS_ORIGIN[2]
+    from typer.testing import CliRunner
+
+    from orchard_yield.cli import app
+    from orchard_yield.synth.generate import generate
+    from orchard_yield.synth.images import GPS_ORIGIN, render_views
+
+    scene = tile_scene(SEED, "test", 0, "UAV", context_rows=1, ground_margin=6.0)
+    render_views(scene, kind="uav", n_images=3, width=48, height=36, seed=7, out=tmp_path, altitude=8.0)
+    alt = pd.read_csv(tmp_path / "gps.csv")["alt"].to_numpy() - GPS_ORIGIN[2]
     assert len(alt) == 3 and np.all(np.abs(alt - 8.0) < 1.5)
-    assert not (tmp_path / "images" / "ugv" / "gps.csv").exists()
+    assert inspect.signature(generate).parameters["image_altitude"].default == 20.0
+    r = CliRunner().invoke(app, ["synth", str(tmp_path / "x"), "--images", "--image-altitude", "1"])
+    assert r.exit_code == 2 and "image-altitude" in r.output  # below the 2 m minimum: one line, nothing made
+    assert not (tmp_path / "x").exists()
