@@ -211,6 +211,31 @@ def test_oversized_fits_are_told_from_the_block():
     assert oversized(np.r_[x[:OVERSIZED_MIN], 140.0], np.full(OVERSIZED_MIN + 1, 3.0), 150.0)[-1]
 
 
+def test_a_tree_of_larger_fruit_is_not_oversized_nor_a_tight_range():
+    """A tree whose fruit are all 22 mm larger than the block's keeps its sizes (most of its parts would be
+    rejected: a tree of larger fruit, not of merged clusters); a diameter range whose bound sits just above
+    the fruit does not make the uniform part dense enough to reject real sizes."""
+    from orchard_yield.orchard.sizing import _drop_oversized, oversized
+
+    rng = np.random.default_rng(3)
+    d = np.r_[rng.normal(62.0, 4.0, 80), rng.normal(84.0, 4.0, 10)] / 1000.0
+    sizes = [_one_size(v) for v in d]
+    trees = np.r_[np.repeat(np.arange(1, 9), 10), np.full(10, 9)]
+    alone = oversized(d * 1000.0, np.full(90, 3.0), 150.0)
+    assert alone[80:].sum() >= 6  # the block alone would reject most of tree 9
+    kept = _drop_oversized(sizes, CountOptions.build(), [np.zeros(3)] * 90, trees)
+    assert all(s.sized for s in kept[80:])
+    # fruit 75 +/- 7 mm with the range's top at 60 mm (the plausibility bound 90 mm): nothing rejected
+    x = np.clip(rng.normal(75.0, 7.0, 200), None, 90.0)
+    assert oversized(x, np.full(200, 3.0), 90.0).mean() < 0.02
+
+
+def _one_size(d: float):
+    from orchard_yield.orchard.sizing import FruitSize
+
+    return FruitSize(np.zeros(3), 1, True, "", d, 0.003, 200.0, 0.001, 0.002, [d], [0.003])
+
+
 def test_count_marks_oversized_fits_and_sizes_the_block_without_them():
     """size_fruits on 40 single apples of 64 mm and 12 instances that fit as one sphere of 110-140 mm (what a
     cluster of touching apples on a noisy cloud gives when the merged-fruit split cannot separate it): those
@@ -226,7 +251,12 @@ def test_count_marks_oversized_fits_and_sizes_the_block_without_them():
     _, sizes = size_fruits(groups, opts, ids)
     assert all(s.sized for s in sizes[:40]) and not any(s.reason == "oversized" for s in sizes[:40])
     marked = [s for s in sizes[40:] if s.reason == "oversized"]
-    assert marked and all(not s.sized and np.isnan(s.diameter) for s in marked)
+    was_sized = [b for b in plain[40:] if b.sized]
+    assert len(was_sized) >= 8 and len(marked) == len(was_sized)  # every big fit that was sized is set aside
+    assert all(not s.sized and np.isnan(s.diameter) for s in marked)
+    for s, g in zip(sizes[40:], groups[40:]):  # placed at its points' mean, as an implausible fit is
+        if s.reason == "oversized" and s.k == 1:
+            assert np.allclose(s.center, g.mean(axis=0))
     bs = block_sizes(sizes, np.ones(len(sizes), np.int64), [1], opts)
     bs_plain = block_sizes(plain, np.ones(len(plain), np.int64), [1], opts)
     assert abs(bs.shrunk.block_mean - 64.0) < abs(bs_plain.shrunk.block_mean - 64.0)

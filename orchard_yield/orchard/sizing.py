@@ -24,7 +24,8 @@ yield intervals and size classes (used by the `count` stage, :mod:`orchard_yield
    error is one-sided. With ``oversized`` on and at least ``OVERSIZED_MIN`` sized parts, a two-component
    mixture (the block's sizes, normal; anything from its mean up to the plausibility bound, uniform) gives
    each measurement's chance of being a fruit's size; below one half it is unsized (``size_reason``
-   "oversized") and takes its tree's distribution. On clean blocks the uniform part gets no weight.
+   "oversized") and takes its tree's distribution, unless most of its tree's sizes are (a tree of larger
+   fruit). On clean blocks the uniform part gets no weight.
 5. Shrinkage (:func:`shrink`): empirical Bayes with three levels, block → tree → fruit. The block's
    mean and true-size spread τ² (Paule–Mandel), split into between-tree ω² and within-tree τw² by
    moments; each tree's mean is the precision-weighted mix of the block mean and its fruits (each
@@ -50,7 +51,8 @@ NOISE_FLOOR = 0.0005  # m, below this the scanner's noise is not resolved by ~10
 BOOTSTRAP_MIN_AXIAL = 0.002  # m, below this axial noise the bias it causes (< 0.1 mm) is not worth 8 refits
 NOISE_CEILING = 0.05  # m, noisier than this no apple is measurable; the estimate stops here
 FEW_SIZED = 20  # fewer sized fruit than this (or under 20 % of them): the summary warns
-OVERSIZED_MIN = 10  # sized parts below this: too few to tell the block's sizes from oversized fits
+OVERSIZED_MIN = 15  # sized parts below this: too few to tell the block's sizes from oversized fits
+OVERSIZED_WIDTH = 50.0  # mm, the oversized fits' uniform density is at most 1 / this
 _TAU_W_FLOOR = 1.0  # mm, within-tree spread floor (the shrinkage never trusts a tree to be uniform)
 _OMEGA_FLOOR = 0.5  # mm, between-tree spread floor
 
@@ -589,13 +591,15 @@ def block_sizes(sizes: list[FruitSize], f_tree: np.ndarray, trees: list[int], op
     return BlockSizes(k, post, np.sqrt(pvar), mass, tm, tl, th, tdraws, orphan, sh, pt, sh.mean, sh.sd, px)
 
 
-def size_fruits(groups: list[np.ndarray], opts, ids: np.ndarray) -> tuple[Noise, list[FruitSize]]:
-    """(noise, sizing per instance) of the apple instances' point arrays ``groups``; with ``opts.oversized``
-    the parts :func:`oversized` rejects are unsized ("oversized")."""
+def size_fruits(groups: list[np.ndarray], opts, ids: np.ndarray,
+                trees: np.ndarray | None = None) -> tuple[Noise, list[FruitSize]]:  # fmt: skip
+    """(noise, sizing per instance) of the apple instances' point arrays ``groups`` (their ``trees``, 0 or
+    None: unknown); with ``opts.oversized`` the parts :func:`oversized` rejects are unsized ("oversized")."""
     noise = estimate_noise(groups, opts)
     sizes = [size_fruit(g, noise, opts, seed=opts.seed + int(i)) for g, i in zip(groups, ids)]
-    if getattr(opts, "oversized", False):
-        sizes = _drop_oversized(sizes, opts)
+    if getattr(opts, "oversized", True):
+        centres = [np.asarray(g, np.float64).reshape(-1, 3).mean(axis=0) for g in groups]
+        sizes = _drop_oversized(sizes, opts, centres, np.zeros(len(sizes), np.int64) if trees is None else trees)
     return noise, sizes
 
 
@@ -603,9 +607,10 @@ def oversized(x_mm: np.ndarray, sd_mm: np.ndarray, upper_mm: float, iters: int =
     """Which finite measurements ``x_mm`` (sd ``sd_mm``) are more likely oversized fits than fruit sizes.
 
     EM on a two-component mixture: the block's sizes N(μ, sd² + τ²) and, above μ only, a uniform density on
-    (μ, ``upper_mm``] (merged or smeared instances can only make a fit bigger); weight π ≤ 0.5. A measurement
-    is oversized when above μ with responsibility for the normal part below one half. Fewer than
-    ``OVERSIZED_MIN`` measurements: none is."""
+    (μ, ``upper_mm``] (merged or smeared instances can only make a fit bigger; at least ``OVERSIZED_WIDTH``
+    wide, so that a tight diameter range does not make it dense); weight π ≤ 0.5. A measurement is oversized
+    when above μ with responsibility for the normal part below one half. Fewer than ``OVERSIZED_MIN``
+    measurements: none is."""
     x = np.asarray(x_mm, np.float64)
     s2 = np.asarray(sd_mm, np.float64) ** 2
     ok = np.isfinite(x) & np.isfinite(s2)
@@ -620,7 +625,7 @@ def oversized(x_mm: np.ndarray, sd_mm: np.ndarray, upper_mm: float, iters: int =
     for _ in range(iters):
         v = sv + t2
         g = np.exp(-((xv - mu) ** 2) / (2 * v)) / np.sqrt(2 * np.pi * v)
-        u = np.where(xv > mu, 1.0 / max(upper_mm - mu, 1.0), 0.0)
+        u = np.where(xv > mu, 1.0 / max(upper_mm - mu, OVERSIZED_WIDTH), 0.0)
         r = (1 - pi) * g / np.maximum((1 - pi) * g + pi * u, 1e-300)
         pi = float(np.clip(1.0 - r.mean(), 0.0, 0.5))
         w = r / v
@@ -630,13 +635,20 @@ def oversized(x_mm: np.ndarray, sd_mm: np.ndarray, upper_mm: float, iters: int =
         mu, t2 = mu_n, t2_n
         if done:
             break
+    v = sv + t2  # the responsibilities of the final μ, τ² and π
+    g = np.exp(-((xv - mu) ** 2) / (2 * v)) / np.sqrt(2 * np.pi * v)
+    u = np.where(xv > mu, 1.0 / max(upper_mm - mu, OVERSIZED_WIDTH), 0.0)
+    r = (1 - pi) * g / np.maximum((1 - pi) * g + pi * u, 1e-300)
     out[np.flatnonzero(ok)] = (xv > mu) & (r < 0.5)
     return out
 
 
-def _drop_oversized(sizes: list[FruitSize], opts) -> list[FruitSize]:
+def _drop_oversized(sizes: list[FruitSize], opts, centres: list[np.ndarray], trees: np.ndarray) -> list[FruitSize]:
     """``sizes`` with the parts :func:`oversized` rejects unsized; an instance left with no sized part is
-    unsized with reason "oversized"."""
+    unsized with reason "oversized" and placed at its points' mean (``centres``), as an implausible fit is.
+    A tree (id > 0 in ``trees``) with at least 3 sized parts of which most are rejected keeps them: a tree
+    whose fruit are larger than the block's, not one of merged clusters. A rejected instance still counts
+    its ``k`` fruit (a merged cluster the split could not separate stays one fruit)."""
     from dataclasses import replace as dc_replace
 
     d = np.array([v for s in sizes for v in s.parts_d], np.float64) * 1000.0
@@ -644,8 +656,14 @@ def _drop_oversized(sizes: list[FruitSize], opts) -> list[FruitSize]:
     bad = oversized(d, sd, 1.5 * opts.max_diameter * 1000.0)
     if not bad.any():
         return sizes
+    part_tree = np.repeat(np.asarray(trees, np.int64), [len(s.parts_d) for s in sizes])
+    sized = np.isfinite(d) & np.isfinite(sd)
+    for t in np.unique(part_tree[bad & (part_tree > 0)]):
+        g = sized & (part_tree == t)
+        if g.sum() >= 3 and bad[g].sum() > g.sum() / 2:
+            bad[g] = False
     out, j = [], 0
-    for s in sizes:
+    for s, c in zip(sizes, centres):
         b = bad[j : j + len(s.parts_d)]
         j += len(s.parts_d)
         if not b.any():
@@ -659,8 +677,8 @@ def _drop_oversized(sizes: list[FruitSize], opts) -> list[FruitSize]:
             sdm = float(math.sqrt(np.sum(np.square([ps_[i] for i in keep]))) / len(keep))
             out.append(dc_replace(s, diameter=dm, diameter_sd=sdm, parts_d=pd_, parts_sd=ps_))
         else:
-            out.append(dc_replace(s, sized=False, reason="oversized", diameter=float("nan"),
-                                  diameter_sd=float("nan"), parts_d=pd_, parts_sd=ps_))  # fmt: skip
+            out.append(dc_replace(s, sized=False, reason="oversized", diameter=float("nan"), diameter_sd=float("nan"),
+                                  parts_d=pd_, parts_sd=ps_, center=np.asarray(c, np.float64) if s.k == 1 else s.center))  # fmt: skip
     return out
 
 
