@@ -274,17 +274,21 @@ def size_fruit(points: np.ndarray, noise: Noise | float, opts, seed: int = 0) ->
     main, main_reason = parts[0][0], parts[0][2]
     good_centre = k == 1 and np.all(np.isfinite(main.center)) and main_reason not in ("fit_failed", "implausible")
     c = main.center if good_centre else centre
-    sized_d = [d for d, o in zip(ds, ok) if o]
-    sized_sd = [s for s, o in zip(sds, ok) if o]
-    if sized_d:
-        dm = float(np.mean(sized_d))
-        sdm = float(math.sqrt(np.sum(np.square(sized_sd))) / len(sized_sd))
+    if any(ok):
+        dm, sdm = _parts_mean(ds, sds)
         return FruitSize(c, k, True, "", dm, sdm, float(np.mean([pf.cap_deg for pf, *_ in parts])),
                          float(np.mean([pf.rms for pf, *_ in parts])), float(np.mean([s for _, s, _, _ in parts])),
                          ds, sds)  # fmt: skip
     return FruitSize(c, k, False, parts[0][2], float("nan"), float("nan"),
                      float(parts[0][0].cap_deg) if np.isfinite(parts[0][0].cap_deg) else float("nan"),
                      float(parts[0][0].rms), parts[0][1], ds, sds)  # fmt: skip
+
+
+def _parts_mean(ds: list[float], sds: list[float]) -> tuple[float, float]:
+    """(diameter, sd) of an instance from its parts' diameters and sds, NaN where a part is not sized: the
+    sized parts' mean and the sd of that mean."""
+    keep = [(d, s) for d, s in zip(ds, sds) if np.isfinite(d)]
+    return float(np.mean([d for d, _ in keep])), float(math.sqrt(sum(s * s for _, s in keep)) / len(keep))
 
 
 def _split(p, noise, opts, seed, single):
@@ -621,25 +625,24 @@ def oversized(x_mm: np.ndarray, sd_mm: np.ndarray, upper_mm: float, iters: int =
     med = float(np.median(xv))
     mu, t2 = med, max((1.4826 * float(np.median(np.abs(xv - med)))) ** 2 - float(np.median(sv)), _TAU_W_FLOOR**2)
     pi = 0.1
-    r = np.ones(len(xv))
-    for _ in range(iters):
+
+    def responsibility(mu: float, t2: float, pi: float) -> np.ndarray:  # E-step: each size's share of the normal
         v = sv + t2
         g = np.exp(-((xv - mu) ** 2) / (2 * v)) / np.sqrt(2 * np.pi * v)
         u = np.where(xv > mu, 1.0 / max(upper_mm - mu, OVERSIZED_WIDTH), 0.0)
-        r = (1 - pi) * g / np.maximum((1 - pi) * g + pi * u, 1e-300)
+        return (1 - pi) * g / np.maximum((1 - pi) * g + pi * u, 1e-300)
+
+    for _ in range(iters):
+        r = responsibility(mu, t2, pi)
         pi = float(np.clip(1.0 - r.mean(), 0.0, 0.5))
-        w = r / v
+        w = r / (sv + t2)
         mu_n = float(np.sum(w * xv) / np.sum(w))
         t2_n = max(float(np.sum(r * ((xv - mu_n) ** 2 - sv)) / max(float(r.sum()), 1e-9)), _TAU_W_FLOOR**2)
         done = abs(mu_n - mu) < 1e-6 and abs(t2_n - t2) < 1e-6
         mu, t2 = mu_n, t2_n
         if done:
             break
-    v = sv + t2  # the responsibilities of the final μ, τ² and π
-    g = np.exp(-((xv - mu) ** 2) / (2 * v)) / np.sqrt(2 * np.pi * v)
-    u = np.where(xv > mu, 1.0 / max(upper_mm - mu, OVERSIZED_WIDTH), 0.0)
-    r = (1 - pi) * g / np.maximum((1 - pi) * g + pi * u, 1e-300)
-    out[np.flatnonzero(ok)] = (xv > mu) & (r < 0.5)
+    out[np.flatnonzero(ok)] = (xv > mu) & (responsibility(mu, t2, pi) < 0.5)  # of the final μ, τ² and π
     return out
 
 
@@ -671,10 +674,8 @@ def _drop_oversized(sizes: list[FruitSize], opts, centres: list[np.ndarray], tre
             continue
         pd_ = [float("nan") if bb else v for v, bb in zip(s.parts_d, b)]
         ps_ = [float("nan") if bb else v for v, bb in zip(s.parts_sd, b)]
-        keep = [i for i, v in enumerate(pd_) if np.isfinite(v)]
-        if keep:
-            dm = float(np.mean([pd_[i] for i in keep]))
-            sdm = float(math.sqrt(np.sum(np.square([ps_[i] for i in keep]))) / len(keep))
+        if np.isfinite(pd_).any():
+            dm, sdm = _parts_mean(pd_, ps_)
             out.append(dc_replace(s, diameter=dm, diameter_sd=sdm, parts_d=pd_, parts_sd=ps_))
         else:
             out.append(dc_replace(s, sized=False, reason="oversized", diameter=float("nan"), diameter_sd=float("nan"),

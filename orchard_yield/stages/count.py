@@ -603,19 +603,14 @@ def run_count(
         summary["crs_note"] = describe(crs) if crs else gis.NO_CRS_NOTE
         scale = read_scale(labeled) or {"metric": True, "note": None}  # no record: a scan, metric
         summary["metric"], summary["metric_note"] = bool(scale["metric"]), scale.get("note")
-        if not summary["metric"]:
-            from orchard_yield.runtime.progress import warn
-
-            warn(f"count: the cloud is NOT metric ({scale.get('note') or 'unscaled'}): diameters and kg are wrong")
-        if summary["layout_note"]:
-            from orchard_yield.runtime.progress import warn
-
-            warn(f"count: {summary['layout_note']}")
         summary["fruit_note"] = fruit_note(ws.manifest("segment"))
-        if summary["fruit_note"]:
+        notes = [f"the cloud is NOT metric ({scale.get('note') or 'unscaled'}): diameters and kg are wrong"
+                 if not summary["metric"] else None, summary["layout_note"], summary["fruit_note"]]  # fmt: skip
+        if any(notes):
             from orchard_yield.runtime.progress import warn
 
-            warn(f"count: {summary['fruit_note']}")
+            for note in filter(None, notes):
+                warn(f"count: {note}")
         with run.timed("write"):
             if opts.per_tree:
                 gis.write_parquet(per_tree, d / "per_tree.parquet", crs)
