@@ -53,23 +53,15 @@ def _fill(disk: Path, leave: int) -> Path:
 
 @pytest.fixture(scope="module")
 def prepared(tmp_path_factory):
-    """A reference workspace after each stage (local disk), from a 12 k-point cloud and a tiny model."""
-    import torch
-
+    """A reference workspace after each stage (local disk), from a 12 k-point cloud and the shipped model."""
     from orchard_yield.io import write_cloud
-    from orchard_yield.nn.config import ModelConfig
-    from orchard_yield.nn.inference import save_model
-    from orchard_yield.nn.model import HAPT3D
     from orchard_yield.synth import generate_tile
 
     d = tmp_path_factory.mktemp("full")
-    torch.manual_seed(0)
-    cfg = ModelConfig(width=0.125, stem_kernel=3, voxel_size=0.04)
-    save_model(d / "tiny.pt", HAPT3D(cfg), cfg, {})
     cloud, _ = generate_tile(seed=4, sensor="TLS", n_points=12_000)
     write_cloud(d / "block.ply", cloud)
     args = {"tile": lambda ws: ["tile", d / "block.ply", "-w", ws, *TILE],
-            "segment": lambda ws: ["segment", "-w", ws, "--model", d / "tiny.pt", "--device", "cpu"],
+            "segment": lambda ws: ["segment", "-w", ws, "--device", "cpu"],
             "count": lambda ws: ["count", "-w", ws]}  # fmt: skip
     ref = d / "ref"
     before, sizes = {}, {}

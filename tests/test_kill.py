@@ -147,24 +147,16 @@ def kill_loop(stage: str, args_for, seed_ws: Path | None, ws: Path, window: tupl
 @pytest.fixture(scope="module")
 def flow(tmp_path_factory):
     """Inputs and uninterrupted reference runs of tile → segment → count → report, with timings."""
-    import torch
-
     from orchard_yield.io import write_cloud
-    from orchard_yield.nn.config import ModelConfig
-    from orchard_yield.nn.inference import save_model
-    from orchard_yield.nn.model import HAPT3D
     from orchard_yield.synth import generate_tile
 
     d = tmp_path_factory.mktemp("kill")
-    torch.manual_seed(0)
-    cfg = ModelConfig(width=0.125, stem_kernel=3, voxel_size=0.04)
-    save_model(d / "tiny.pt", HAPT3D(cfg), cfg, {})
     cloud, _ = generate_tile(seed=11, sensor="TLS", n_points=25_000)
     write_cloud(d / "block.ply", cloud)
     ref = d / "ws"  # built here, then moved to ws_ref: trials run at d / "ws" (same absolute paths)
     args = {
         "tile": lambda ws: ["tile", d / "block.ply", "-w", ws, *TILE],
-        "segment": lambda ws: ["segment", "-w", ws, "--model", d / "tiny.pt", "--device", "cpu"],
+        "segment": lambda ws: ["segment", "-w", ws, "--device", "cpu"],
         "count": lambda ws: ["count", "-w", ws],
         "report": lambda ws: ["report", ws],
     }

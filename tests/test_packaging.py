@@ -75,7 +75,7 @@ def test_installed_wheel_has_the_checkouts_defaults_and_bytes(wheel_env, tmp_pat
     from orchard_yield.io import write_cloud
     from orchard_yield.synth import generate_tile
 
-    cloud, _ = generate_tile(seed=3, sensor="TLS", n_points=30_000)
+    cloud, _ = generate_tile(seed=3, sensor="TLS", n_points=15_000)
     write_cloud(tmp_path / "block.ply", cloud)
     sums = {}
     for name, interpreter, cwd in (("wheel", py, tmp_path), ("checkout", sys.executable, REPO)):

@@ -7,21 +7,16 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 from conftest import run_cli
 
-from orchard_yield.nn.config import ModelConfig
-from orchard_yield.nn.inference import save_model
-from orchard_yield.nn.model import HAPT3D
 from orchard_yield.synth import generate_tile
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
+    """Two small TLS blocks and a pipeline; segment runs the shipped model (real trees and fruits to count,
+    and faster than a random-weight model, whose every point is an apple for HDBSCAN to cluster)."""
     d = tmp_path_factory.mktemp("pipe")
-    torch.manual_seed(0)
-    cfg = ModelConfig(width=0.125, stem_kernel=3, voxel_size=0.04)
-    save_model(d / "tiny.pt", HAPT3D(cfg), cfg, {})
     from orchard_yield.io import write_cloud
 
     for k in range(2):
@@ -29,7 +24,7 @@ def setup(tmp_path_factory):
         write_cloud(d / f"block{k}.ply", cloud)
     (d / "p.yaml").write_text(
         "name: test\nstages:\n  tile: {tile_size: 4.0, overlap: 1.0}\n"
-        f"  segment: {{model: {d / 'tiny.pt'}}}\n  count: {{density: 0.808}}\n"
+        "  segment: {model: default}\n  count: {density: 0.808}\n"
     )
     return d
 

@@ -25,15 +25,17 @@ def test_drive_with_a_gap_is_one_model(tmp_path):
     f, _, cx, cy = truth["camera"]
     images = tmp_path / "images" / "ugv"
     split = ReconstructOptions.from_config(**FAST, camera_params=[f, f, cx, cy], join_models=False)
-    run_reconstruct(images, tmp_path / "ws_split", split)
-    rep = json.loads((tmp_path / "ws_split" / "reconstruct" / "report.json").read_text())
+    run_reconstruct(images, tmp_path / "ws", split)
+    rep = json.loads((tmp_path / "ws" / "reconstruct" / "report.json").read_text())
     assert rep["sparse"]["registered_images"] < 38 and rep["other_models"]
     why = {r["name"]: r["reason"] for r in rep["left_out"]}
     assert "separate model #1" in why["ugv_035.jpg"] and "verified matches with" in why["ugv_031.jpg"]
 
+    # joining is a mapping option: the same workspace reruns reconstruct, its features and matches reused
     opts = ReconstructOptions.from_config(**FAST, camera_params=[f, f, cx, cy])
     run_reconstruct(images, tmp_path / "ws", opts)
     rep = json.loads((tmp_path / "ws" / "reconstruct" / "report.json").read_text())
+    assert rep["extraction"]["extracted"] == 0 and rep["matching"]["pairs_new"] == 0
     assert rep["sparse"]["registered_images"] >= 38 and not rep["other_models"]
     assert rep["joined"]["before"] < 38 and "ugv_035.jpg" in rep["joined"]["merged"][0]["added"]
     ev = evaluate(tmp_path / "ws" / "reconstruct", tmp_path / "truth" / "ugv")
