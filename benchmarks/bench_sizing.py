@@ -158,6 +158,7 @@ def bench_stages(data: Path, seed: int, sensor: str, tiles: int, work: Path, row
     errs, sized_d = [], []
     n_obs = n_sized_obs = n_det = n_det_sized = n_false_sized = 0
     kg_pred = kg_true = kg_match_pred = kg_match_true = 0.0
+    over_k = np.zeros(4, np.int64)  # oversized instances holding 0, 1, 2, 3+ true apples
     t0 = time.perf_counter()
     for i in range(tiles):
         path = data / "test" / sensor / f"synth_{sensor.lower()}_s{seed}_{i:04d}.ply"
@@ -192,12 +193,31 @@ def bench_stages(data: Path, seed: int, sensor: str, tiles: int, work: Path, row
         ok1 = dist1 < 0.03
         kg_match_pred += float(one["mass_g"].to_numpy()[ok1].sum()) / 1000.0
         kg_match_true += _kg(d_true[j1[ok1]], opts.density)
+        over_k += _true_apples_in(fr[fr["size_reason"] == "oversized"], ws, cloud)
     e, d = np.concatenate(errs), np.concatenate(sized_d)
     m = _metrics(e, d, n_sized_obs, n_obs)
     rows.append({"sensor": sensor, "tiles": tiles, "observable": n_obs, "detected": n_det, **m,
                  "false_sized": n_false_sized / max(n_det_sized, 1), "kg_pred": kg_pred, "kg_true": kg_true,
-                 "kg_match": kg_match_pred / max(kg_match_true, 1e-9) - 1,
+                 "kg_match": kg_match_pred / max(kg_match_true, 1e-9) - 1, "over_k": over_k,
                  "s": time.perf_counter() - t0})  # fmt: skip
+
+
+def _true_apples_in(fr, ws: Path, cloud) -> np.ndarray:
+    """How many of the instances ``fr`` hold 0, 1, 2 and 3+ true apples: a true apple counts when it has
+    ≥ 5 of the instance's points and ≥ 15 % of them (segment keeps the tile's point order)."""
+    from orchard_yield.io import read_cloud
+    from orchard_yield.labels import APPLE
+
+    out = np.zeros(4, np.int64)
+    if not len(fr):
+        return out
+    pred = read_cloud(ws / "segment" / "labeled.ply").fields["instance"]
+    true = np.where(cloud.fields["semantic"] == APPLE, cloud.fields["instance"], 0)
+    for fid in fr["fruit_id"]:
+        m = pred == fid
+        _, c = np.unique(true[m & (true > 0)], return_counts=True)
+        out[min(int((c >= max(5, 0.15 * m.sum())).sum()), 3)] += 1
+    return out
 
 
 def main() -> None:
@@ -238,13 +258,14 @@ def main() -> None:
     print(f"\n(b) through the stages (`segment` with the shipped model, `count --per-tree`), "
           f"{a.stage_tiles} tiles/sensor\n")
     print("| sensor | observable | detected | mean Ø bias (mm) | MAE (mm) | observable sized | sized not a true "
-          "apple | at a bound | block kg | true kg | kg error | kg error, matched fruit |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "apple | at a bound | block kg | true kg | kg error | kg error, matched fruit "
+          "| oversized: holding 0 / 1 / 2 / 3+ true apples |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows_b:
         print(f"| {r['sensor']} | {r['observable']} | {r['detected']} | {r['bias']:+.1f} | {r['mae']:.1f} "
               f"| {100 * r['sized']:.0f} % | {100 * r['false_sized']:.0f} % | {100 * r['bound']:.1f} % "
               f"| {r['kg_pred']:.1f} | {r['kg_true']:.1f} | {100 * (r['kg_pred'] / r['kg_true'] - 1):+.1f} % "
-              f"| {100 * r['kg_match']:+.1f} % |")
+              f"| {100 * r['kg_match']:+.1f} % | {' / '.join(str(int(v)) for v in r['over_k'])} |")
 
 
 if __name__ == "__main__":

@@ -230,6 +230,27 @@ def test_a_tree_of_larger_fruit_is_not_oversized_nor_a_tight_range():
     assert oversized(x, np.full(200, 3.0), 90.0).mean() < 0.02
 
 
+def test_a_merged_instance_loses_only_its_oversized_part():
+    """A merged instance (k = 2) of a 63 mm part and a 130 mm part among 40 apples of ~62 mm: the big part
+    is set aside, the instance stays sized at its other part and still counts 2 fruit; the block's
+    summary counts 1 oversized part while no instance is wholly unsized."""
+    from dataclasses import replace
+
+    from orchard_yield.orchard.sizing import _drop_oversized, block_sizes
+
+    rng = np.random.default_rng(5)
+    sizes = [_one_size(v) for v in rng.normal(62.0, 3.0, 40) / 1000.0]
+    sizes.append(replace(_one_size(0.0965), k=2, parts_d=[0.063, 0.130], parts_sd=[0.003, 0.003]))
+    opts = CountOptions.build()
+    out = _drop_oversized(sizes, opts, [np.zeros(3)] * 41, np.zeros(41, np.int64))
+    m = out[-1]
+    assert m.sized and m.k == 2 and m.reason == "" and m.oversized_parts == 1
+    assert m.diameter == pytest.approx(0.063) and np.isnan(m.parts_d[1]) and m.parts_d[0] == 0.063
+    assert all(s.oversized_parts == 0 and s.sized for s in out[:40])
+    bs = block_sizes(out, np.ones(41, np.int64), [1], opts)
+    assert bs.oversized_parts == 1 and int(bs.k.sum()) == 42
+
+
 def _one_size(d: float):
     from orchard_yield.orchard.sizing import FruitSize
 
@@ -253,7 +274,7 @@ def test_count_marks_oversized_fits_and_sizes_the_block_without_them():
     marked = [s for s in sizes[40:] if s.reason == "oversized"]
     was_sized = [b for b in plain[40:] if b.sized]
     assert len(was_sized) >= 8 and len(marked) == len(was_sized)  # every big fit that was sized is set aside
-    assert all(not s.sized and np.isnan(s.diameter) for s in marked)
+    assert all(not s.sized and np.isnan(s.diameter) and s.oversized_parts == s.k for s in marked)
     for s, g in zip(sizes[40:], groups[40:]):  # placed at its points' mean, as an implausible fit is
         if s.reason == "oversized" and s.k == 1:
             assert np.allclose(s.center, g.mean(axis=0))
@@ -261,6 +282,7 @@ def test_count_marks_oversized_fits_and_sizes_the_block_without_them():
     bs_plain = block_sizes(plain, np.ones(len(plain), np.int64), [1], opts)
     assert abs(bs.shrunk.block_mean - 64.0) < abs(bs_plain.shrunk.block_mean - 64.0)
     assert abs(bs.shrunk.block_mean - 64.0) < 3.0
+    assert bs.oversized_parts == sum(s.oversized_parts for s in sizes) >= len(marked) and bs_plain.oversized_parts == 0
 
 
 def test_size_classes_counts():
@@ -322,6 +344,7 @@ def test_count_stage_end_to_end_on_synth(tmp_path):
     per = sc[sc.level == "tree"].groupby("tree_id")["fruits"].sum()
     assert np.allclose(per.loc[pt.tree_id].to_numpy(), pt["n_fruits"].to_numpy(), atol=0.01)
     assert sc[sc.level == "block"]["fruits"].sum() == pytest.approx(s["fruits_on_trees"], abs=0.01)
+    assert s["sizing"]["oversized_parts"] >= s["sizing"]["unsized_by_reason"].get("oversized", 0)
     assert 1.0 < s["sizing"]["noise_mm"] < 2.5 and "size_classes" in json.loads((d / "manifest.json").read_text())["outputs"]
     # the report shows the kg interval, the size table and the size-class plot and table
     from orchard_yield.stages.report import run_report

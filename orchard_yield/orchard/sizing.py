@@ -72,6 +72,7 @@ class FruitSize:
     sigma: float  # noise scale used for this fruit
     parts_d: list[float] = field(default_factory=list)  # per part (k entries, NaN where not sized)
     parts_sd: list[float] = field(default_factory=list)
+    oversized_parts: int = 0  # parts whose fit :func:`oversized` set aside (their parts_d are NaN)
 
 
 # ============================================================================ noise
@@ -561,6 +562,7 @@ class BlockSizes:
     part_post_mm: np.ndarray
     part_post_sd_mm: np.ndarray
     part_measured_mm: np.ndarray
+    oversized_parts: int = 0  # fits set aside as oversized, over all instances (a merged one's parts each)
 
 
 def block_sizes(sizes: list[FruitSize], f_tree: np.ndarray, trees: list[int], opts) -> BlockSizes:
@@ -592,7 +594,8 @@ def block_sizes(sizes: list[FruitSize], f_tree: np.ndarray, trees: list[int], op
             tm[j], sd = sh.tree_mean[i], sh.tree_sd[i]
         tl[j], th[j] = tm[j] - 1.959964 * sd, tm[j] + 1.959964 * sd
     orphan = draws[:, col[0]] if 0 in col else np.zeros(YIELD_DRAWS)
-    return BlockSizes(k, post, np.sqrt(pvar), mass, tm, tl, th, tdraws, orphan, sh, pt, sh.mean, sh.sd, px)
+    return BlockSizes(k, post, np.sqrt(pvar), mass, tm, tl, th, tdraws, orphan, sh, pt, sh.mean, sh.sd, px,
+                      sum(s.oversized_parts for s in sizes))  # fmt: skip
 
 
 def size_fruits(groups: list[np.ndarray], opts, ids: np.ndarray,
@@ -676,10 +679,11 @@ def _drop_oversized(sizes: list[FruitSize], opts, centres: list[np.ndarray], tre
         ps_ = [float("nan") if bb else v for v, bb in zip(s.parts_sd, b)]
         if np.isfinite(pd_).any():
             dm, sdm = _parts_mean(pd_, ps_)
-            out.append(dc_replace(s, diameter=dm, diameter_sd=sdm, parts_d=pd_, parts_sd=ps_))
+            out.append(dc_replace(s, diameter=dm, diameter_sd=sdm, parts_d=pd_, parts_sd=ps_, oversized_parts=int(b.sum())))
         else:
             out.append(dc_replace(s, sized=False, reason="oversized", diameter=float("nan"), diameter_sd=float("nan"),
-                                  parts_d=pd_, parts_sd=ps_, center=np.asarray(c, np.float64) if s.k == 1 else s.center))  # fmt: skip
+                                  parts_d=pd_, parts_sd=ps_, center=np.asarray(c, np.float64) if s.k == 1 else s.center,
+                                  oversized_parts=int(b.sum())))  # fmt: skip
     return out
 
 
@@ -726,6 +730,7 @@ def add_summary(summary: dict, bs: BlockSizes, noise: Noise, fruits, per_tree, c
         "unsized_by_reason": {str(k): int(v) for k, v in reasons.items()},
         "merged_instances": int((fruits["fruit_count_k"] > 1).sum()),
         "fruits_in_merged": int(fruits.loc[fruits["fruit_count_k"] > 1, "fruit_count_k"].sum()),
+        "oversized_parts": bs.oversized_parts,
         "from_prior": sh.from_prior,
         "warning": warning,
         "size_classes_mm": [float(v) for v in opts.size_classes],

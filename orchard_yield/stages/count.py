@@ -31,13 +31,14 @@ from orchard_yield.labels import APPLE, CANOPY, TRUNK
 from orchard_yield.runtime.workspace import Plan, StageRun, Workspace, run_stage
 
 STAGE = "count"
-CODE_VERSION = "10"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
+CODE_VERSION = "11"  # 2: CRS in Parquet metadata, summary.json, GeoPackage/GeoJSON; 3: trees from segment's
 # delineation, count intervals; 4: noise-aware sizing, merged fruit, shrinkage, kg intervals, size classes;
 # 5: fruit verifier (p_fruit, n_fruits_expected, min_p_fruit); 6: summary in_rows, open_alleys, stands_in_rows, layout_note;
 # 7: p_fruit adapted to each tree's share of real candidates (tree_prior, per_tree.fruit_share);
 # 8: the verifier's colour-outlier features and its own operating point (min_p_fruit from the file);
 # 9: summary fruit_note (a cloud without colour: its fruit counts are not reliable)
 # 10: oversized fits (merged or smeared instances far above the block's sizes) are not measurements
+# 11: summary sizing.oversized_parts (fits set aside, a merged instance's parts each)
 Options = CountOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False
