@@ -204,14 +204,15 @@ def bench_stages(data: Path, seed: int, sensor: str, tiles: int, work: Path, row
 
 def _true_apples_in(fr, ws: Path, cloud) -> np.ndarray:
     """How many of the instances ``fr`` hold 0, 1, 2 and 3+ true apples: a true apple counts when it has
-    ≥ 5 of the instance's points and ≥ 15 % of them (segment keeps the tile's point order)."""
+    ≥ 5 of the instance's apple points and ≥ 15 % of them (segment keeps the tile's point order)."""
     from orchard_yield.io import read_cloud
     from orchard_yield.labels import APPLE
 
     out = np.zeros(4, np.int64)
     if not len(fr):
         return out
-    pred = read_cloud(ws / "segment" / "labeled.ply").fields["instance"]
+    lab = read_cloud(ws / "segment" / "labeled.ply").fields
+    pred = np.where(lab["semantic"] == APPLE, lab["instance"], 0)  # count sizes an instance's apple points
     true = np.where(cloud.fields["semantic"] == APPLE, cloud.fields["instance"], 0)
     for fid in fr["fruit_id"]:
         m = pred == fid

@@ -75,8 +75,9 @@ def prepared(tmp_path_factory):
     return {"ref": ref, "args": args, "before": before, "sizes": sizes}
 
 
-# free space left, as a fraction of the stage's output size; segment at 0.6 runs out while filling its
-# assembly memmaps (a SIGBUS before segment._reserve), at 0.33 while writing its tile units
+# free space left, as a fraction of the stage's output size; segment at 0.33 runs out while reserving its
+# assembly memmaps (segment._reserve: an OSError, not a SIGBUS on the first write), at 0.6 while writing
+# its outputs from them (both after the tile's unit: checked below)
 @pytest.mark.parametrize("stage, leave", [("tile", 0.33), pytest.param("segment", 0.33, marks=pytest.mark.slow),
                                           ("segment", 0.6), ("count", 0.33)])
 def test_disk_full_fails_cleanly_then_rerun_completes(stage, leave, prepared, small_disk):
@@ -91,6 +92,12 @@ def test_disk_full_fails_cleanly_then_rerun_completes(stage, leave, prepared, sm
     assert not (ws / stage / "manifest.json").exists()
     assert_nothing_half_written_trusted(ws)
     assert not (ws / ".lock").exists()
+    if stage == "segment":  # where it ran out: after the tile's unit, at 0.33 while reserving the assembly
+        import pandas as pd  # memmaps (xyz, the largest, not yet there), at 0.6 writing the outputs from them
+
+        (work,) = (ws / "segment" / ".work").iterdir()
+        assert len(list(work.glob("units/*.npz"))) == len(pd.read_parquet(ws / "tile" / "tiles.parquet"))
+        assert (work / "assemble" / "xyz.npy").exists() == (leave > 0.5)
     filler.unlink()  # free the space
     r = run_cli(*prepared["args"][stage](ws))
     assert r.returncode == 0, r.stderr

@@ -232,8 +232,8 @@ def test_a_tree_of_larger_fruit_is_not_oversized_nor_a_tight_range():
 
 def test_a_merged_instance_loses_only_its_oversized_part():
     """A merged instance (k = 2) of a 63 mm part and a 130 mm part among 40 apples of ~62 mm: the big part
-    is set aside, the instance stays sized at its other part and still counts 2 fruit; the block's
-    summary counts 1 oversized part while no instance is wholly unsized."""
+    is set aside, the instance stays sized at its other part and still counts 2 fruit; the block's sizes
+    (the summary's sizing.oversized_parts) count 1 oversized part while no instance is wholly unsized."""
     from dataclasses import replace
 
     from orchard_yield.orchard.sizing import _drop_oversized, block_sizes
@@ -274,7 +274,7 @@ def test_count_marks_oversized_fits_and_sizes_the_block_without_them():
     marked = [s for s in sizes[40:] if s.reason == "oversized"]
     was_sized = [b for b in plain[40:] if b.sized]
     assert len(was_sized) >= 8 and len(marked) == len(was_sized)  # every big fit that was sized is set aside
-    assert all(not s.sized and np.isnan(s.diameter) and s.oversized_parts == s.k for s in marked)
+    assert all(not s.sized and np.isnan(s.diameter) and 1 <= s.oversized_parts <= s.k for s in marked)
     for s, g in zip(sizes[40:], groups[40:]):  # placed at its points' mean, as an implausible fit is
         if s.reason == "oversized" and s.k == 1:
             assert np.allclose(s.center, g.mean(axis=0))

@@ -35,7 +35,8 @@ def test_drive_with_a_gap_is_one_model(tmp_path):
     opts = ReconstructOptions.from_config(**FAST, camera_params=[f, f, cx, cy])
     run_reconstruct(images, tmp_path / "ws", opts)
     rep = json.loads((tmp_path / "ws" / "reconstruct" / "report.json").read_text())
-    assert rep["extraction"]["extracted"] == 0 and rep["matching"]["pairs_new"] == 0
+    assert rep["extraction"]["extracted"] == 0 and rep["extraction"]["reused"] == 40
+    assert rep["matching"]["pairs_new"] == 0 and rep["matching"]["pairs_reused"] > 0
     assert rep["sparse"]["registered_images"] >= 38 and not rep["other_models"]
     assert rep["joined"]["before"] < 38 and "ugv_035.jpg" in rep["joined"]["merged"][0]["added"]
     ev = evaluate(tmp_path / "ws" / "reconstruct", tmp_path / "truth" / "ugv")
