@@ -153,17 +153,18 @@ def test_tree_map_fixes_the_trees_and_their_ids(segmented, tmp_path) -> None:
 
 
 def test_bad_tree_map_is_one_line_exit_2(segmented, tmp_path) -> None:
-    from conftest import run_cli
-
+    """In process (a real process on the same exit path: test_malformed::test_real_subprocess_prints_no_traceback)."""
     ws, *_ = segmented
     before = (ws / "segment" / "manifest.json").read_bytes()
+    r = CliRunner()
     for text, msg in (("x,y,tree_id\n1,2,7\n3,4,7\n", "duplicate tree_id 7"), ("x,y\n0,0\n", "none of its 1 trees")):
         bad = tmp_path / "map.csv"
         bad.write_text(text)
-        r = run_cli("segment", "-w", ws, "--tree-map", bad)
-        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
-    r = run_cli("segment", "-w", ws, "--tree-map", tmp_path / "nope.csv")
-    assert r.returncode == 2 and "does not exist" in r.stderr
+        res = r.invoke(app, ["segment", "-w", str(ws), "--tree-map", str(bad)])
+        out = " ".join(res.output.split())  # rich wraps long lines
+        assert res.exit_code == 2 and msg in out and "Traceback" not in out, res.output
+    res = r.invoke(app, ["segment", "-w", str(ws), "--tree-map", str(tmp_path / "nope.csv")])
+    assert res.exit_code == 2 and "does not exist" in " ".join(res.output.split())
     assert (ws / "segment" / "manifest.json").read_bytes() == before
 
 
