@@ -605,8 +605,7 @@ def size_fruits(groups: list[np.ndarray], opts, ids: np.ndarray,
     noise = estimate_noise(groups, opts)
     sizes = [size_fruit(g, noise, opts, seed=opts.seed + int(i)) for g, i in zip(groups, ids)]
     if getattr(opts, "oversized", True):
-        centres = [np.asarray(g, np.float64).reshape(-1, 3).mean(axis=0) for g in groups]
-        sizes = _drop_oversized(sizes, opts, centres, np.zeros(len(sizes), np.int64) if trees is None else trees)
+        sizes = _drop_oversized(sizes, opts, groups, np.zeros(len(sizes), np.int64) if trees is None else trees)
     return noise, sizes
 
 
@@ -649,9 +648,10 @@ def oversized(x_mm: np.ndarray, sd_mm: np.ndarray, upper_mm: float, iters: int =
     return out
 
 
-def _drop_oversized(sizes: list[FruitSize], opts, centres: list[np.ndarray], trees: np.ndarray) -> list[FruitSize]:
+def _drop_oversized(sizes: list[FruitSize], opts, groups: list[np.ndarray], trees: np.ndarray) -> list[FruitSize]:
     """``sizes`` with the parts :func:`oversized` rejects unsized; an instance left with no sized part is
-    unsized with reason "oversized" and placed at its points' mean (``centres``), as an implausible fit is.
+    unsized with reason "oversized" and placed at its points' mean (``groups``: the instances' points), as
+    an implausible fit is.
     A tree (id > 0 in ``trees``) with at least 3 sized parts of which most are rejected keeps them: a tree
     whose fruit are larger than the block's, not one of merged clusters. A rejected instance still counts
     its ``k`` fruit (a merged cluster the split could not separate stays one fruit)."""
@@ -669,7 +669,7 @@ def _drop_oversized(sizes: list[FruitSize], opts, centres: list[np.ndarray], tre
         if g.sum() >= 3 and bad[g].sum() > g.sum() / 2:
             bad[g] = False
     out, j = [], 0
-    for s, c in zip(sizes, centres):
+    for s, pts in zip(sizes, groups):
         b = bad[j : j + len(s.parts_d)]
         j += len(s.parts_d)
         if not b.any():
@@ -682,7 +682,8 @@ def _drop_oversized(sizes: list[FruitSize], opts, centres: list[np.ndarray], tre
             out.append(dc_replace(s, diameter=dm, diameter_sd=sdm, parts_d=pd_, parts_sd=ps_, oversized_parts=int(b.sum())))
         else:
             out.append(dc_replace(s, sized=False, reason="oversized", diameter=float("nan"), diameter_sd=float("nan"),
-                                  parts_d=pd_, parts_sd=ps_, center=np.asarray(c, np.float64) if s.k == 1 else s.center,
+                                  parts_d=pd_, parts_sd=ps_,
+                                  center=np.asarray(pts, np.float64).reshape(-1, 3).mean(axis=0) if s.k == 1 else s.center,
                                   oversized_parts=int(b.sum())))  # fmt: skip
     return out
 

@@ -216,14 +216,13 @@ def _fruits(pts: _Points, opts: CountOptions, seg: SegmentTables) -> _Fruits:
     f_tree = np.array([_mode_nonzero(pts.tree[a_idx[g]]) for g in groups], np.int64)
     noise, sizes = sizing.size_fruits([pts.xyz[a_idx[g]] for g in groups], opts, ids, f_tree)
     f = _Fruits(ids, np.zeros((nf, 3)), np.zeros(nf), np.zeros(nf, bool), np.zeros(nf, np.int64),
-                np.zeros(nf, np.float64), np.zeros(nf, np.int64), np.zeros(nf), np.ones(nf), np.zeros(nf, np.int64),
+                np.zeros(nf, np.float64), f_tree, np.zeros(nf), np.ones(nf), np.zeros(nf, np.int64),
                 sizes, noise, int(tiny.sum()))  # fmt: skip
     for k, g in enumerate(groups):
         gi = a_idx[g]
         f.center[k], f.diameter[k], f.sized[k] = sizes[k].center, sizes[k].diameter, sizes[k].sized
         f.points[k] = len(gi)
         f.confidence[k] = float(pts.confidence[gi].mean())
-        f.tree[k] = f_tree[k]
         f.top[k] = float(pts.xyz[gi, 2].max())
     inst = seg.instances.set_index("id") if len(seg.instances) else None
     if inst is not None and "tree_p" in inst:
