@@ -206,6 +206,7 @@ def evaluate(
         "--work", help="Workspaces of --through-stages (default OUT/stages, else a temporary folder).")] = None,
     fruit_verifier: Annotated[Path | None, typer.Option(
         "--fruit-verifier", help="--through-stages: the count stage's verifier file (default the shipped one).")] = None,
+    views: Annotated[int, typer.Option("--views", min=1, max=16, help=_h("SegmentOptions", "views"))] = 1,
 ) -> None:
     """Evaluate a model (mIoU, PQ, PQ_T, mPQ) on a HOPS-layout split; --through-stages: per tree and per fruit."""
     from orchard_yield.training.evaluate import run_evaluate, run_evaluate_stages
@@ -218,10 +219,10 @@ def evaluate(
         _fail("--fruit-verifier is used by --through-stages only (the count stage's verifier)", 2)
     if through_stages:
         run_cli(run_evaluate_stages, data, split, sensor or None, model_path=model, out_dir=out, work_dir=work,
-                max_tiles=max_tiles, device=device, fruit_verifier=fruit_verifier)
+                max_tiles=max_tiles, device=device, fruit_verifier=fruit_verifier, views=views)
         return
     run_cli(run_evaluate, data, split, sensor or None, model_path=model, out_dir=out, max_tiles=max_tiles,
-            device=device)
+            device=device, views=views)
 
 
 # ----------------------------------------------------------------------------- tune
@@ -275,6 +276,7 @@ def segment(
     threads: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "threads"))] = None,
     device: Annotated[str | None, typer.Option(help=_h("SegmentOptions", "device"))] = None,
     precision: Annotated[str | None, typer.Option(help=_h("SegmentOptions", "precision"))] = None,
+    views: Annotated[int | None, typer.Option(help=_h("SegmentOptions", "views"))] = None,
     tree_spacing: Annotated[
         float | None, typer.Option(help="Tree spacing along the rows (m); estimated when not given.")
     ] = None,
@@ -295,7 +297,7 @@ def segment(
 
     opts = run_cli(SegmentOptions.build, model=str(model) if model else None,
                    colourless_model=str(colourless_model) if colourless_model else None, workers=workers, threads=threads,
-                   device=device, precision=precision, tree_spacing=tree_spacing, row_spacing=row_spacing,
+                   device=device, precision=precision, views=views, tree_spacing=tree_spacing, row_spacing=row_spacing,
                    tree_map=str(tree_map) if tree_map else None, tree_vote=tree_vote)  # fmt: skip
     run_cli(run_segment, workspace, opts, cloud=cloud, force=force, dry_run=dry_run)
 

@@ -189,6 +189,9 @@ class SegmentOptions(Options):
     precision: Literal["float32", "bfloat16", "auto"] = Field(
         "float32", description="the network's convolutions: float32, bfloat16 (~1.5x faster on CPU, metrics "
         "within 0.5 points in docs/model-card.md) or auto (bfloat16 where a probe finds it faster)")
+    views: int = Field(1, ge=1, le=16, description="test-time augmentation: class probabilities and tree/fruit "
+                       "offsets averaged over this many copies of each tile turned about the vertical; about this "
+                       "many times the network time (docs/model-card.md, 'Test-time augmentation')")
     workers: int = Field(1, ge=1, le=256, description="tiles segmented in parallel processes")
     threads: int = Field(1, ge=1, le=256, description="torch CPU threads per tile (part of the result key)")
     min_overlap: float = Field(0.5, gt=0, le=1, description="overlap coefficient that merges two tiles' instances")
@@ -207,8 +210,9 @@ class SegmentOptions(Options):
                 "min_shared_points": self.min_shared_points, "preview_points": self.preview_points,
                 "tree_spacing": self.tree_spacing, "row_spacing": self.row_spacing,
                 "tree_vote": self.tree_vote,
-                # float32 (the default) stays out of the key: workspaces made before the option stay valid
-                **({"precision": precision} if precision != "float32" else {})}  # fmt: skip
+                # float32 and one view (the defaults) stay out of the key: older workspaces stay valid
+                **({"precision": precision} if precision != "float32" else {}),
+                **({"views": self.views} if self.views != 1 else {})}  # fmt: skip
 
 
 # ============================================================================ count

@@ -99,3 +99,34 @@ def test_wide_model_ships_resolves_by_name_and_segments_well(tmp_path, monkeypat
 
     _, _, accuracy, majority = _on_the_test_tile(model, cfg)
     assert accuracy >= MIN_ACCURACY and accuracy >= majority + MIN_MARGIN_OVER_MAJORITY, (accuracy, majority)
+
+
+def test_four_views_make_the_labels_invariant_to_a_quarter_turn(shipped):
+    """``views=4`` (segment --views, docs/model-card.md "Test-time augmentation") averages the class
+    probabilities and the offsets (turned back) of the tile turned by 0/90/180/270° about the vertical
+    through its centre. A quarter turn maps the voxel grid onto itself, so the turned tile has the same four
+    views: its labels, trees and instances are the unturned tile's (one view alone is not turn-invariant:
+    the network is not)."""
+    from sklearn.metrics import adjusted_rand_score
+
+    from orchard_yield.nn.preprocess import prepare_tile
+    from orchard_yield.synth import generate_tile
+
+    model, cfg, _ = load_model(shipped)
+    torch.set_num_threads(1)
+    cloud, _ = generate_tile(seed=7, sensor="TLS", n_points=20_000, split="test")
+    c = prepare_tile(cloud.xyz, cloud.colors, cfg).centre
+    quarter = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    turned = (cloud.xyz - c) @ quarter.T + c
+    agree = {}
+    for views in (1, 4):
+        a = predict_tile(model, cfg, cloud.xyz, cloud.colors, views=views)
+        b = predict_tile(model, cfg, turned, cloud.colors, views=views)
+        agree[views] = (float(np.mean(a["semantic"] == b["semantic"])), adjusted_rand_score(a["tree"], b["tree"]),
+                        adjusted_rand_score(a["instance"], b["instance"]))  # fmt: skip
+    # measured: labels 1.0 / 0.9987, trees (adjusted Rand) 0.997 / 0.950, instances 0.984 / 0.928
+    assert agree[4][0] >= 0.999 and agree[4][1] >= 0.99 and agree[4][2] >= 0.97, agree
+    assert all(one < four for one, four in zip(agree[1], agree[4])), agree
+    gt = cloud.fields["semantic"]
+    keep = gt != VOID
+    assert float(np.mean(a["semantic"][keep] == gt[keep])) >= MIN_ACCURACY

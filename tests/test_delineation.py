@@ -241,6 +241,34 @@ def test_comb_spacing_does_not_read_chance_as_a_short_spacing():
     assert comb_spacing(np.array([1.0, 2.0, 1.0])) is None  # three gaps cannot beat chance at 1 %
 
 
+def test_small_trunks_set_the_spacing_when_the_strong_ones_are_too_few():
+    """A shifted SFM tile (docs/model-card.md, "Test-time augmentation"): seven trees 1.22 m apart, five
+    trunks found, three of them small (33-38 points), so only three are "strong" (at least half the
+    median trunk) and their two gaps (1.32 and 2.36 m) are too few for the comb to beat chance. Their
+    median made a 1.84 m spacing and 5 trees; the gaps between all five trunks pass the comb, and one
+    strong gap is a single spacing of it: 7 trees, at the trunks and, beyond them, one spacing on while the
+    canopy continues."""
+    from orchard_yield.orchard.delineation import comb_spacing
+
+    rng = np.random.default_rng(0)
+    true = np.array([0.63, 1.90, 3.13, 4.33, 5.62, 6.89, 8.02])
+    found = np.array([3.11, 4.33, 5.65, 6.87, 8.01])
+    points = np.array([33, 188, 134, 38, 96])
+    canopy = np.concatenate([rng.normal(0, 1, (400, 2)) * [0.4, 0.35] + (x, 0.0) for x in true])
+    assert comb_spacing(np.diff(found[points >= 0.5 * np.median(points)])) is None
+    d = delineate(np.c_[found, np.zeros(5)], points, canopy)
+    assert d.n == 7 and d.tree_spacing == pytest.approx(1.22, abs=0.05)
+    assert d.extra["tree_spacing_from"] == "all trunk candidates' gaps"
+    assert np.abs(np.sort(d.xy[:, 0]) - true).max() < 0.1
+    # weak strays at the midpoints of three strong trunks pass the comb at half the spacing; no strong gap
+    # is one such spacing, so they do not split the trees (found by a review: 13 trees for 6 without)
+    true = np.arange(6) * 1.2 + 0.6
+    canopy = np.concatenate([rng.normal(0, 1, (400, 2)) * [0.4, 0.35] + (x, 0.0) for x in true])
+    found = np.array([1.8, 2.4, 3.0, 3.6, 4.2, 4.8])
+    d = delineate(np.c_[found, np.zeros(6)], np.array([100, 15, 100, 15, 100, 15]), canopy)
+    assert d.n == 6 and d.tree_spacing == pytest.approx(1.2, abs=0.05)
+
+
 def labeled_row(seed=0, trees=7, sp=1.2, leaders=(), ground=True):
     """Per-point semantic, instance and xyz of one row seen from the side: ground, a trunk per tree
     (0-0.8 m), canopy (1-2.5 m), and at the tree indices in ``leaders`` a leader piece labelled trunk

@@ -381,10 +381,11 @@ def test_network_end_to_end(tmp_path) -> None:
 
 
 @pytest.mark.skipif(not HAS_NN, reason="orchard_yield.nn.inference not built yet")
-def test_bfloat16_precision_is_an_option_with_its_own_key(tmp_path) -> None:
+def test_precision_and_views_are_options_with_their_own_keys(tmp_path) -> None:
     _, model, ws, small = _network_run(tmp_path)
     m32 = json.loads((ws / "segment" / "manifest.json").read_text())
-    assert "precision" not in json.dumps(m32["options"])  # float32 keeps the keys of older workspaces
+    # float32 and one view keep the keys of older workspaces
+    assert "precision" not in json.dumps(m32["options"]) and "views" not in json.dumps(m32["options"])
     res = CliRunner().invoke(app, ["segment", "-w", str(ws), "--model", str(model), "--device", "cpu",
                                    "--precision", "bfloat16"])  # fmt: skip
     assert res.exit_code == 0, res.output
@@ -395,6 +396,16 @@ def test_bfloat16_precision_is_an_option_with_its_own_key(tmp_path) -> None:
     assert len(out) == len(small) and set(np.unique(out.fields["semantic"]).tolist()) <= {1, 2, 3, 4, 5}
     bad = CliRunner().invoke(app, ["segment", "-w", str(ws), "--precision", "half"])
     assert bad.exit_code == 2 and "precision" in bad.output and "Traceback" not in bad.output
+
+    # test-time augmentation (docs/model-card.md): its own key, recorded with what ran
+    res = CliRunner().invoke(app, ["segment", "-w", str(ws), "--model", str(model), "--device", "cpu", "--views", "2"])
+    assert res.exit_code == 0, res.output
+    mv = json.loads((ws / "segment" / "manifest.json").read_text())
+    assert mv["options"]["views"] == 2 and mv["extra"]["views"] == 2 and mv["key"] not in (m32["key"], m16["key"])
+    assert len(read_cloud(ws / "segment" / "labeled.ply")) == len(small)
+    for views in ("0", "17"):
+        bad = CliRunner().invoke(app, ["segment", "-w", str(ws), "--views", views])
+        assert bad.exit_code == 2 and "views" in bad.output and "Traceback" not in bad.output, bad.output
 
 
 @pytest.mark.slow  # two spawned workers each import torch and JIT-compile the clustering (~30 s here)

@@ -143,6 +143,43 @@ def load_model(
     return model, cfg, meta
 
 
+def _class_probabilities(cfg: ModelConfig, out: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Per-voxel softmax of the network's semantic logits, corrected (semantic bias, apple logit offset)."""
+    logits = out["semantic_logits"].float()
+    if cfg.semantic_bias is not None:
+        logits = logits + torch.tensor(cfg.semantic_bias, dtype=logits.dtype, device=logits.device)
+    if cfg.postprocess.apple_logit_offset:
+        logits[:, APPLE] += cfg.postprocess.apple_logit_offset
+    return torch.softmax(logits, 1)
+
+
+def _view_averaged(model, cfg, batch, prob0, out0, xyz_local, rgb, intensity, views: int, device):
+    """(class probabilities, tree offsets, instance offsets) of the base voxels averaged with ``views - 1``
+    copies of the tile turned about the vertical through the base normalisation centre (the copies' own
+    centre and scale are then the same): each copy's voxel outputs go to its points (offsets turned back
+    into the base frame), and every base voxel takes the mean over its points."""
+    inv0 = batch.inverse.to(prob0.device).long()
+    n_pts = len(inv0)
+    heads = ("tree_offsets", "inst_offsets")
+    acc = [prob0[inv0]] + [out0[h].float()[inv0] for h in heads]  # indexing copies
+    c = batch.centre
+    for v in range(1, views):
+        a = 2.0 * np.pi * v / views
+        rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        xyz_v = (np.asarray(xyz_local, np.float64) - c) @ rot.T + c
+        bv = prepare_tile(xyz_v, rgb, cfg, ground_z=batch.ground_z, intensity=intensity).to(device)
+        ov = model(bv)
+        iv = bv.inverse.long()
+        back = torch.as_tensor(rot, dtype=torch.float32, device=prob0.device)  # o_base = o_v @ R (R^T o_v)
+        acc[0] += _class_probabilities(cfg, ov)[iv]
+        for k, h in enumerate(heads, start=1):
+            acc[k] += (ov[h].float() @ back)[iv]
+    cnt = torch.zeros(len(prob0), dtype=torch.float32, device=prob0.device).index_add_(
+        0, inv0, torch.ones(n_pts, dtype=torch.float32, device=prob0.device))[:, None] * views
+    return tuple(torch.zeros((len(prob0), t.shape[1]), dtype=t.dtype, device=t.device).index_add_(0, inv0, t) / cnt
+                 for t in acc)  # fmt: skip
+
+
 def predict_tile(
     model: HAPT3D,
     cfg: ModelConfig,
@@ -153,6 +190,7 @@ def predict_tile(
     timings: dict[str, Any] | None = None,
     precision: str = "float32",
     intensity: np.ndarray | None = None,
+    views: int = 1,
 ) -> dict[str, np.ndarray]:
     """Per ORIGINAL point: ``semantic`` int32 (1..5), ``confidence`` float32 (softmax max), ``instance``
     int32 (fruit/trunk id, 0 none), ``tree`` int32 (tree id, 0 none), ``tree_embed``/``inst_embed`` float32
@@ -160,7 +198,14 @@ def predict_tile(
     clustering) and n_voxels, min_sizes, centre, scale, precision. ``precision``: "float32" (default),
     "bfloat16" (convolutions in bfloat16: 2-5x faster on AMX CPUs; check the metrics first) or "auto"
     (whichever a quick probe on this machine finds faster). ``rgb`` (N, 3) feeds 'rgb' models and
-    ``intensity`` (N,) 'geometry+intensity' models (``cfg.input_features``); the other is ignored."""
+    ``intensity`` (N,) 'geometry+intensity' models (``cfg.input_features``); the other is ignored. ``views`` > 1
+    averages the class probabilities over that many copies of the tile turned about the vertical through its
+    centre (360°/views apart), and the offsets turned back with them: test-time augmentation; the instances
+    are clustered once, on the averaged embeddings. A half or quarter turn maps the voxel grid (its origin
+    is that centre) onto itself: 2 and 4 views differ in orientation only, which the network is not
+    invariant to; other counts also voxelise each copy differently."""
+    if isinstance(views, bool) or not isinstance(views, int | np.integer) or views < 1:
+        raise InputError(f"views must be a whole number ≥ 1, got {views!r}")
     t0 = time.perf_counter()
     batch = prepare_tile(xyz_local, rgb, cfg, ground_z=ground_z, intensity=intensity)
     t1 = time.perf_counter()
@@ -168,12 +213,11 @@ def predict_tile(
     dt = _compute_dtype(precision, device)
     with torch.inference_mode(), compute_dtype(dt), tile_batchnorm(cfg.batchnorm):
         out = model(batch.to(device))
-        logits = out["semantic_logits"].float()
-        if cfg.semantic_bias is not None:
-            logits = logits + torch.tensor(cfg.semantic_bias, dtype=logits.dtype, device=logits.device)
-        if cfg.postprocess.apple_logit_offset:
-            logits[:, APPLE] += cfg.postprocess.apple_logit_offset
-        prob = torch.softmax(logits, 1)
+        prob = _class_probabilities(cfg, out)
+        if views > 1:
+            prob, tree_off, inst_off = _view_averaged(model, cfg, batch, prob, out, xyz_local, rgb, intensity,
+                                                      views, device)  # fmt: skip
+            out = {**out, "tree_offsets": tree_off, "inst_offsets": inst_off}
         conf, cls = prob[:, 1:].max(1)  # void is not a prediction
         sem_v = (cls + 1).to(torch.int32).cpu().numpy()
         conf_v = conf.cpu().numpy().astype(np.float32)

@@ -8,7 +8,8 @@ CPU-trained model reaches PQ_T 14–49). An orchard is regular, and growers rely
    piece whose base is more than ``TRUNK_BASE_MAX`` above the ground points around it is a leader or
    branch piece, no tree: :func:`delineate_cloud`), checked against the in-row spacing
    (block-wide unless ``tree_spacing`` is given: a comb search over the trunk gaps and the crown tops'
-   gaps, the largest spacing of which they are whole multiples, reconciled between the two —
+   gaps, the largest spacing of which they are whole multiples, reconciled between the two; the gaps
+   of the strong trunks first, of every trunk candidate when those are too few —
    :func:`comb_spacing`, :func:`_reconcile_spacing`): trunk fragments closer than 0.6 spacing are one
    tree (a trunk split in two); candidates off the comb of their neighbours (a pole or branch
    between two trees) are dropped; a gap of k spacings with tree matter in it gets k−1 trees (hidden
@@ -410,6 +411,7 @@ def delineate(
     # block-wide spacing: trunk gaps pooled over the rows, else the canopy's periodicity
     per_row = []
     gaps: list[np.ndarray] = []
+    all_gaps: list[np.ndarray] = []  # between every merged candidate, weak ones too
     row_gaps: list[np.ndarray] = []
     vk, vs, vd = model.nearest(veg_xy)
     tk, ts, td = model.nearest(trunk_xy)
@@ -424,11 +426,12 @@ def delineate(
             pos, wt, _ = merge_candidates(ts[tm], trunk_points[tm], 0.3 / MERGE_FRACTION)
             g = np.diff(pos[strong(wt)])
             gaps.append(g)
+            all_gaps.append(np.diff(pos))
         row_gaps.append(g)
     spacing = tree_spacing
     how = "given"
     if spacing is None:
-        spacing, how = _reconcile_spacing(gaps, per_row, vs, veg_top, model)
+        spacing, how = _reconcile_spacing(gaps, per_row, vs, veg_top, model, all_gaps)
     if spacing is None:
         cands = []
         for ri, line in enumerate(model.rows):
@@ -483,12 +486,22 @@ def _regular(tops: np.ndarray, spacing: float) -> bool:
     return bool(np.mean(np.abs(g - k * spacing) <= 0.2 * spacing) >= 0.75) if len(g) else False
 
 
-def _reconcile_spacing(gaps, per_row, vs, veg_top, model) -> tuple[float | None, str]:
+def _reconcile_spacing(gaps, per_row, vs, veg_top, model, all_gaps=None) -> tuple[float | None, str]:
     """Block spacing from the trunks' gaps or the crown tops' gaps: the tops when they are regular and
     the trunks are few (fewer than 0.6 strong trunks per crown top: nadir views hide trunks, so their
-    gaps are multiples of the spacing), else the trunks."""
+    gaps are multiples of the spacing), else the trunks. When the strong trunks' gaps do not pass the
+    comb (too few of them to beat chance), the gaps between all trunk candidates (``all_gaps``, weak
+    ones too) get the same test. Its spacing is taken only when one of the strong trunks' gaps is a
+    single spacing of it: small trunks may fill in trees between strong ones, not split every strong
+    gap (weak strays at the midpoints would otherwise pass the comb at half the spacing)."""
     tg = np.concatenate(gaps) if gaps else np.zeros(0)
     s_comb = comb_spacing(tg) if len(tg) else None
+    ag = np.concatenate(all_gaps) if all_gaps else np.zeros(0)
+    from_all = False
+    if s_comb is None and len(ag) > len(tg):
+        s_all = comb_spacing(ag)
+        if s_all is not None and np.any(np.abs(tg - s_all) <= max(0.15 * s_all, 0.1)):
+            s_comb, from_all = s_all, True
     # too few gaps for a comb to beat chance (3 trees: 2 gaps): their median, taken as whole multiples;
     # a single gap may span several trees, the canopy's periodicity decides then
     s_trunk = s_comb or (spacing_from_gaps(tg) if len(tg) >= 2 else None)
@@ -513,7 +526,7 @@ def _reconcile_spacing(gaps, per_row, vs, veg_top, model) -> tuple[float | None,
         both = np.r_[tg, cg]
         if abs(r - round(r)) > 0.2 and _fit(both, s_top) > _fit(both, s_trunk):
             return s_top, "crown tops"  # the trunks' gaps fit no multiple of the regular crowns
-    return s_trunk, "trunk gaps"
+    return s_trunk, "all trunk candidates' gaps" if from_all else "trunk gaps"
 
 
 def _fit(gaps: np.ndarray, spacing: float) -> float:

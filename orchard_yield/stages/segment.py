@@ -40,11 +40,12 @@ if TYPE_CHECKING:
     from orchard_yield.stages.tile import TileOptions
 
 STAGE = "segment"
-CODE_VERSION = "7"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
+CODE_VERSION = "8"  # 2: CRS in labeled.ply/.laz, instances.parquet; 3: trees from the orchard structure;
 # 4: fruit instances from sphere votes (postprocess.refine_fruit_instances); 5: a comb spacing must beat chance;
 # 6: rows.parquet in_rows, open_alleys (does the block stand in rows); the two arms of a V-trellis row are one row;
 # 7: trunk pieces whose base is > 1 m above the ground (leader pieces) are no tree positions; a tree's base
-# height comes from its heaviest piece on the ground
+# height comes from its heaviest piece on the ground; 8: the comb also tries every trunk candidate's gaps
+# when the strong trunks' gaps are too few
 Options = SegmentOptions
 SOURCE = None  # what the stage takes from outside the workspace
 ONLY_WITH_SOURCE = False
@@ -70,10 +71,12 @@ class NetworkPredictor:
 
     takes_intensity = True
 
-    def __init__(self, model_path: str | os.PathLike, device: str = "cpu", precision: str = "float32") -> None:
+    def __init__(self, model_path: str | os.PathLike, device: str = "cpu", precision: str = "float32",
+                 views: int = 1) -> None:  # fmt: skip
         self.model_path = str(Path(model_path).absolute())
         self.device = device
         self.precision = precision
+        self.views = views
 
     @property
     def key(self) -> str:
@@ -97,7 +100,7 @@ class NetworkPredictor:
         model, cfg, _ = self.load()
         timings: dict[str, Any] = {}
         out = predict_tile(model, cfg, xyz_local, rgb, self.device, ground_z=ground_z, timings=timings,
-                           precision=self.precision, intensity=intensity)  # fmt: skip
+                           precision=self.precision, intensity=intensity, views=self.views)  # fmt: skip
         return {**out, "timings": timings}
 
 
@@ -440,6 +443,7 @@ def run_segment(
             run.extra.update(model_choice=model_info)
         run.extra.update(device=choice.device, workers=opts.workers, points_per_s=round(pts_s, 1),
                          precision=getattr(choice.predictor, "precision", None),
+                         views=getattr(choice.predictor, "views", None),
                          phases={k: round(v, 4) for k, v in phase.items()})  # fmt: skip
         info(f"segment: {n_points:,} points, {len(tiles)} tiles in {elapsed:.1f} s — {pts_s:,.0f} points/s; "
              f"{run.counts['trees']} trees, {run.counts['apples']} apples, {run.counts['trunks']} trunks")  # fmt: skip
@@ -468,7 +472,7 @@ def _choose_predictor(opts: SegmentOptions, predictor, has_rgb: bool, dry_run: b
     model_path, why = resolve.choose_model(opts.model, opts.colourless_model, has_rgb)
     device = resolve.device(opts.device)
     precision = resolve.precision(opts.precision, device)  # "auto" decided once, here, not per worker
-    net = NetworkPredictor(model_path, device, precision)
+    net = NetworkPredictor(model_path, device, precision, opts.views)
     if not dry_run:
         net.load()  # a foreign, truncated or wrong-class model raises InputError here
     return _Choice(net, model_path, why, device, {**opts.key_options(device, precision), "predictor": "network"})

@@ -80,8 +80,11 @@ def _as_prediction(out, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return arrs
 
 
-def model_predictor(model_path: str | os.PathLike | None = None, device: str = "auto") -> tuple[Predictor, str]:
-    """A predictor from saved weights (default: the model shipped with the package) and its name."""
+def model_predictor(model_path: str | os.PathLike | None = None, device: str = "auto",
+                    views: int = 1) -> tuple[Predictor, str]:  # fmt: skip
+    """A predictor from saved weights (default: the model shipped with the package) and its name;
+    ``views`` as segment's (test-time augmentation: class probabilities and offsets averaged over turned
+    copies of each tile)."""
     from orchard_yield.nn import resolve
     from orchard_yield.nn.inference import load_model, predict_tile
 
@@ -91,9 +94,9 @@ def model_predictor(model_path: str | os.PathLike | None = None, device: str = "
 
     def predict(cloud: PointCloud):
         return predict_tile(model, cfg, cloud.xyz, cloud.colors, device=device,
-                            intensity=cloud.fields.get("intensity"))
+                            intensity=cloud.fields.get("intensity"), views=views)
 
-    return predict, str(path)
+    return predict, str(path) + (f" ({views} views)" if views > 1 else "")
 
 
 def _first_per_sensor(tiles: list[tuple[str, Path]], max_tiles: int | None) -> list[tuple[str, Path]]:
@@ -118,13 +121,14 @@ def evaluate_split(
     model_name: str | None = None,
     max_tiles: int | None = None,
     device: str = "auto",
+    views: int = 1,
 ) -> EvaluationReport:
     """Predict and score every tile of a split; counts accumulate per sensor over all its tiles."""
     from orchard_yield.runtime.progress import bar
 
     tiles = _first_per_sensor(list_tiles(data_root, split, sensors), max_tiles)
     if predictor is None:
-        predictor, name = model_predictor(model_path, device)
+        predictor, name = model_predictor(model_path, device, views)
         model_name = model_name or name
     evaluators: dict[str, PanopticEvaluator] = {}
     records = []
@@ -249,13 +253,15 @@ def run_evaluate(
     out_dir: str | os.PathLike | None = None,
     max_tiles: int | None = None,
     device: str = "auto",
+    views: int = 1,
 ) -> EvaluationReport:
     """The ``evaluate`` command: score, print the tables (stdout) and write JSON/CSV when asked."""
     from rich.console import Console
 
     from orchard_yield.runtime.progress import info
 
-    report = evaluate_split(data_root, split, sensors, model_path=model_path, max_tiles=max_tiles, device=device)
+    report = evaluate_split(data_root, split, sensors, model_path=model_path, max_tiles=max_tiles, device=device,
+                            views=views)
     con = Console()
     con.print(results_table(report))
     con.print(class_table(report))
@@ -407,16 +413,16 @@ def _summarise(trees, fruits, pan: PanopticEvaluator, n: int) -> dict[str, Any]:
 
 
 def run_stages_on(cloud: str | os.PathLike, workspace: str | os.PathLike, model_path=None, device: str = "auto",
-                  predictor=None, count: bool = True, fruit_verifier=None) -> None:  # fmt: skip
+                  predictor=None, count: bool = True, fruit_verifier=None, views: int = 1) -> None:  # fmt: skip
     """tile -> segment -> count --per-tree on one cloud, each stage with the CLI's defaults (resumable:
     a finished stage with unchanged inputs is skipped); ``count=False`` stops after segment;
-    ``fruit_verifier`` another verifier file for count."""
+    ``fruit_verifier`` another verifier file for count; ``views`` segment's."""
     from orchard_yield.stages.count import CountOptions, run_count
     from orchard_yield.stages.segment import SegmentOptions, run_segment
     from orchard_yield.stages.tile import TileOptions, run_tile
 
     run_tile(cloud, workspace, TileOptions())
-    opts = SegmentOptions(model=str(model_path) if model_path else None, device=device)
+    opts = SegmentOptions(model=str(model_path) if model_path else None, device=device, views=views)
     run_segment(workspace, opts, predictor=predictor)
     if count:
         run_count(workspace, CountOptions(per_tree=True, fruit_verifier=str(fruit_verifier) if fruit_verifier else None))
@@ -440,9 +446,10 @@ def evaluate_through_stages(
     device: str = "auto",
     predictor=None,
     fruit_verifier: str | os.PathLike | None = None,
+    views: int = 1,
 ) -> StagedReport:
     """Run every cloud of a split through the stages into ``work_dir/<SENSOR>/<name>/`` and score it
-    (``fruit_verifier``: another verifier file for the count stage)."""
+    (``fruit_verifier``: another verifier file for the count stage; ``views``: segment's)."""
     from orchard_yield.nn.resolve import default_model_path
     from orchard_yield.runtime.progress import bar
     from orchard_yield.training.metrics import FruitCounts, TreeCounts
@@ -463,7 +470,7 @@ def evaluate_through_stages(
         for sensor, path in tiles:
             ws = work / sensor / path.stem
             t1 = time.perf_counter()
-            run_stages_on(path, ws, model_path, device, predictor, fruit_verifier=fruit_verifier)
+            run_stages_on(path, ws, model_path, device, predictor, fruit_verifier=fruit_verifier, views=views)
             dt = time.perf_counter() - t1
             used.update(_segment_models(ws))
             s = score_workspace(cloud_truth(path), ws)
@@ -487,11 +494,13 @@ def evaluate_through_stages(
     name = str(model_path) if model_path else (getattr(predictor, "key", None) or str(default_model_path()))
     if used and used != {Path(name).name}:
         name = " + ".join(sorted(used))
+    name += f" ({views} views)" if views > 1 and predictor is None else ""
     from orchard_yield.stages.tile import TileOptions
 
     return StagedReport(split=split, model=name, per_sensor=per_sensor,
                         overall=_summarise(tt, ff, pp, len(tiles)), clouds=clouds,
-                        options={"tile": TileOptions().model_dump(), "observable_min_points": _observable_min()},
+                        options={"tile": TileOptions().model_dump(), "segment": {"views": views},
+                                 "observable_min_points": _observable_min()},
                         seconds=round(time.perf_counter() - t0, 2))  # fmt: skip
 
 
@@ -598,6 +607,7 @@ def run_evaluate_stages(
     max_tiles: int | None = None,
     device: str = "auto",
     fruit_verifier: str | os.PathLike | None = None,
+    views: int = 1,
 ) -> StagedReport:
     """``evaluate --through-stages``: workspaces under ``work_dir`` (default ``<out>/stages``, else a
     temporary folder removed at the end), Markdown tables on stdout, JSON/CSV/Markdown in ``out_dir``."""
@@ -618,7 +628,7 @@ def run_evaluate_stages(
             work_dir = tmp = tempfile.mkdtemp(prefix="orchard-yield-eval-")
     try:
         report = evaluate_through_stages(data_root, work_dir, split, sensors, model_path, max_tiles, device,
-                                         fruit_verifier=fruit_verifier)
+                                         fruit_verifier=fruit_verifier, views=views)
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
