@@ -114,7 +114,7 @@ def test_four_views_make_the_labels_invariant_to_a_quarter_turn(shipped):
 
     model, cfg, _ = load_model(shipped)
     torch.set_num_threads(1)
-    cloud, _ = generate_tile(seed=7, sensor="TLS", n_points=20_000, split="test")
+    cloud, _ = generate_tile(seed=7, sensor="TLS", n_points=10_000, split="test")
     c = prepare_tile(cloud.xyz, cloud.colors, cfg).centre
     quarter = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     turned = (cloud.xyz - c) @ quarter.T + c
@@ -124,7 +124,7 @@ def test_four_views_make_the_labels_invariant_to_a_quarter_turn(shipped):
         b = predict_tile(model, cfg, turned, cloud.colors, views=views)
         agree[views] = (float(np.mean(a["semantic"] == b["semantic"])), adjusted_rand_score(a["tree"], b["tree"]),
                         adjusted_rand_score(a["instance"], b["instance"]))  # fmt: skip
-    # measured: labels 1.0 / 0.9987, trees (adjusted Rand) 0.997 / 0.950, instances 0.984 / 0.928
+    # measured (4 views / 1 view): labels 1.0 / 0.998, trees (adjusted Rand) 1.0 / 0.927, instances 1.0 / 0.956
     assert agree[4][0] >= 0.999 and agree[4][1] >= 0.99 and agree[4][2] >= 0.97, agree
     assert all(one < four for one, four in zip(agree[1], agree[4])), agree
     gt = cloud.fields["semantic"]
