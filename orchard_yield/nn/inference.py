@@ -159,14 +159,14 @@ def _view_averaged(model, cfg, batch, prob0, out0, xyz_local, rgb, intensity, vi
     centre and scale are then the same): each copy's voxel outputs go to its points (offsets turned back
     into the base frame), and every base voxel takes the mean over its points."""
     inv0 = batch.inverse.to(prob0.device).long()
-    n_pts = len(inv0)
     heads = ("tree_offsets", "inst_offsets")
     acc = [prob0[inv0]] + [out0[h].float()[inv0] for h in heads]  # indexing copies
     c = batch.centre
+    rel = np.asarray(xyz_local, np.float64) - c
     for v in range(1, views):
         a = 2.0 * np.pi * v / views
         rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        xyz_v = (np.asarray(xyz_local, np.float64) - c) @ rot.T + c
+        xyz_v = rel @ rot.T + c
         bv = prepare_tile(xyz_v, rgb, cfg, ground_z=batch.ground_z, intensity=intensity).to(device)
         ov = model(bv)
         iv = bv.inverse.long()
@@ -174,8 +174,7 @@ def _view_averaged(model, cfg, batch, prob0, out0, xyz_local, rgb, intensity, vi
         acc[0] += _class_probabilities(cfg, ov)[iv]
         for k, h in enumerate(heads, start=1):
             acc[k] += (ov[h].float() @ back)[iv]
-    cnt = torch.zeros(len(prob0), dtype=torch.float32, device=prob0.device).index_add_(
-        0, inv0, torch.ones(n_pts, dtype=torch.float32, device=prob0.device))[:, None] * views
+    cnt = torch.bincount(inv0, minlength=len(prob0)).to(torch.float32)[:, None] * views  # points per voxel
     return tuple(torch.zeros((len(prob0), t.shape[1]), dtype=t.dtype, device=t.device).index_add_(0, inv0, t) / cnt
                  for t in acc)  # fmt: skip
 
